@@ -1,0 +1,26 @@
+"""Digital twin of the A-axis of a five-axis CNC milling head.
+
+The plant is the one of Zhao, Shi & Huang (2016), Control Engineering Practice 53, 1-13:
+an AC servo motor, a 2:1 timing belt and a self-locking 90:1 worm gear turning the spindle
+box. ``simulate`` runs one scenario and returns a :class:`Result`.
+"""
+
+from twin.errors import ModelError, ScenarioError, SimulationDiverged, TwinError
+
+__version__ = "0.1.0"
+
+__all__ = ["simulate", "Result", "load_scenario", "Scenario", "ScenarioError", "ModelError",
+           "SimulationDiverged", "TwinError"]
+
+
+def __getattr__(name):  # lazy: importing twin must not import mujoco
+    if name == "simulate":
+        from twin.runner import simulate
+        return simulate
+    if name == "Result":
+        from twin.result import Result
+        return Result
+    if name in ("load_scenario", "Scenario"):
+        from twin import scenario
+        return getattr(scenario, name)
+    raise AttributeError(name)

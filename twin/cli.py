@@ -1,0 +1,188 @@
+"""The ``a-axis`` command line (spec/contracts.md).
+
+Exit status: 0 done; 2 bad input (nothing run, one line ``error: <file>: <where>: <why>``);
+3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+import warnings
+from pathlib import Path
+
+from twin.errors import ScenarioError
+
+EXIT_OK, EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_EXPECT = 0, 2, 3, 4
+
+
+def _fail(err: ScenarioError) -> int:
+    print(f"error: {err.line()}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _warning_line(message, category, filename, lineno, line=None):
+    return f"warning: {message}\n"
+
+
+def check_writable(path: Path, what: str, source: str) -> None:
+    """Raise ScenarioError unless ``path`` (a file to create) could be written."""
+    parent = path.parent if str(path.parent) else Path(".")
+    probe = parent
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise ScenarioError(what, f"cannot write {path} ({probe} is not a writable directory)",
+                            source)
+    if path.exists() and (path.is_dir() or not os.access(path, os.W_OK)):
+        raise ScenarioError(what, f"cannot write {path}", source)
+
+
+def load_user_controller(spec: str, source: str):
+    """``module:Class`` → the class (the module is imported from the current directory too)."""
+    if ":" not in spec:
+        raise ScenarioError("--controller", f"expected module:Class, got {spec!r}", source)
+    mod_name, cls_name = spec.split(":", 1)
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    try:
+        mod = importlib.import_module(mod_name)
+    except Exception as e:  # an import error in user code is bad input, shown in one line
+        raise ScenarioError("--controller", f"cannot import {mod_name!r}: {e}", source) from None
+    cls = getattr(mod, cls_name, None)
+    if cls is None:
+        raise ScenarioError("--controller", f"module {mod_name!r} has no {cls_name!r}", source)
+    return cls
+
+
+def cmd_run(args) -> int:
+    from twin import metrics as metrics_mod
+    from twin.io import write_run
+    from twin.runner import nominal_plant, prepare, run
+    from twin.scenario import load_scenario
+
+    try:
+        sc = load_scenario(args.scenario, args.set)
+        src = sc.source
+        controller = None
+        if args.controller:
+            cls = load_user_controller(args.controller, src)
+            from twin.plant import Plant
+            from twin.runner import _default_plant
+            plant_for_nominal = Plant(sc.plant) if sc.controller.nominal == "plant" else \
+                _default_plant(str(Plant.__init__.__defaults__[1]))
+            try:
+                controller = cls(nominal=nominal_plant(plant_for_nominal),
+                                 dt=sc.sim.dt_control, **sc.controller.params)
+            except (TypeError, ValueError) as e:
+                key = getattr(e, "key", None)
+                raise ScenarioError("controller" + (f".{key}" if key else ""),
+                                    f"{args.controller}: {e}", src) from None
+        prep = prepare(sc, controller)
+        out = Path(args.out) if args.out else Path("runs") / sc.name
+        check_writable(out / "metrics.json", "--out", src)
+        rrd = Path(args.rrd) if args.rrd else None
+        if rrd is not None:
+            check_writable(rrd, "--rrd", src)
+    except ScenarioError as e:
+        return _fail(e)
+
+    result = run(prep)
+    met = metrics_mod.compute(result)
+    write_run(result, met, out)
+    if rrd is not None:
+        from twin.recording import write_rrd
+        write_rrd(result, rrd)
+    _print_summary(result, met, out, rrd)
+    if result.status != "ok":
+        print(f"diverged: {result.message}", file=sys.stderr)
+        return EXIT_DIVERGED
+    failed = metrics_mod.check_expect(met, sc.expect)
+    for line in failed:
+        print(f"expect failed: {sc.source}: {line}", file=sys.stderr)
+    return EXIT_EXPECT if failed else EXIT_OK
+
+
+def _fmt(v, unit=""):
+    if v is None:
+        return "n/a"
+    return f"{v:.4g} {unit}".rstrip()
+
+
+def _print_summary(result, met, out, rrd) -> None:
+    from twin.metrics import UNITS
+    sc = result.scenario
+    print(f"{sc.name}: {result.status}, {result.duration:g} s simulated in "
+          f"{result.wall_time_s:.3f} s (real-time factor {_fmt(met.get('real_time_factor'))})")
+    for k in ("max_abs_error", "rms_error", "max_abs_speed_error", "chattering", "max_abs_torque"):
+        print(f"  {k:20s} {_fmt(met.get(k), UNITS[k])}")
+    print(f"  outputs in {out}/" + (f", recording {rrd}" if rrd else ""))
+
+
+def cmd_reproduce(args) -> int:
+    from twin.reproduce import main as reproduce_main
+    return reproduce_main(args)
+
+
+def cmd_sweep(args) -> int:
+    from twin.sweep import main as sweep_main
+    return sweep_main(args)
+
+
+def cmd_bench(args) -> int:
+    from twin.bench import main as bench_main
+    return bench_main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="a-axis", description="Digital twin of the A-axis of a "
+                                "five-axis CNC milling head (Zhao, Shi & Huang 2016).")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run one scenario")
+    r.add_argument("scenario", help="scenario TOML file")
+    r.add_argument("--out", help="output directory (default runs/<name>/)")
+    r.add_argument("--rrd", help="also write a Rerun recording to this file")
+    r.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scenario value (repeatable)")
+    r.add_argument("--controller", metavar="MODULE:CLASS",
+                   help="use your own controller class instead of [controller].kind; it is "
+                        "built as CLASS(nominal=..., dt=..., **[controller] parameters)")
+    r.set_defaults(func=cmd_run)
+
+    rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")
+    rp.add_argument("--out", default="runs/reproduce", help="output directory")
+    rp.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings")
+    rp.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("sweep", help="run many scenarios (Dask)")
+    s.add_argument("sweep", help="sweep TOML file")
+    s.add_argument("--scheduler", help="address of a running Dask scheduler")
+    s.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    s.add_argument("--out", help="output directory (default runs/sweeps/<name>/)")
+    s.add_argument("--resume", action="store_true", help="run only the rows not yet in results.csv")
+    s.set_defaults(func=cmd_sweep)
+
+    b = sub.add_parser("bench", help="print the performance figures")
+    b.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    warnings.formatwarning = _warning_line
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ScenarioError as e:
+        return _fail(e)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""The twin's exceptions: a small family built on the builtins.
+
+Every error a user can cause by what they wrote (a scenario, a sweep file, a command-line
+override) is a :class:`ScenarioError`: it knows the file, the place in it and what was wrong,
+so the command line can print one line ``error: <file>: <where>: <why>`` and exit 2.
+"""
+
+from __future__ import annotations
+
+
+class TwinError(Exception):
+    """Base of the twin's own exceptions."""
+
+
+class ScenarioError(TwinError, ValueError):
+    """Bad input in a scenario or sweep file (exit status 2)."""
+
+    def __init__(self, where: str, why: str, file: str | None = None):
+        self.file = file
+        self.where = where
+        self.why = why
+        super().__init__(self.line())
+
+    def line(self) -> str:
+        return f"{self.file or '<input>'}: {self.where}: {self.why}"
+
+    def in_file(self, file: str) -> "ScenarioError":
+        """The same error, attributed to ``file`` (if it had none)."""
+        return ScenarioError(self.where, self.why, self.file or file)
+
+
+class ModelError(TwinError, ValueError):
+    """The MJCF lacks something the twin needs, or its values are inconsistent."""
+
+
+class SimulationDiverged(TwinError, ArithmeticError):
+    """The simulated state became non-finite or left any physical bound."""

@@ -1,0 +1,98 @@
+"""Run outputs, written atomically: each file goes to a temporary name beside it and is
+renamed into place, so a reader never sees half a file and an interrupted write loses
+nothing that was there before."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from twin.result import COLUMNS, EXTRA_COLUMNS
+from twin.wormgear import MODE_NAMES
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def timeseries_csv(result) -> str:
+    """timeseries.csv: the contract's columns, then tau_load, p_loss, then controller signals
+    (at the last control instant, held, as the zero-order hold sees them)."""
+    cols = [result.t, result.theta, result.theta_dot, result.theta_ref, result.theta_ref_dot,
+            result.theta_meas, result.tau_m]
+    extra = [result.tau_load, result.p_loss]
+    names = list(COLUMNS) + list(EXTRA_COLUMNS)
+    if result.signals and len(result.t_control):
+        idx = np.minimum(np.searchsorted(result.t_control, result.t + 1e-12, side="right") - 1,
+                         len(result.t_control) - 1)
+        idx = np.maximum(idx, 0)
+        for k, v in result.signals.items():
+            names.append(f"ctrl_{k}")
+            extra.append(v[idx])
+    buf = io.StringIO()
+    buf.write(",".join(names) + "\n")
+    num_a = np.column_stack(cols)
+    num_b = np.column_stack(extra)
+    modes = np.array(MODE_NAMES, dtype=object)[result.mode]
+    # repr-precise floats; ~17 digits keep the file a faithful copy of the run
+    for a, mname, b in zip(num_a.tolist(), modes, num_b.tolist()):
+        buf.write(",".join(map(repr, a)))
+        buf.write("," + mname + ",")
+        buf.write(",".join(map(repr, b)))
+        buf.write("\n")
+    return buf.getvalue()
+
+
+def _json_safe(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def write_json(path, obj) -> Path:
+    return write_atomic(path, json.dumps(_json_safe(obj), indent=2) + "\n")
+
+
+def write_run(result, metrics: dict, out_dir: str | Path) -> dict[str, Path]:
+    """timeseries.csv, metrics.json, scenario.toml in out_dir."""
+    from twin.scenario import to_toml
+    out = Path(out_dir)
+    sc = result.scenario
+    plant_values = dict(result.plant.values) if result.plant is not None else None
+    if plant_values is not None:
+        plant_values.update({k: getattr(sc.plant, k) for k in
+                             ("viscous", "mesh", "load_inertia", "joint_limit")})
+    paths = {
+        "timeseries": write_atomic(out / "timeseries.csv", timeseries_csv(result)),
+        "metrics": write_json(out / "metrics.json", metrics),
+        "scenario": write_atomic(out / "scenario.toml",
+                                 to_toml(sc.to_dict(plant_values, result.controller_params))),
+    }
+    return paths
