@@ -1,0 +1,220 @@
+"""``a-axis reproduce``: the paper's experiments on the twin, beside the paper's figures.
+
+Every scenario in ``scenarios/paper/`` runs as written (the machine: encoder 0.0001°,
+velocity from the encoder at the control rate, ±50 Nm); the sine scenarios run a second
+time under the paper's idealised simulation conditions (Section 4: ideal angle and velocity,
+no torque limit), labelled ``<name>-ideal``. Outputs (contracts.md): ``table5.md``,
+``table5.csv``, ``figures/*.png``, one ``.rrd`` per run, and each run's own files in
+``runs/<label>/``.
+
+"Tracking error" is undefined in the paper; here every displacement / speed error is the
+largest |θ − x_d| / |θ̇ − ẋ_d| on t >= settle_time (2 s), the paper's figures read as the
+largest error once the transient has passed. Chattering is the total variation of τ_m per
+second on the same window (Nm/s); the paper grades it only in words.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from twin import metrics as metrics_mod
+from twin.errors import ScenarioError
+from twin.io import write_atomic, write_run
+from twin.runner import prepare, run
+from twin.scenario import SensorConfig, load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER_DIR = ROOT / "scenarios" / "paper"
+
+# spec/paper-results.md: Table 5 (experiment, sine) and Section 4 (simulation, sine).
+PAPER = {
+    "pid": {"disp": 2.462e-4, "speed": 1.638e-3, "chat": "smaller", "sim": None},
+    "tsmc_sign": {"disp": 1.705e-4, "speed": 1.138e-3, "chat": "larger", "sim": 8.9303e-5},
+    "tsmc_sat": {"disp": 2.329e-4, "speed": 1.411e-3, "chat": "moderate", "sim": 1.1596e-4},
+    "fsmc": {"disp": 1.228e-4, "speed": 8.631e-4, "chat": "smaller", "sim": 6.7569e-5},
+}
+PAPER_STEP = {"pid": ("static error", 2.533e-4), "tsmc_sign": ("max error", 1.472e-4)}
+LABELS = {"pid": "PID", "tsmc_sign": "TSMC (sign)", "tsmc_sat": "TSMC (saturation)",
+          "fsmc": "FSMC (PI)"}
+
+
+def idealised(sc):
+    """The paper's Section 4 simulation conditions: ideal sensors, no torque limit."""
+    return replace(sc, name=f"{sc.name}-ideal",
+                   sensors=SensorConfig(encoder_step_deg=0.0, velocity="ideal"),
+                   plant=replace(sc.plant, torque_limit=0.0), expect={})
+
+
+def _progress(i, n, label, extra=""):
+    print(f"[{i:2d}/{n}] {label:32s} {extra}", file=sys.stderr, flush=True)
+
+
+def main(args) -> int:
+    out = Path(args.out)
+    files = sorted(PAPER_DIR.glob("*.toml"))
+    if not files:
+        raise ScenarioError("scenarios/paper", "no scenario files found", str(PAPER_DIR))
+    scenarios = [load_scenario(f) for f in files]          # all validated before any run
+    jobs = []
+    for sc in scenarios:
+        jobs.append(("machine", sc))
+        if sc.reference.kind == "sine":
+            jobs.append(("ideal", idealised(sc)))
+    preps = [(cond, prepare(sc)) for cond, sc in jobs]
+    write_rrd = None
+    if not getattr(args, "no_rrd", False):
+        try:
+            from twin.recording import write_rrd
+        except ImportError:  # recording module not available
+            write_rrd = None
+    from twin.figures import comparison_figure, run_figure, save
+
+    t0 = time.perf_counter()
+    results = {}
+    failed_expect = []
+    for i, (cond, prep) in enumerate(preps, 1):
+        sc = prep.scenario
+        r = run(prep)
+        met = metrics_mod.compute(r)
+        write_run(r, met, out / "runs" / sc.name)
+        if write_rrd is not None:
+            write_rrd(r, out / "rrd" / f"{sc.name}.rrd")
+        save(run_figure(r, f"{sc.name}: {sc.description[:90]}"), out / "figures" / f"{sc.name}.png")
+        results[sc.name] = (cond, sc, r, met)
+        if cond == "machine":
+            failed_expect += [f"{sc.name}: {x}" for x in metrics_mod.check_expect(met, sc.expect)]
+        _progress(i, len(preps), sc.name,
+                  f"{r.status}, max|e| {_e(met.get('max_abs_error'))} rad, "
+                  f"chattering {_e(met.get('chattering'))} Nm/s")
+
+    rows = table_rows(results)
+    save(comparison_figure([r for r in rows if r["kind"] == "sine"]), out / "figures" / "comparison.png")
+    md = table_markdown(rows, results)
+    write_atomic(out / "table5.md", md)
+    write_atomic(out / "table5.csv", table_csv(rows))
+    print(md)
+    print(f"\n{len(preps)} runs in {time.perf_counter() - t0:.1f} s; outputs in {out}/",
+          file=sys.stderr)
+    for line in failed_expect:
+        print(f"expect failed: {line}", file=sys.stderr)
+    return 4 if failed_expect else 0
+
+
+def _e(v):
+    return "n/a" if v is None else f"{v:.3e}"
+
+
+def table_rows(results) -> list[dict]:
+    rows = []
+    for name, (cond, sc, r, met) in results.items():
+        if cond != "machine":
+            continue
+        kind = sc.controller.kind
+        paper = PAPER.get(kind, {})
+        label = LABELS.get(kind, kind)
+        variant = name.split("_", 2)[-1] if name.startswith("sine_fsmc_") else ""
+        if variant:
+            label = f"FSMC ({variant})"
+        row = {"scenario": name, "label": label, "controller": kind,
+               "kind": sc.reference.kind, "status": r.status,
+               "twin_disp": met.get("max_abs_error"), "twin_rms": met.get("rms_error"),
+               "twin_speed": met.get("max_abs_speed_error"), "twin_chat": met.get("chattering"),
+               "twin_max_torque": met.get("max_abs_torque")}
+        if sc.reference.kind == "sine":
+            ideal = results.get(f"{name}-ideal")
+            if ideal:
+                row["twin_sim"] = ideal[3].get("max_abs_error")
+                row["twin_sim_chat"] = ideal[3].get("chattering")
+            row.update(paper_disp=paper.get("disp"), paper_speed=paper.get("speed"),
+                       paper_chat=paper.get("chat"), paper_sim=paper.get("sim"))
+        else:
+            what, val = PAPER_STEP.get(kind, ("", None))
+            row["twin_static"] = met.get("static_error")
+            row["twin_overshoot"] = met.get("overshoot")
+            row["paper_step_what"], row["paper_step"] = what, val
+        rows.append(row)
+    order = {"pid": 0, "tsmc_sign": 1, "tsmc_sat": 2, "fsmc": 3}
+    rows.sort(key=lambda r: (r["kind"] != "sine", order.get(r["controller"], 9), r["scenario"]))
+    return rows
+
+
+def _f(v):
+    if v is None:
+        return "–"
+    if isinstance(v, str):
+        return v
+    return f"{v:.3e}"
+
+
+def table_markdown(rows, results) -> str:
+    s = io.StringIO()
+    s.write("# The paper's comparison on the twin\n\n")
+    s.write("Sine x_d = 0.5 sin(πt) (rad), x(0) as in each scenario, control period 0.01 s.\n"
+            "Definitions (the paper gives none): displacement / speed error = max |θ − x_d| / "
+            "max |θ̇ − ẋ_d| on t ≥ settle time (2 s), true θ from the twin; chattering = total "
+            "variation of τ_m per second on that window (Nm/s). *Machine*: the scenario as "
+            "written (encoder 0.0001°, velocity from the encoder, ±50 Nm). *Idealised*: ideal "
+            "sensors, no torque limit (the paper's Section 4 simulation).\n\n")
+    s.write("| controller | scenario | twin disp. error, machine (rad) | paper Table 5 (rad) | "
+            "twin speed error (rad/s) | paper Table 5 (rad/s) | twin chattering (Nm/s) | "
+            "paper chattering | twin disp. error, idealised (rad) | paper Sec. 4 (rad) |\n")
+    s.write("|" + "---|" * 10 + "\n")
+    for r in rows:
+        if r["kind"] != "sine":
+            continue
+        s.write(f"| {r['label']} | {r['scenario']} | {_f(r['twin_disp'])} | {_f(r['paper_disp'])} | "
+                f"{_f(r['twin_speed'])} | {_f(r['paper_speed'])} | {_f(r['twin_chat'])} | "
+                f"{_f(r['paper_chat'])} | {_f(r.get('twin_sim'))} | {_f(r['paper_sim'])} |\n")
+    steps = [r for r in rows if r["kind"] == "step"]
+    if steps:
+        s.write("\nStep x_d = 0.5 rad from rest (paper's experiments, Figs. 7–8):\n\n")
+        s.write("| controller | scenario | twin max error t ≥ 2 s (rad) | twin static error (rad) | "
+                "twin overshoot (rad) | paper |\n|---|---|---|---|---|---|\n")
+        for r in steps:
+            paper = f"{r['paper_step_what']} {_f(r['paper_step'])}" if r.get("paper_step") else "–"
+            s.write(f"| {r['label']} | {r['scenario']} | {_f(r['twin_disp'])} | "
+                    f"{_f(r['twin_static'])} | {_f(r['twin_overshoot'])} | {paper} |\n")
+    s.write("\n" + ranking_text(rows) + "\n")
+    return s.getvalue()
+
+
+def ranking_text(rows) -> str:
+    sine = {r["scenario"]: r for r in rows if r["kind"] == "sine"}
+    ts, tt = sine.get("sine_tsmc_sign"), sine.get("sine_tsmc_sat")
+    out = []
+    if not (ts and tt):
+        return ""
+    for name, r in sine.items():
+        if r["controller"] != "fsmc" or r["twin_disp"] is None:
+            continue
+        best = r["twin_disp"] < min(ts["twin_disp"], tt["twin_disp"])
+        calmer = r["twin_chat"] < ts["twin_chat"]
+        verdict = "holds" if best and calmer else "does not hold"
+        out.append(f"- **{r['label']}** (`{name}`): the paper's ranking (FSMC below both TSMCs "
+                   f"in displacement error, less chattering than TSMC-sign) **{verdict}** on "
+                   f"the twin: {r['twin_disp']:.3e} rad vs {ts['twin_disp']:.3e} (sign) and "
+                   f"{tt['twin_disp']:.3e} (sat); chattering {r['twin_chat']:.3g} vs "
+                   f"{ts['twin_chat']:.3g} Nm/s.")
+    return "Ranking check (machine conditions):\n\n" + "\n".join(out) if out else ""
+
+
+CSV_COLS = ("scenario", "label", "controller", "kind", "status", "twin_disp", "paper_disp",
+            "twin_speed", "paper_speed", "twin_chat", "paper_chat", "twin_sim", "paper_sim",
+            "twin_sim_chat", "twin_rms", "twin_max_torque", "twin_static", "twin_overshoot",
+            "paper_step_what", "paper_step")
+
+
+def table_csv(rows) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_COLS, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_COLS})
+    buf.write("# units: *_disp, *_sim, twin_rms, twin_static, twin_overshoot, paper_step: rad; "
+              "*_speed: rad/s; *_chat: Nm/s; twin_max_torque: Nm. errors: max |e| on t >= 2 s\n")
+    return buf.getvalue()
