@@ -182,7 +182,7 @@ class Plant:
         m.dof_armature[self.dof] = 0.0
         mujoco.mj_forward(m, d)
         full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, full, d.qM)
+        mujoco.mj_fullM(m, d, full)
         m.dof_armature[self.dof] = arm
         return float(full[self.dof, self.dof])
 

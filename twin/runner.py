@@ -224,8 +224,12 @@ def run(prep: Prepared, progress=None) -> Result:
     n = i
     TH[n], W[n], THM[n] = th, w, enc.quantize(th)
     TAU[n] = TAU[n - 1] if n > 0 else 0.0
-    MODE[n] = MODE[n - 1] if n > 0 else STUCK
     TLT[n] = mgd * math.cos(th) + (cut[min(n, N)] if has_cut else 0.0) - visc * w
+    # the final row's mode from its own state, by the same rule as the loop
+    if w == 0.0:
+        MODE[n] = start_mode(ib * TAU[n], TLT[n])[0]
+    else:
+        MODE[n] = FWD if (Jg * ib * TAU[n] - A * TLT[n]) * w > 0.0 else BACK
     rows = slice(0, n + 1)
     t = t_rows[rows]
     ref, ref_dot, _ = sc.reference(t)
