@@ -1,7 +1,8 @@
 """The ``a-axis`` command line (spec/contracts.md).
 
 Exit status: 0 done; 2 bad input (nothing run, one line ``error: <file>: <where>: <why>``);
-3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed.
+3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed; 1 the
+outputs could not be written after the run (one line ``error: <file>: <why>``).
 """
 
 from __future__ import annotations
@@ -15,11 +16,16 @@ from pathlib import Path
 
 from twin.errors import ScenarioError
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_EXPECT = 0, 2, 3, 4
+EXIT_OK, EXIT_WRITE, EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_EXPECT = 0, 1, 2, 3, 4
+
+
+def _one_line(text: str) -> str:
+    # the contract promises one line: a TOML or import error message may hold newlines
+    return " ".join(str(text).split())
 
 
 def _fail(err: ScenarioError) -> int:
-    print(f"error: {err.line()}", file=sys.stderr)
+    print(f"error: {_one_line(err.line())}", file=sys.stderr)
     return EXIT_BAD_INPUT
 
 
@@ -40,6 +46,24 @@ def check_writable(path: Path, what: str, source: str) -> None:
         raise ScenarioError(what, f"cannot write {path}", source)
 
 
+def _user_controller(cls, spec: str, sc):
+    """Build ``cls(nominal=..., dt=..., **[controller] parameters)``; ScenarioError if it fails."""
+    from twin.plant import MODEL_XML, Plant
+    from twin.runner import _default_plant, nominal_plant
+    src = sc.source
+    try:
+        plant = Plant(sc.plant) if sc.controller.nominal == "plant" else \
+            _default_plant(str(MODEL_XML))
+    except ValueError as e:
+        raise ScenarioError("plant", str(e), src) from None
+    try:
+        return cls(nominal=nominal_plant(plant), dt=sc.sim.dt_control, **sc.controller.params)
+    except Exception as e:  # whatever user code raises while checking its parameters
+        key = getattr(e, "key", None)
+        raise ScenarioError("controller" + (f".{key}" if key else ""),
+                            f"{spec}: {type(e).__name__}: {e}", src) from None
+
+
 def load_user_controller(spec: str, source: str):
     """``module:Class`` → the class (the module is imported from the current directory too)."""
     if ":" not in spec:
@@ -58,9 +82,24 @@ def load_user_controller(spec: str, source: str):
 
 
 def cmd_run(args) -> int:
-    from twin import metrics as metrics_mod
-    from twin.io import write_run
-    from twin.runner import nominal_plant, prepare, run
+    from twin.runner import run
+
+    # Warnings raised while checking (e.g. an energy-creating mesh) are shown only once the
+    # input is accepted: bad input gets its one error line and nothing else.
+    with warnings.catch_warnings(record=True) as caught:
+        checked = _check_run(args)
+    if isinstance(checked, ScenarioError):
+        return _fail(checked)
+    for w in caught:
+        warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    sc, prep, out, rrd, write_rrd = checked
+    result = run(prep)
+    return _write_outputs(sc, result, out, rrd, write_rrd)
+
+
+def _check_run(args):
+    """Everything a run needs, checked before it starts; a ScenarioError is returned."""
+    from twin.runner import prepare
     from twin.scenario import load_scenario
 
     try:
@@ -69,32 +108,38 @@ def cmd_run(args) -> int:
         controller = None
         if args.controller:
             cls = load_user_controller(args.controller, src)
-            from twin.plant import Plant
-            from twin.runner import _default_plant
-            plant_for_nominal = Plant(sc.plant) if sc.controller.nominal == "plant" else \
-                _default_plant(str(Plant.__init__.__defaults__[1]))
-            try:
-                controller = cls(nominal=nominal_plant(plant_for_nominal),
-                                 dt=sc.sim.dt_control, **sc.controller.params)
-            except (TypeError, ValueError) as e:
-                key = getattr(e, "key", None)
-                raise ScenarioError("controller" + (f".{key}" if key else ""),
-                                    f"{args.controller}: {e}", src) from None
+            controller = _user_controller(cls, args.controller, sc)
         prep = prepare(sc, controller)
         out = Path(args.out) if args.out else Path("runs") / sc.name
-        check_writable(out / "metrics.json", "--out", src)
+        for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
+            check_writable(out / name, "--out", src)
         rrd = Path(args.rrd) if args.rrd else None
+        write_rrd = None
         if rrd is not None:
             check_writable(rrd, "--rrd", src)
+            try:  # before the run: a missing recorder must not cost the run
+                from twin.recording import write_rrd
+            except ImportError as e:
+                raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
+                                    src) from None
     except ScenarioError as e:
-        return _fail(e)
+        return e
+    return sc, prep, out, rrd, write_rrd
 
-    result = run(prep)
+
+def _write_outputs(sc, result, out, rrd, write_rrd) -> int:
+    from twin import metrics as metrics_mod
+    from twin.io import write_run
+
     met = metrics_mod.compute(result)
-    write_run(result, met, out)
-    if rrd is not None:
-        from twin.recording import write_rrd
-        write_rrd(result, rrd)
+    try:
+        write_run(result, met, out)
+        if write_rrd is not None:
+            write_rrd(result, rrd)
+    except OSError as e:
+        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
+              file=sys.stderr)
+        return EXIT_WRITE
     _print_summary(result, met, out, rrd)
     if result.status != "ok":
         print(f"diverged: {result.message}", file=sys.stderr)
@@ -136,8 +181,16 @@ def cmd_bench(args) -> int:
     return bench_main(args)
 
 
+class _Parser(argparse.ArgumentParser):
+    """Command-line mistakes are bad input too: one line, exit 2 (not argparse's usage block)."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"error: {self.prog}: command line: {_one_line(message)} "
+                                  f"(see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="a-axis", description="Digital twin of the A-axis of a "
+    p = _Parser(prog="a-axis", description="Digital twin of the A-axis of a "
                                 "five-axis CNC milling head (Zhao, Shi & Huang 2016).")
     sub = p.add_subparsers(dest="command", required=True)
 

@@ -17,12 +17,26 @@ from twin.result import COLUMNS, EXTRA_COLUMNS
 from twin.wormgear import MODE_NAMES
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)   # the only way to read it is to set it
+    os.umask(mask)
+    return mask
+
+
+# mkstemp creates its file 0600; the outputs get the mode an ordinary open() would give them
+# (a rename keeps the temporary file's mode), so others may still read a run.
+FILE_MODE = 0o666 & ~_umask()
+
+
 def write_atomic(path: str | Path, data: str | bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file beside it and a rename: on any
+    failure the previous file is left as it was and the temporary file is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), FILE_MODE)
             f.write(data.encode("utf-8") if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())

@@ -54,6 +54,8 @@ def model_defaults(path: str = str(MODEL_XML)) -> dict:
         "load_arm": inertia.load_arm(m),
         "gravity": float(np.linalg.norm(m.opt.gravity)),
         "torque_limit": float(max(abs(lo), abs(hi))),
+        "joint_range": tuple(float(x) for x in
+                             m.jnt_range[_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]),
     }
     for name, body in INERTIA_BODIES.items():
         vals[name] = (inertia.spin_inertia(m, body) if name in MOTOR_SIDE
@@ -91,7 +93,7 @@ class Plant:
         self.path = str(path)
         base = model_defaults(self.path)
         p = {k: (getattr(self.params, k) if getattr(self.params, k) is not None else base[k])
-             for k in base}
+             for k in base if k != "joint_range"}
         self.values = p  # resolved parameter values (SI)
 
         spec = mujoco.MjSpec.from_file(self.path)

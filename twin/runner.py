@@ -72,11 +72,6 @@ def prepare(scenario, controller=None) -> Prepared:
         plant = Plant(sc.plant)
     except ValueError as e:
         raise ScenarioError("plant", str(e), src) from None
-    lo, hi = plant.joint_range
-    th0 = sc.sim.x0[0]
-    if sc.plant.joint_limit and not lo <= th0 <= hi:
-        raise ScenarioError("sim.x0", f"θ0 = {th0:g} rad is outside the A-axis range "
-                            f"[{lo:.4f}, {hi:.4f}] rad ([-120°, +30°])", src)
     params = {}
     if controller is None:
         import controllers
@@ -88,7 +83,7 @@ def prepare(scenario, controller=None) -> Prepared:
         except controllers.ControllerConfigError as e:
             key = getattr(e, "key", None)
             where = "controller" + (f".{key}" if key else "")
-            raise ScenarioError(where, str(e), src) from None
+            raise ScenarioError(where, getattr(e, "why", None) or str(e), src) from None
         params = dict(getattr(controller, "params", {}) or {})
     for name in ("reset", "__call__"):
         if not callable(getattr(controller, name, None)):

@@ -18,8 +18,24 @@ from twin.errors import ScenarioError
 from twin.params import PlantParams
 from twin.references import Reference
 
-NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+NAME_RE = re.compile(r"\A[A-Za-z0-9_-]+\Z")  # \Z, not $: "$" lets "a\n" through
 EXPECT_OPS = ("lt", "le", "gt", "ge")
+# The A-axis range (contracts.md, the MJCF joint range): an initial angle outside it is bad input
+# whether or not the plant enforces the limit.
+
+
+def theta_range() -> tuple[float, float]:
+    """The A-axis range (rad), from the MJCF's joint range ([-120°, +30°])."""
+    from twin.plant import model_defaults
+    return model_defaults()["joint_range"]
+
+
+def __getattr__(name):
+    if name == "THETA_RANGE":
+        return theta_range()
+    raise AttributeError(name)
+MAX_STEPS = 10**8           # physics steps per run: beyond, the arrays alone would not fit
+INT64 = (-2**63, 2**63 - 1)  # TOML integers are 64-bit; larger ones do not convert to float
 
 
 # -- small typed readers ------------------------------------------------------------------------
@@ -28,6 +44,8 @@ def _number(v, where, *, integer=False, gt=None, ge=None, lt=None, le=None):
         raise ScenarioError(where, f"expected a number, got {type(v).__name__} {v!r}")
     if integer and not isinstance(v, int):
         raise ScenarioError(where, f"expected an integer, got {v!r}")
+    if isinstance(v, int) and not INT64[0] <= v <= INT64[1]:
+        raise ScenarioError(where, f"out of range (a 64-bit integer), got {v!r}")
     if not math.isfinite(v):
         raise ScenarioError(where, f"must be finite, got {v!r}")
     for bound, ok, text in ((gt, lambda: v > gt, ">"), (ge, lambda: v >= ge, ">="),
@@ -60,8 +78,9 @@ def _table(v, where) -> dict:
 def _check_keys(table: dict, allowed, where: str) -> None:
     for k in table:
         if k not in allowed:
-            raise ScenarioError(f"{where}.{k}" if where else k,
-                                f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            what = "key" if where else "section or key"
+            raise ScenarioError(f"{where}.{k}" if where else str(k),
+                                f"unknown {what} (allowed: {', '.join(sorted(allowed))})")
 
 
 def schedule(v, where) -> tuple[tuple[float, float], ...]:
@@ -214,7 +233,7 @@ def _from_dict(raw: dict, source) -> Scenario:
     if "name" not in raw:
         raise ScenarioError("name", "required key missing")
     name = _string(raw["name"], "name")
-    if not NAME_RE.match(name):
+    if not NAME_RE.fullmatch(name):
         raise ScenarioError("name", f"must match [A-Za-z0-9_-]+, got {name!r}")
     desc = _string(raw.get("description", ""), "description")
 
@@ -225,17 +244,24 @@ def _from_dict(raw: dict, source) -> Scenario:
     dtp = _number(s.get("dt_physics", dflt.dt_physics), "sim.dt_physics", gt=0.0, le=0.1)
     dtc = _number(s.get("dt_control", dflt.dt_control), "sim.dt_control", gt=0.0)
     n = dtc / dtp
-    if round(n) < 1 or abs(n - round(n)) > 1e-9 * max(1.0, n):
+    if not math.isfinite(n) or round(n) < 1 or abs(n - round(n)) > 1e-9 * max(1.0, n):
         raise ScenarioError("sim.dt_control", f"must be an integer multiple of dt_physics "
                             f"({dtc:g} s / {dtp:g} s = {n:.6g})")
     nsteps = duration / dtp
-    if abs(nsteps - round(nsteps)) > 1e-6 * max(1.0, nsteps):
-        raise ScenarioError("sim.duration", f"must be a whole number of physics steps "
+    if not math.isfinite(nsteps) or nsteps > MAX_STEPS:
+        raise ScenarioError("sim.duration", f"too many physics steps ({duration:g} s / "
+                            f"{dtp:g} s = {nsteps:.6g}, at most {MAX_STEPS:g})")
+    if round(nsteps) < 1 or abs(nsteps - round(nsteps)) > 1e-6 * max(1.0, nsteps):
+        raise ScenarioError("sim.duration", f"must be a whole number (>= 1) of physics steps "
                             f"({duration:g} s / {dtp:g} s = {nsteps:.6g})")
     x0 = s.get("x0", list(dflt.x0))
     if not isinstance(x0, list) or len(x0) != 2:
         raise ScenarioError("sim.x0", f"expected [theta rad, theta_dot rad/s], got {x0!r}")
     x0 = (_number(x0[0], "sim.x0[0]"), _number(x0[1], "sim.x0[1]"))
+    lo, hi = theta_range()
+    if not lo <= x0[0] <= hi:
+        raise ScenarioError("sim.x0", f"theta0 = {x0[0]:g} rad is outside the A-axis range "
+                            f"[{lo:.4f}, {hi:.4f}] rad ([-120 deg, +30 deg])")
     seed = _number(s.get("seed", dflt.seed), "sim.seed", integer=True, ge=0)
     sim = SimConfig(duration, dtp, dtc, x0, seed)
 
@@ -341,8 +367,13 @@ def _from_dict(raw: dict, source) -> Scenario:
 
 
 def _check_value_finite(v, where):
+    """A controller parameter: any TOML value (the controller checks its meaning), finite."""
+    if not isinstance(v, (bool, int, float, str, list, dict)):
+        raise ScenarioError(where, f"expected a TOML value, got {type(v).__name__} {v!r}")
     if isinstance(v, float) and not math.isfinite(v):
         raise ScenarioError(where, f"must be finite, got {v!r}")
+    if isinstance(v, int) and not isinstance(v, bool) and not INT64[0] <= v <= INT64[1]:
+        raise ScenarioError(where, f"out of range (a 64-bit integer), got {v!r}")
     if isinstance(v, list):
         for i, x in enumerate(v):
             _check_value_finite(x, f"{where}[{i}]")
@@ -369,9 +400,11 @@ def read_toml(path: str | Path) -> dict:
 def parse_value(text: str):
     """A --set value: a TOML value (number, bool, string, list, inline table), else a string."""
     try:
-        return tomllib.loads(f"v = {text}")["v"]
+        parsed = tomllib.loads(f"v = {text}")
     except tomllib.TOMLDecodeError:
         return text
+    # "1\nx = 2" parses too, into two keys: then it is not one value
+    return parsed["v"] if len(parsed) == 1 else text
 
 
 def apply_override(raw: dict, dotted: str, value) -> None:
@@ -402,9 +435,9 @@ def load_scenario(path: str | Path, overrides: list[str] | dict | None = None) -
 
 
 def _split_set(text: str, source: str):
-    if "=" not in text:
+    k, eq, v = text.partition("=")
+    if not eq or not k.strip():
         raise ScenarioError("--set", f"expected SECTION.KEY=VALUE, got {text!r}", source)
-    k, v = text.split("=", 1)
     return k.strip(), parse_value(v.strip())
 
 
@@ -417,7 +450,7 @@ def _toml_value(v) -> str:
     if isinstance(v, float):
         return repr(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+        return '"' + _ESCAPE_RE.sub(_escape, v) + '"'
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
@@ -425,8 +458,18 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
+# TOML basic strings: escape the quote, the backslash and every control character but tab.
+_ESCAPE_RE = re.compile(r'["\\\x00-\x08\x0a-\x1f\x7f]')
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\r": "\\r", "\b": "\\b", "\f": "\\f"}
+
+
+def _escape(m: re.Match) -> str:
+    c = m.group(0)
+    return _ESCAPES.get(c, f"\\u{ord(c):04x}")
+
+
 def _key(k: str) -> str:
-    return k if re.match(r"^[A-Za-z0-9_-]+$", k) else _toml_value(k)
+    return k if NAME_RE.fullmatch(k) else _toml_value(k)
 
 
 def to_toml(d: dict) -> str:
