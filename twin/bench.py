@@ -1,0 +1,166 @@
+"""``a-axis bench``: the performance figures of spec/contracts.md, measured in one invocation.
+
+- ``real_time_factor``: simulated s per wall s of the 10 s FSMC sine run
+  (scenarios/paper/sine_fsmc.toml, default settings, this process), best of a few repetitions;
+  the wall time is the whole ``runner.run`` call (controller, mode logic, arrays, Result).
+- ``overhead_ratio``: that wall time over the wall time of ``mujoco.mj_step(model, data, n)``
+  on the same compiled model (same integrator, timestep and step count), best of as many.
+- ``steps_per_second``: physics steps of that run per wall second; ``open_loop_*`` the same
+  for a 10 s open-loop run (no controller cost: the runner's own per-step cost).
+- sweep throughput (runs per wall s) of a small sweep of short runs on a LocalCluster with 1
+  worker and with one per core, cluster start-up excluded (reported apart); skipped in --quick.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+FSMC_SINE = ROOT / "scenarios" / "paper" / "sine_fsmc.toml"
+SWEEP_RUNS = 20           # runs of the throughput sweep
+SWEEP_DURATION = 1.0      # s simulated per run
+
+
+def _best(fn, reps: int) -> float:
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def closed_loop(reps: int) -> dict:
+    import mujoco
+    from twin.runner import prepare, run
+    from twin.scenario import load_scenario
+
+    prep = prepare(load_scenario(FSMC_SINE))
+    sim = prep.scenario.sim
+    run(prep)                                     # warm-up (first-call costs, caches)
+    wall = _best(lambda: run(prep), reps)
+    n = sim.n_steps
+
+    model = prep.plant.model                      # the same compiled model, bare
+    data = mujoco.MjData(model)
+    model.opt.timestep = sim.dt_physics
+
+    def bare():
+        mujoco.mj_resetData(model, data)
+        data.qpos[prep.plant.qadr] = sim.x0[0]
+        mujoco.mj_step(model, data, n)
+    bare()
+    bare_wall = _best(bare, reps)
+    integ = mujoco.mjtIntegrator(model.opt.integrator).name
+    return {"real_time_factor": sim.duration / wall, "overhead_ratio": wall / bare_wall,
+            "steps_per_second": n / wall, "run_wall_time_s": wall, "bare_wall_time_s": bare_wall,
+            "bare_steps_per_second": n / bare_wall, "n_steps": n, "dt_physics": sim.dt_physics,
+            "duration_s": sim.duration, "integrator": integ, "scenario": str(FSMC_SINE.name)}
+
+
+def open_loop(reps: int) -> dict:
+    from twin.runner import prepare, run
+    from twin.scenario import from_dict, read_toml
+
+    raw = read_toml(FSMC_SINE)
+    raw["name"] = "bench_open_loop"
+    # ±3 Nm alternating every second: the mesh goes through fwd, back and stops
+    raw["controller"] = {"kind": "open_loop",
+                         "torque": [[float(k), -3.0 if k % 2 == 0 else 3.0] for k in range(10)]}
+    prep = prepare(from_dict(raw))
+    run(prep)
+    wall = _best(lambda: run(prep), reps)
+    n = prep.scenario.sim.n_steps
+    return {"open_loop_steps_per_second": n / wall,
+            "open_loop_real_time_factor": prep.scenario.sim.duration / wall}
+
+
+def sweep_throughput(workers_all: int) -> dict:
+    from twin.scenario import read_toml, to_toml
+    from twin.sweep import dask_client, execute, load_sweep
+
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="a-axis-bench-") as tmp:
+        base = read_toml(FSMC_SINE)
+        base["name"] = "bench_sweep_base"
+        base["sim"]["duration"] = SWEEP_DURATION
+        base["metrics"] = {"settle_time": 0.5}
+        Path(tmp, "base.toml").write_text(to_toml(base), encoding="utf-8")
+        Path(tmp, "sweep.toml").write_text(
+            f'name = "bench"\nbase = "base.toml"\nruns = {SWEEP_RUNS // 4}\nseed = 0\n'
+            '[vary]\n"controller.kind" = ["pid", "tsmc_sign", "tsmc_sat", "fsmc"]\n'
+            '"plant.mu" = {dist = "uniform", low = 0.10, high = 0.20}\n', encoding="utf-8")
+        sw = load_sweep(Path(tmp, "sweep.toml"))
+        tasks = {r: sw.scenario_raw(sw.values(r)) for r in range(sw.n_runs)}
+        for label, n in (("1_worker", 1), ("all_workers", workers_all)):
+            t0 = time.perf_counter()
+            with dask_client(None, n) as client:
+                t1 = time.perf_counter()
+                execute(client, {r: tasks[r] for r in list(tasks)[:n]}, lambda r, m: None)
+                t2 = time.perf_counter()   # warm-up done: every worker has imported the twin
+                execute(client, tasks, lambda r, m: None)
+                t3 = time.perf_counter()
+            out[f"sweep_runs_per_second_{label}"] = len(tasks) / (t3 - t2)
+            out[f"sweep_startup_s_{label}"] = (t1 - t0) + (t2 - t1)
+        out["sweep_runs"] = len(tasks)
+        out["sweep_run_duration_s"] = SWEEP_DURATION
+        out["sweep_workers_all"] = workers_all
+    return out
+
+
+def measure(quick: bool = False) -> dict:
+    import mujoco
+    reps = 2 if quick else 5
+    res = {"quick": quick, "repetitions": reps}
+    res.update(closed_loop(reps))
+    res.update(open_loop(reps))
+    if quick:
+        res.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None)
+    else:
+        res.update(sweep_throughput(os.cpu_count() or 1))
+    res.update(cpu_count=os.cpu_count(), python=platform.python_version(),
+               mujoco=mujoco.__version__, machine=platform.machine())
+    return res
+
+
+def report(r: dict) -> str:
+    L = [f"a-axis bench ({'quick, ' if r['quick'] else ''}best of {r['repetitions']}; "
+         f"python {r['python']}, mujoco {r['mujoco']}, {r['cpu_count']} cores)",
+         f"closed loop: {r['scenario']} ({r['duration_s']:g} s simulated, {r['n_steps']} steps "
+         f"of {r['dt_physics'] * 1e3:g} ms, {r['integrator']})",
+         f"  real_time_factor       {r['real_time_factor']:10.1f} simulated s / wall s",
+         f"  wall time              {r['run_wall_time_s'] * 1e3:10.1f} ms",
+         f"  steps_per_second       {r['steps_per_second']:10.0f} steps/s",
+         f"  bare mj_step           {r['bare_wall_time_s'] * 1e3:10.2f} ms "
+         f"({r['bare_steps_per_second']:.0f} steps/s)",
+         f"  overhead_ratio         {r['overhead_ratio']:10.1f} × bare MuJoCo",
+         "open loop (10 s, scheduled torque):",
+         f"  steps_per_second       {r['open_loop_steps_per_second']:10.0f} steps/s",
+         f"  real_time_factor       {r['open_loop_real_time_factor']:10.1f} simulated s / wall s"]
+    if r.get("sweep_runs_per_second_1_worker") is None:
+        L.append("sweep throughput: skipped (--quick)")
+    else:
+        L += [f"sweep throughput ({r['sweep_runs']} runs of {r['sweep_run_duration_s']:g} s, "
+              "4 controllers, cluster start-up excluded):",
+              f"  1 worker               {r['sweep_runs_per_second_1_worker']:10.1f} runs/s "
+              f"(start-up {r['sweep_startup_s_1_worker']:.1f} s)",
+              f"  {r['sweep_workers_all']} workers              "
+              f"{r['sweep_runs_per_second_all_workers']:10.1f} runs/s "
+              f"(start-up {r['sweep_startup_s_all_workers']:.1f} s)"]
+    return "\n".join(L)
+
+
+def main(args) -> int:
+    r = measure(quick=bool(getattr(args, "quick", False)))
+    if getattr(args, "json", False):
+        print(json.dumps(r))
+    else:
+        print(report(r))
+    sys.stdout.flush()
+    return 0
