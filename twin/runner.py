@@ -151,15 +151,16 @@ def run(prep: Prepared, progress=None) -> Result:
     lim = der.torque_limit if der.torque_limit is not None else math.inf
     step, set_mode, cos = mujoco.mj_step, plant.set_mode, math.cos
 
-    TH = np.empty(N + 1); W = np.empty(N + 1); TAU = np.empty(N + 1)
-    THM = np.empty(N + 1); TLT = np.empty(N + 1); MODE = np.empty(N + 1, dtype=np.int8)
-    TCMD = np.empty(K)
+    # Python lists: a store is ~35 ns against ~170 ns into a numpy array.
+    TH = [0.0] * (N + 1); W = [0.0] * (N + 1); MODE = [0] * (N + 1)
+    TAUK, THMK, TCMD, SIGK = [], [], [], []
     sig_names = tuple(getattr(ctrl, "signals", ()) or ())
     internals = getattr(ctrl, "internals", None) if sig_names else None
-    SIG = np.full((K, len(sig_names)), np.nan)
 
     status, message = "ok", ""
-    th, w = float(qpos[qa]), float(qvel[va])
+    th, w = qpos.item(qa), qvel.item(va)
+    cth = cos(th)
+    cur = plant.mode
     i = 0
     k_done = 0
     every = max(K // 20, 1)
@@ -167,42 +168,47 @@ def run(prep: Prepared, progress=None) -> Result:
     for k in range(K):
         thm, wm = enc(th, w)
         tau = float(ctrl(k * dtc, Measurement(thm, wm, xd[k], xdd[k], xddd[k])))
-        TCMD[k] = tau
+        TCMD.append(tau)
         if internals is not None:
-            SIG[k] = internals()
+            SIGK.append(internals())
         if not math.isfinite(tau):
             status, message = "diverged", f"controller returned {tau} at t = {k * dtc:.4f} s"
             break
         tau = lim if tau > lim else (-lim if tau < -lim else tau)
+        TAUK.append(tau)
+        THMK.append(thm)
         ctrlv[im] = tau
         tb = ib * tau
-        for _ in range(min(nsub, N - i)):
+        for _ in range(nsub if N - i >= nsub else N - i):
             c = cut[i] if has_cut else 0.0
-            tlt = mgd * cos(th) + c - visc * w
+            tlt = mgd * cth + c - visc * w
             if w == 0.0:
                 mode, sigma = start_mode(tb, tlt)
             else:
                 sigma = 1.0 if w > 0.0 else -1.0
                 mode = FWD if (Jg * tb - A * tlt) * w > 0.0 else BACK
-            if mode != plant.mode:
+            if mode != cur:
                 set_mode(mode)
+                cur = mode
             if has_cut:
                 ctrlv[icut] = c
-            TH[i] = th; W[i] = w; TAU[i] = tau; THM[i] = thm; TLT[i] = tlt; MODE[i] = mode
+            TH[i] = th; W[i] = w; MODE[i] = mode
+            step(m, d)
             if mode == STUCK:
-                step(m, d)
                 qpos[qa] = th       # exactly at rest (gravity of balanced parts cancels
                 qvel[va] = 0.0      # only to rounding)
             else:
-                t0 = d.time
-                step(m, d)
-                w1 = qvel[va]
+                th1, w1 = qpos.item(qa), qvel.item(va)
+                cth1 = cos(th1)
                 # An event inside the step (θ̇ through zero, or T_g through zero: the mesh
                 # changes between fwd and back) is redone exactly from the saved state.
-                if w1 * sigma <= 0.0 or ((Jg * tb - A * (mgd * cos(qpos[qa]) + c - visc * w1))
-                                         * w1 > 0.0) != (mode == FWD):
-                    _step_with_events(plant, th, w, t0, dt, tb, c)
-            th, w = float(qpos[qa]), float(qvel[va])
+                if w1 * sigma <= 0.0 or \
+                        ((Jg * tb - A * (mgd * cth1 + c - visc * w1)) * w1 > 0.0) != (mode == FWD):
+                    _step_with_events(plant, th, w, i * dt, dt, tb, c)
+                    th1, w1 = qpos.item(qa), qvel.item(va)
+                    cth1 = cos(th1)
+                    cur = plant.mode
+                th, w, cth = th1, w1, cth1
             i += 1
         k_done = k + 1
         if not (abs(w) < OMEGA_MAX and abs(th) < THETA_MAX):
@@ -217,27 +223,35 @@ def run(prep: Prepared, progress=None) -> Result:
 
     # Final row: the state at t_N (or where the run stopped), the last input repeated.
     n = i
-    TH[n], W[n], THM[n] = th, w, enc.quantize(th)
-    TAU[n] = TAU[n - 1] if n > 0 else 0.0
-    TLT[n] = mgd * math.cos(th) + (cut[min(n, N)] if has_cut else 0.0) - visc * w
+    TH[n], W[n] = th, w
+    TH = np.asarray(TH[:n + 1]); W = np.asarray(W[:n + 1])
+    nk = len(TAUK)
+    TAU = np.repeat(np.asarray(TAUK, dtype=float), nsub)[:n + 1] if nk else np.zeros(n + 1)
+    THM = np.repeat(np.asarray(THMK, dtype=float), nsub)[:n + 1] if nk else TH.copy()
+    if len(TAU) < n + 1:  # the final row repeats the last input
+        TAU = np.append(TAU, TAU[-1] if len(TAU) else 0.0)
+        THM = np.append(THM, THM[-1] if len(THM) else TH[-1])
+    THM[n] = enc.quantize(th)
+    TLT = mgd * np.cos(TH) + (cut[:n + 1] if has_cut else 0.0) - visc * W
+    MODE = np.asarray(MODE[:n + 1], dtype=np.int8)
     # the final row's mode from its own state, by the same rule as the loop
     if w == 0.0:
         MODE[n] = start_mode(ib * TAU[n], TLT[n])[0]
     else:
         MODE[n] = FWD if (Jg * ib * TAU[n] - A * TLT[n]) * w > 0.0 else BACK
-    rows = slice(0, n + 1)
-    t = t_rows[rows]
+    t = t_rows[:n + 1]
     ref, ref_dot, _ = sc.reference(t)
-    p_loss = gear.loss_power(MODE[rows], W[rows], ib * TAU[rows], TLT[rows])
+    p_loss = gear.loss_power(MODE, W, ib * TAU, TLT)
+    SIG = np.asarray(SIGK, dtype=float).reshape(len(SIGK), len(sig_names))
     sig_units = tuple(getattr(ctrl, "units", ()) or ())
-    signals = {name: SIG[:k_done, j] for j, name in enumerate(sig_names)}
+    signals = {name: SIG[:, j] for j, name in enumerate(sig_names)}
     if progress is not None:
         progress(1.0)
     return Result(
-        scenario=sc, t=t, theta=TH[rows], theta_dot=W[rows], theta_ref=ref,
-        theta_ref_dot=ref_dot, theta_meas=THM[rows], tau_m=TAU[rows], mode=MODE[rows],
-        tau_load=TLT[rows], p_loss=p_loss, t_control=t_ctrl[:k_done], signals=signals,
-        signal_units=dict(zip(sig_names, sig_units)), tau_cmd=TCMD[:k_done], status=status,
+        scenario=sc, t=t, theta=TH, theta_dot=W, theta_ref=ref,
+        theta_ref_dot=ref_dot, theta_meas=THM, tau_m=TAU, mode=MODE,
+        tau_load=TLT, p_loss=p_loss, t_control=t_ctrl[:len(SIGK) or k_done], signals=signals,
+        signal_units=dict(zip(sig_names, sig_units)), tau_cmd=np.asarray(TCMD), status=status,
         message=message, wall_time_s=wall, derived=der.as_dict(), plant=plant,
         controller_params=prep.controller_params)
 
