@@ -11,6 +11,7 @@ import argparse
 import importlib
 import os
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -42,6 +43,15 @@ def check_writable(path: Path, what: str, source: str) -> None:
     if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
         raise ScenarioError(what, f"cannot write {path} ({probe} is not a writable directory)",
                             source)
+    # os.access says yes to root everywhere (even /proc): try for real, leaving nothing
+    # (a file where it will be written, or a folder where folders must be made)
+    try:
+        with (tempfile.TemporaryFile(dir=probe) if probe == parent
+              else tempfile.TemporaryDirectory(dir=probe)):
+            pass
+    except OSError as e:
+        raise ScenarioError(what, f"cannot write {path} ({probe}: {e.strerror})",
+                            source) from None
     if path.exists() and (path.is_dir() or not os.access(path, os.W_OK)):
         raise ScenarioError(what, f"cannot write {path}", source)
 
