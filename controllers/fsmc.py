@@ -23,6 +23,17 @@ Decisions the paper leaves open (controllers.md, "Known open questions"):
 - pi_inside_layer_only = false (the default) is literal: ∫s and θ_p evolve at every step.
   With true they evolve only inside the boundary layer, where p̂ uses them (an anti-windup
   for the PI part).
+
+Options for the variants of docs/fsmc.md (each false by default = the literal reading above):
+
+- u_is_worm_torque: the control input u is the worm torque τ_b itself, as the paper's eq. 5
+  reads (θ̈ = g_i·u + d_i·τ̂_l + e_i with mode-dependent d_i: d_i = g_i·C_i). Then the known
+  part of f is d1·τ̂_l = g1·C1·τ̂_l (≈ 0.54 rad/s², not τ̂_l/J_g ≈ 13), it is what
+  compensate_load adds, and τ_m = u/i_b (no A/J_g·τ̂_l feed-forward outside the law).
+- integral_inside_layer_only: ∫s evolves only inside the boundary layer (conditional
+  integration: no wind-up in the reaching phase); θ_p still adapts at every step as printed.
+- fuzzy_inside_layer_only: θ_f and θ_g adapt only inside the boundary layer; outside it the
+  law is the saturated switching law p̂ = (D + k)·sgn(s) with the weights held.
 """
 from __future__ import annotations
 
@@ -114,6 +125,12 @@ class FSMC:
         Param("compensate_load", False, kind="bool", doc="add τ̂_l/J_g to f̂ explicitly"),
         Param("pi_inside_layer_only", False, kind="bool",
               doc="evolve ∫s and θ_p only inside the boundary layer"),
+        Param("u_is_worm_torque", False, kind="bool",
+              doc="u = τ_b (eq. 5 reading): known part g1·C1·τ̂_l, τ_m = u/i_b"),
+        Param("integral_inside_layer_only", False, kind="bool",
+              doc="evolve ∫s only inside the boundary layer (θ_p adapts everywhere)"),
+        Param("fuzzy_inside_layer_only", False, kind="bool",
+              doc="adapt θ_f and θ_g only inside the boundary layer"),
     )
     signals = ("s", "f_hat", "g_hat", "theta_p1", "theta_p2", "u")
     units = ("rad/s", "rad/s²", "1/(kg m²)", "1/s", "1/s²", "Nm")
@@ -131,6 +148,9 @@ class FSMC:
                                                           p["D"])
         self.compensate_load: bool = p["compensate_load"]
         self.pi_inside_layer_only: bool = p["pi_inside_layer_only"]
+        self.u_is_worm_torque: bool = p["u_is_worm_torque"]
+        self.integral_inside_layer_only: bool = p["integral_inside_layer_only"]
+        self.fuzzy_inside_layer_only: bool = p["fuzzy_inside_layer_only"]
         root_n = math.sqrt(n)
         if self.eps * root_n > self.M_g:
             raise ControllerConfigError("eps", f"eps·√{n} must be <= M_g = {self.M_g} "
@@ -148,8 +168,14 @@ class FSMC:
             raise ControllerConfigError("theta_p0", f"|θ_p(0)|₂ exceeds M_p = {self.M_p}")
 
         self._mgd = nominal.mgd
-        self._inv_Jg = 1.0 / nominal.J_g
-        self._A_over_Jg = nominal.A / nominal.J_g
+        if self.u_is_worm_torque:
+            # u = τ_b: θ̈ = g·u + g·C·τ_l; the known part (worm drives) is g1·C1·τ̂_l and no
+            # load feed-forward is added to u on the way to τ_m
+            self._known_f = nominal.g1 * nominal.C1   # coefficient of τ̂_l in the known f
+            self._A_over_Jg = 0.0
+        else:
+            self._known_f = 1.0 / nominal.J_g
+            self._A_over_Jg = nominal.A / nominal.J_g
         self._inv_ib = 1.0 / nominal.i_b
 
         # θ_f and θ_g are the rows of one (2, n) array so that one product gives f̂ and ĝ and
@@ -201,7 +227,7 @@ class FSMC:
         g_hat *= scale                                        # θ_gᵀξ
 
         tau_l = self._mgd * math.cos(theta)
-        f_hat = f_fuzzy + tau_l * self._inv_Jg if self.compensate_load else f_fuzzy
+        f_hat = f_fuzzy + tau_l * self._known_f if self.compensate_load else f_fuzzy
         th1, th2, I = self.theta_p1, self.theta_p2, self.integral_s
         inside = -self.delta < s < self.delta
         if inside:
@@ -218,8 +244,9 @@ class FSMC:
         self._rates[0, 0] = a_f * scale
         self._rates[1, 0] = a_g * scale
         np.dot(self._rates, self._xi_raw_row, out=self._step)  # [a_f, a_g] ⊗ ξ
-        self._theta += self._step
-        self._bound_weights(abs(a_f), a_g)
+        if inside or not self.fuzzy_inside_layer_only:
+            self._theta += self._step
+            self._bound_weights(abs(a_f), a_g)
         if inside or not self.pi_inside_layer_only:
             a_p = dt * self.r3 * s
             th1 += a_p * s
@@ -229,7 +256,8 @@ class FSMC:
                 th1 *= self.M_p / n_p
                 th2 *= self.M_p / n_p
             self.theta_p1, self.theta_p2 = th1, th2
-            self.integral_s = I + dt * s
+            if inside or not self.integral_inside_layer_only:
+                self.integral_s = I + dt * s
 
         return (u + self._A_over_Jg * tau_l) * self._inv_ib
 
