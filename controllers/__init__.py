@@ -15,7 +15,7 @@ from .open_loop import OpenLoop
 from .pid import PID
 from .smc import TSMC
 
-__all__ = ["Measurement", "NominalPlant", "ControllerConfigError", "Controller", "make", "KINDS",
+__all__ = ["Measurement", "NominalPlant", "ControllerConfigError", "Controller", "make", "KINDS", "VARIANTS",
            "PID", "TSMC", "FSMC", "OpenLoop", "FuzzyBasis"]
 
 _FACTORIES: dict[str, Callable[..., Controller]] = {
@@ -25,7 +25,13 @@ _FACTORIES: dict[str, Callable[..., Controller]] = {
     "fsmc": FSMC,
     "open_loop": OpenLoop,
 }
-KINDS: tuple[str, ...] = tuple(_FACTORIES)
+# Named variants: a kind with preset parameters; the scenario's parameters override them.
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    # docs/fsmc.md: the smallest change found that gives the paper's ranking on the twin
+    "fsmc_worm_layer": ("fsmc", {"u_is_worm_torque": True, "fuzzy_inside_layer_only": True,
+                                 "integral_inside_layer_only": True}),
+}
+KINDS: tuple[str, ...] = tuple(_FACTORIES) + tuple(VARIANTS)
 
 
 def make(kind: str, params: Mapping[str, Any] | None, *, nominal: NominalPlant,
@@ -35,6 +41,10 @@ def make(kind: str, params: Mapping[str, Any] | None, *, nominal: NominalPlant,
     Raises ControllerConfigError with `.key` = "kind" for an unknown kind, "dt" for a bad
     control period, or the name of the bad parameter.
     """
+    if isinstance(kind, str) and kind in VARIANTS:
+        kind, preset = VARIANTS[kind]
+        params = {**preset, **dict(params or {})} if isinstance(params, Mapping) or params is None \
+            else params
     if not isinstance(kind, str) or kind not in _FACTORIES:
         raise ControllerConfigError("kind", f"unknown controller {kind!r} (known: {', '.join(KINDS)})")
     if params is not None and not isinstance(params, Mapping):

@@ -46,6 +46,7 @@ class OpenLoop:
     def __init__(self, params: Mapping[str, Any] | None = None, *, nominal: NominalPlant,
                  dt: float):
         p = parse_params(params, self.PARAMS, kind=self.kind)
+        self.params = p  # every parameter, defaults filled in (for scenario.toml)
         self.dt = check_dt(dt)
         self.times = tuple(float(row[0]) for row in p["torque"])
         self.torques = tuple(float(row[1]) for row in p["torque"])

@@ -33,6 +33,7 @@ class PID:
     def __init__(self, params: Mapping[str, Any] | None = None, *, nominal: NominalPlant,
                  dt: float):
         p = parse_params(params, self.PARAMS, kind=self.kind)
+        self.params = p  # every parameter, defaults filled in (for scenario.toml)
         self.kp: float = p["kp"]
         self.ki: float = p["ki"]
         self.kd: float = p["kd"]

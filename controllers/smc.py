@@ -28,6 +28,7 @@ class TSMC:
         if saturation:
             spec.append(Param("delta", 0.05, check=positive, doc="rad/s, boundary layer Δ"))
         p = parse_params(params, spec, kind=self.kind)
+        self.params = p  # every parameter, defaults filled in (for scenario.toml)
         self.c: float = p["c"]
         self.k: float = p["k"]
         self.delta: float | None = p.get("delta")

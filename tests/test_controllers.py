@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import controllers
-from controllers import (KINDS, Controller, ControllerConfigError, Measurement, NominalPlant,
+from controllers import (FSMC, KINDS, Controller, ControllerConfigError, Measurement, NominalPlant,
                          make)
 from controllers.fsmc import project_ball, project_ball_floor
 from controllers.fuzzy import FuzzyBasis
@@ -67,8 +67,25 @@ def test_nominal_rejects_nonpositive_inertia():
 
 # ---- make / protocol ---------------------------------------------------------------------
 
-def test_kinds_are_the_documented_five():
-    assert KINDS == ("pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop")
+def test_kinds_are_the_documented_five_and_the_named_variants():
+    assert KINDS == ("pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop", "fsmc_worm_layer")
+
+
+def test_a_named_variant_is_its_base_kind_with_presets_that_parameters_override():
+    v = make("fsmc_worm_layer", {}, nominal=NOM, dt=DT)
+    assert isinstance(v, FSMC)
+    assert v.params["u_is_worm_torque"] and v.params["fuzzy_inside_layer_only"]
+    assert v.params["integral_inside_layer_only"]
+    w = make("fsmc_worm_layer", {"integral_inside_layer_only": False}, nominal=NOM, dt=DT)
+    assert w.params["integral_inside_layer_only"] is False and w.params["u_is_worm_torque"]
+    literal = make("fsmc", {}, nominal=NOM, dt=DT)
+    assert not literal.params["u_is_worm_torque"]
+
+
+@pytest.mark.parametrize("kind", ["pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop"])
+def test_every_controller_exposes_its_parameters_with_defaults_filled(kind):
+    ctl = build(kind)
+    assert isinstance(ctl.params, dict) and ctl.params
 
 
 @pytest.mark.parametrize("kind", KINDS)

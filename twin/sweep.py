@@ -677,17 +677,20 @@ def _params_rule(sw: Sweep) -> str:
 
 def _claim(sw: Sweep, groups: dict) -> list[str]:
     """The paper's claim (FSMC robust to parameter perturbation, more precise than both TSMCs,
-    least chattering), checked on this sweep's numbers when it runs those controllers."""
-    if "fsmc" not in groups or not any(k in groups for k in ("tsmc_sign", "tsmc_sat")):
+    less chattering), checked on this sweep's numbers for every FSMC kind it runs (the literal
+    ``fsmc`` and named variants such as ``fsmc_worm_layer``)."""
+    fsmcs = [k for k in groups if k.startswith("fsmc")]
+    tsmcs = [k for k in ("tsmc_sign", "tsmc_sat") if k in groups]
+    if not fsmcs or not tsmcs:
         return []
     st = {k: {m: _stats(g, m) for m in MAIN_METRICS} for k, g in groups.items()}
     fails = {k: sum(r["status"] != "ok" for r in g) for k, g in groups.items()}
-    f = st["fsmc"]
     L = ["## The paper's robustness claim on the twin", "",
          "The paper (Sec. 4-5) claims the FSMC with PI control is robust to the uncertain load "
          "and parameter perturbation, tracks better than both TSMCs (simulation: 6.76e-5 rad "
-         "against 8.93e-5 and 1.16e-4 rad) and has the least input chattering. Over these "
-         "draws:", ""]
+         "against 8.93e-5 and 1.16e-4 rad) and chatters less (Table 5: FSMC \"smaller\", "
+         "TSMC-sat \"moderate\", TSMC-sign \"larger\"). Over these draws (precision compared "
+         "on the p95 of max_abs_error, chattering on the median):", ""]
     L += ["| controller | max_abs_error median (rad) | p95 | max | chattering median (Nm/s) | "
           "failures |", "|---|---|---|---|---|---|"]
     for k in groups:
@@ -696,32 +699,37 @@ def _claim(sw: Sweep, groups: dict) -> list[str]:
                  f" {_g(s['max_abs_error']['max'])} | {_g(s['chattering']['median'])} | "
                  f"{fails[k]} |")
     L.append("")
-    tsmcs = [k for k in ("tsmc_sign", "tsmc_sat") if k in groups]
-    better = all(f["max_abs_error"]["p95"] < st[k]["max_abs_error"]["p95"] for k in tsmcs)
-    others = [k for k in groups if k != "fsmc"]
-    least_chat = all(f["chattering"]["median"] < st[k]["chattering"]["median"] for k in others)
     best_p95 = min(groups, key=lambda k: st[k]["max_abs_error"]["p95"]
                    if math.isfinite(st[k]["max_abs_error"]["p95"]) else math.inf)
-    L.append(f"- Precision: FSMC p95 max_abs_error {_g(f['max_abs_error']['p95'])} rad against "
-             + ", ".join(f"{k} {_g(st[k]['max_abs_error']['p95'])} rad" for k in tsmcs)
-             + f": {'better than' if better else 'not better than'} both TSMCs. "
-             f"The most precise controller over the draws is {best_p95}.")
-    L.append(f"- Chattering: FSMC median {_g(f['chattering']['median'])} Nm/s against "
-             + ", ".join(f"{k} {_g(st[k]['chattering']['median'])}" for k in others)
-             + f": {'the least' if least_chat else 'not the least'}.")
+    L.append(f"- The most precise controller over the draws is {best_p95}.")
     for k in groups:
         s = st[k]["max_abs_error"]
         if s["n"]:
             L.append(f"- Spread of max_abs_error over the draws, {k}: {_g(s['min'])} to "
                      f"{_g(s['max'])} rad (max/median {s['max'] / s['median']:.3g}).")
-    holds = better and least_chat and fails["fsmc"] == 0
-    L += ["", f"**Verdict: the claim {'holds' if holds else 'does not hold'} on the twin** for "
-          "this FSMC (the literal reading of the paper's parameters, see spec/controllers.md)"
-          + ("." if holds else f": {'it is not more precise than the TSMCs' if not better else ''}"
-             f"{'; ' if not better and not least_chat else ''}"
-             f"{'it does not have the least chattering' if not least_chat else ''}"
-             f"{'; ' if (not better or not least_chat) and fails['fsmc'] else ''}"
-             f"{str(fails['fsmc']) + ' runs failed' if fails['fsmc'] else ''}."), ""]
+    L.append("")
+    for k in fsmcs:
+        f = st[k]
+        better = all(f["max_abs_error"]["p95"] < st[t]["max_abs_error"]["p95"] for t in tsmcs)
+        calmer = {t: f["chattering"]["median"] < st[t]["chattering"]["median"] for t in tsmcs}
+        what = "the literal reading of the paper's parameters" if k == "fsmc" else \
+            "a named variant, docs/fsmc.md"
+        parts = [f"{'more' if better else 'not more'} precise than both TSMCs (p95 "
+                 f"{_g(f['max_abs_error']['p95'])} rad against "
+                 + ", ".join(f"{t} {_g(st[t]['max_abs_error']['p95'])}" for t in tsmcs) + ")"]
+        parts += [f"{'less' if calmer[t] else 'not less'} chattering than {t} "
+                  f"({_g(f['chattering']['median'])} against {_g(st[t]['chattering']['median'])}"
+                  " Nm/s)" for t in tsmcs]
+        if fails[k]:
+            parts.append(f"{fails[k]} runs failed")
+        holds = better and all(calmer.values()) and not fails[k]
+        ranking = better and calmer.get("tsmc_sign", True) and not fails[k]
+        verdict = ("holds" if holds else
+                   "holds in part (the ranking: more precise than both TSMCs, less chattering "
+                   "than TSMC-sign)" if ranking else "does not hold")
+        L.append(f"**{k}** ({what}): the claim **{verdict}** on the twin: " + "; ".join(parts)
+                 + ".")
+        L.append("")
     return L
 
 
