@@ -221,8 +221,8 @@ def test_progress_without_a_tty_prints_a_line_every_tenth():
 
 def test_robustness_sweep_file_is_valid():
     sw = load_sweep(ROOT / "scenarios" / "sweeps" / "robustness.toml")
-    assert sw.n_runs == 400
-    assert sw.grid["controller.kind"] == ("pid", "tsmc_sign", "tsmc_sat", "fsmc")
+    assert sw.n_runs == 500
+    assert sw.grid["controller.kind"] == ("pid", "tsmc_sign", "tsmc_sat", "fsmc", "fsmc_worm_layer")
     assert sw.random["plant.J_s"].a == pytest.approx(0.8 * 6.60)
     assert sw.random["plant.J_s"].b == pytest.approx(1.2 * 6.60)
     load_sweep(ROOT / "scenarios" / "sweeps" / "example_small.toml")
