@@ -72,8 +72,9 @@ def test_tsmc_sat_closed_loop_matches_an_independent_simulation(x0):
     twin = np.column_stack([r.theta[::n_sub], r.theta_dot[::n_sub]])
     assert twin.shape == ref.shape
     # the loop is closed (errors would feed back), the torque saturates early on, and the
-    # mesh switches fwd/back every half period: agreement to 1e-7 rad means the same plant
-    assert np.max(np.abs(twin[:, 0] - ref[:, 0])) < 1e-7
-    assert np.max(np.abs(twin[:, 1] - ref[:, 1])) < 1e-6
+    # mesh switches fwd/back every half period: agreement to 1e-9 rad means the same plant
+    # (measured: 2e-12 rad, 3e-11 rad/s over 3 s)
+    assert np.max(np.abs(twin[:, 0] - ref[:, 0])) < 1e-9
+    assert np.max(np.abs(twin[:, 1] - ref[:, 1])) < 1e-8
     assert set(r.mode_names) >= {"fwd", "back"}
     assert np.max(np.abs(r.tau_m)) == pytest.approx(LIMIT) if x0[0] else True
