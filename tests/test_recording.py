@@ -69,8 +69,8 @@ class Recording:
         return out
 
     def temporal(self, entity, component):
-        """(sim_time ns, step, values (rows, ...)) of one component, sorted by time."""
-        ts, ss, vs = [], [], []
+        """(sim_time ns, values (rows, ...)) of one component, sorted by time."""
+        ts, vs = [], []
         for ch in self.chunks[entity]:
             if ch.is_static:
                 continue
@@ -79,16 +79,16 @@ class Recording:
             if component not in names:
                 continue
             col = rb.column(names.index(component))
+            assert "step" not in names          # one timeline: sim_time
             ts.append(rb.column(names.index("sim_time")).to_numpy().astype("int64"))
-            ss.append(rb.column(names.index("step")).to_numpy())
             vals = col.flatten()
             while pa.types.is_list(vals.type) or pa.types.is_fixed_size_list(vals.type):
                 vals = vals.flatten()
             vs.append(np.asarray(vals.to_numpy(zero_copy_only=False)).reshape(len(col), -1))
         assert ts, f"no temporal {component} on {entity}"
-        t, s, v = np.concatenate(ts), np.concatenate(ss), np.concatenate(vs)
+        t, v = np.concatenate(ts), np.concatenate(vs)
         order = np.argsort(t, kind="stable")
-        return t[order], s[order], v[order]
+        return t[order], v[order]
 
 
 @pytest.fixture(scope="module")
@@ -142,6 +142,57 @@ def test_file_holds_one_recording_with_the_given_id_and_a_blueprint(fsmc_run):
     assert len(reader.blueprints()) == 1
 
 
+def _blueprint_chunks(path):
+    """The blueprint of a file, independent of its random view/container ids: the sorted
+    list of (entity kind, component names) of its chunks, and the views' display names."""
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    kinds, titles = [], []
+    for ch in reader.stream(store=store):
+        rb = ch.to_record_batch()
+        names = tuple(sorted(n for n in rb.schema.names if ":" in n))
+        kinds.append((str(ch.entity_path).strip("/").split("/")[0], names))
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            titles += rb.column(rb.schema.names.index("ViewBlueprint:display_name")).to_pylist()
+    return sorted(kinds), sorted(map(str, titles))
+
+
+def test_cached_blueprint_is_replayed_and_equals_the_public_path(fsmc_run, tmp_path,
+                                                                 monkeypatch):
+    """The blueprint's chunks are built once per layout and replayed into every file (private
+    bindings); the file's blueprint is the one ``rec.save(default_blueprint=...)`` writes, and
+    without those bindings the public call is used."""
+    result = fsmc_run[0]
+    cached = recording.cached_blueprint(result)
+    assert cached.chunks, "the replay path is not in use with this rerun-sdk"
+    a = recording.write_rrd(result, tmp_path / "a.rrd")
+    b = recording.write_rrd(result, tmp_path / "b.rrd")          # replayed a second time
+    assert recording.cached_blueprint(result) is cached
+    rec = rr.RecordingStream(recording.APP_ID, recording_id="public")
+    rec.save(tmp_path / "public.rrd", default_blueprint=recording.blueprint(result))
+    rec.disconnect()
+    public = _blueprint_chunks(tmp_path / "public.rrd")
+    assert len(public[0]) >= 20 and "A-axis (MJCF geometry)" in str(public[1])
+    assert _blueprint_chunks(a) == _blueprint_chunks(b) == public
+    # without the private pieces: the public path, same blueprint
+    def missing(*a, **k):
+        raise AttributeError("private piece gone")
+    monkeypatch.setattr(recording, "_BLUEPRINTS", {})
+    monkeypatch.setattr(recording, "RrdReader", missing)       # encoding fails: public path
+    c = recording.write_rrd(result, tmp_path / "c.rrd")
+    assert recording.cached_blueprint(result).tried
+    assert recording.cached_blueprint(result).chunks is None
+    monkeypatch.undo()
+    assert _blueprint_chunks(c) == public
+    monkeypatch.setattr(recording, "_BLUEPRINTS", {})
+    recording.cached_blueprint(result).tried = True             # replay fails: public path
+    recording.cached_blueprint(result).chunks = [object()]
+    d = recording.write_rrd(result, tmp_path / "d.rrd")
+    assert recording.cached_blueprint(result).chunks is None
+    assert _blueprint_chunks(d) == public
+    assert len(RrdReader(d).recordings()) == 1
+
+
 def test_write_is_atomic_and_leaves_no_temporary_files(fsmc_run, tmp_path, monkeypatch):
     result = fsmc_run[0]
     target = tmp_path / "run.rrd"
@@ -168,14 +219,31 @@ def _csv_column(path, name):
     return np.array([float(r[name]) for r in rows])
 
 
+def _ns(t):
+    return np.rint(np.asarray(t) * 1e9).astype(np.int64)
+
+
+def _series(rec, attr):
+    """(sim_time ns, values) of the plant series of Result attribute ``attr``, wherever
+    PLANT_SERIES puts it (several series may share one entity, one column each)."""
+    for path, _, series in recording.PLANT_SERIES:
+        for k, (a, _, _) in enumerate(series):
+            if a == attr:
+                t, v = rec.temporal(path, "Scalars:scalars")
+                assert v.shape[1] == len(series)
+                return t, v[:, k]
+    raise KeyError(attr)
+
+
 def test_theta_and_tau_m_series_equal_the_run_exactly(fsmc_run, rec):
     result, _, csv_path = fsmc_run
-    for entity, attr in (("signals/theta", "theta"), ("signals/tau_m", "tau_m")):
-        t, step, v = rec.temporal(entity, "Scalars:scalars")
-        np.testing.assert_array_equal(v[:, 0], getattr(result, attr))
-        np.testing.assert_array_equal(v[:, 0], _csv_column(csv_path, attr))   # written file
-        np.testing.assert_array_equal(t, np.rint(result.t * 1e9).astype(np.int64))
-        np.testing.assert_array_equal(step, np.arange(len(result.t)))
+    for attr in ("theta", "tau_m"):
+        t, v = _series(rec, attr)
+        np.testing.assert_array_equal(v, getattr(result, attr))
+        np.testing.assert_array_equal(v, _csv_column(csv_path, attr))   # written file
+        np.testing.assert_array_equal(t, _ns(result.t))
+    _, v = rec.temporal("signals/position", "Scalars:scalars")     # θ and θ_ref together
+    np.testing.assert_array_equal(v, np.column_stack([result.theta, result.theta_ref]))
 
 
 def test_every_plant_series_is_there_with_a_named_unit_label(fsmc_run, rec):
@@ -185,20 +253,26 @@ def test_every_plant_series_is_there_with_a_named_unit_label(fsmc_run, rec):
               "tau_load": result.tau_load, "p_loss": result.p_loss,
               "theta_meas": result.theta_meas}
     for name, values in expect.items():
-        _, _, v = rec.temporal(f"signals/{name}", "Scalars:scalars")
-        np.testing.assert_array_equal(v[:, 0], values)
-    for path, _, label, _, _ in recording.PLANT_SERIES:
+        t, v = _series(rec, name)
+        np.testing.assert_array_equal(v, values)
+        np.testing.assert_array_equal(t, _ns(result.t))
+    seen = set()
+    for path, _, series in recording.PLANT_SERIES:
         names = rec.static(path)["SeriesLines:names"].to_pylist()
-        assert names == [[label]]
-        assert "(" in label and label.endswith(")")      # a unit in brackets
+        assert names == [[label for _, label, _ in series]]
+        for attr, label, _ in series:
+            assert "(" in label and label.endswith(")")      # a unit in brackets
+            seen.add(attr)
+    assert seen == set(expect) | {"theta", "tau_m"}
 
 
 def test_mesh_mode_series_holds_the_mode_of_every_step(fsmc_run, rec):
     """Sent at its changes only and drawn as steps: holding each value reproduces every row."""
     result = fsmc_run[0]
-    _, step, v = rec.temporal("signals/mode", "Scalars:scalars")
-    assert step[0] == 0 and step[-1] == len(result.t) - 1
-    held = v[np.searchsorted(step, np.arange(len(result.t)), side="right") - 1, 0]
+    t, v = rec.temporal("signals/mode", "Scalars:scalars")
+    ts = _ns(result.t)
+    assert t[0] == ts[0] and t[-1] == ts[-1]
+    held = v[np.searchsorted(t, ts, side="right") - 1, 0]
     np.testing.assert_array_equal(held, result.mode)
     assert "0 stuck, 1 fwd, 2 back" in rec.static("signals/mode")["SeriesLines:names"].to_pylist()[0][0]
     style = rec.static("signals/mode")
@@ -210,13 +284,14 @@ def test_controller_signals_are_at_the_control_instants(fsmc_run, rec):
     assert set(result.signals) == {"s", "f_hat", "g_hat", "theta_p1", "theta_p2", "u"}
     n_sub = result.scenario.sim.n_sub
     for name, values in result.signals.items():
-        t, step, v = rec.temporal(f"controller/{name}", "Scalars:scalars")
+        t, v = rec.temporal(f"controller/{name}", "Scalars:scalars")
         np.testing.assert_array_equal(v[:, 0], values)
-        np.testing.assert_array_equal(t, np.rint(result.t_control * 1e9).astype(np.int64))
-        np.testing.assert_array_equal(step, np.arange(len(values)) * n_sub)
+        np.testing.assert_array_equal(t, _ns(result.t_control))
+        # control instant k is physics step k·n_sub
+        np.testing.assert_array_equal(t, _ns(result.t[np.arange(len(values)) * n_sub]))
         label = rec.static(f"controller/{name}")["SeriesLines:names"].to_pylist()[0][0]
         assert label == f"{name} ({result.signal_units[name]})"
-    _, _, v = rec.temporal("controller/tau_cmd", "Scalars:scalars")
+    _, v = rec.temporal("controller/tau_cmd", "Scalars:scalars")
     np.testing.assert_array_equal(v[:, 0], result.tau_cmd)
 
 
@@ -225,10 +300,10 @@ def test_mesh_mode_changes_are_logged_as_text(fsmc_run, rec):
     ch = [c for c in rec.chunks["events/mesh_mode"] if not c.is_static]
     rb = ch[0].to_record_batch()
     texts = [x[0] for x in rb.column(rb.schema.names.index("TextLog:text")).to_pylist()]
-    steps = rb.column(rb.schema.names.index("step")).to_numpy()
+    times = rb.column(rb.schema.names.index("sim_time")).to_numpy().astype("int64")
     mode = result.mode
     changes = [0] + [i for i in range(1, len(mode)) if mode[i] != mode[i - 1]]
-    assert list(steps) == changes
+    np.testing.assert_array_equal(times, _ns(result.t[changes]))
     names = ("stuck", "fwd", "back")
     assert texts == [f"mesh mode → {names[mode[i]]} ({mode[i]})" for i in changes]
 
@@ -237,7 +312,7 @@ def test_pid_signals_are_recorded(tmp_path):
     result = _run(STEP_PID)
     rec = Recording(recording.write_rrd(result, tmp_path / "pid.rrd"))
     for name in ("p", "i", "d", "integral"):
-        _, _, v = rec.temporal(f"controller/{name}", "Scalars:scalars")
+        _, v = rec.temporal(f"controller/{name}", "Scalars:scalars")
         np.testing.assert_array_equal(v[:, 0], result.signals[name])
 
 
@@ -248,8 +323,8 @@ def test_open_loop_run_without_controller_signals_records(tmp_path):
     path = recording.write_rrd(result, tmp_path / "ol.rrd")
     rec = Recording(path)
     assert not [e for e in rec.chunks if e.startswith("controller/") and e != "controller/tau_cmd"]
-    _, _, v = rec.temporal("signals/theta", "Scalars:scalars")
-    np.testing.assert_array_equal(v[:, 0], result.theta)
+    _, v = _series(rec, "theta")
+    np.testing.assert_array_equal(v, result.theta)
 
 
 # ------------------------------------------------------------------ the 3D scene
@@ -285,8 +360,9 @@ def test_every_geom_is_drawn_with_its_colour_under_its_body(fsmc_run, rec):
     assert len(seen) == m.ngeom
 
 
-def _tf_at(rec, entity, rows):
-    """(translation, quaternion xyzw) of an entity at physics rows (static or per step)."""
+def _tf_at(rec, entity, rows, t_ns):
+    """(translation, quaternion xyzw) of an entity at physics rows (static or per step);
+    ``t_ns``: the run's sim_time of every row."""
     static = rec.static(entity)
     if "Transform3D:quaternion" in static:
         tr = np.array(static["Transform3D:translation"].to_pylist()[0][0], float)
@@ -294,20 +370,20 @@ def _tf_at(rec, entity, rows):
         return np.tile(tr, (len(rows), 1)), np.tile(q, (len(rows), 1))
     if not rec.chunks.get(entity):
         return np.zeros((len(rows), 3)), np.tile([0, 0, 0, 1.0], (len(rows), 1))
-    _, step, q = rec.temporal(entity, "Transform3D:quaternion")
-    _, step2, tr = rec.temporal(entity, "Transform3D:translation")
-    assert np.array_equal(step, step2)
-    pos = np.searchsorted(step, rows)
-    assert np.array_equal(step[pos], rows)
+    t, q = rec.temporal(entity, "Transform3D:quaternion")
+    t2, tr = rec.temporal(entity, "Transform3D:translation")
+    assert np.array_equal(t, t2)
+    pos = np.searchsorted(t, t_ns[rows])
+    assert np.array_equal(t[pos], t_ns[rows])
     return tr[pos].astype(float), q[pos].astype(float)
 
 
-def _world_pose(rec, path, rows):
+def _world_pose(rec, path, rows, t_ns):
     parts = path.split("/")
     pos = np.zeros((len(rows), 3))
     quat = np.tile([0, 0, 0, 1.0], (len(rows), 1))
     for k in range(2, len(parts) + 1):
-        tr, q = _tf_at(rec, "/".join(parts[:k]), rows)
+        tr, q = _tf_at(rec, "/".join(parts[:k]), rows, t_ns)
         pos = pos + qrot(quat, tr)
         quat = qmul(quat, q)
     return pos, quat
@@ -326,7 +402,7 @@ def test_a_axis_side_follows_theta_as_mujoco_computes_it(fsmc_run, rec):
     for b in range(1, m.nbody):
         if b in motor:
             continue
-        pos, quat = _world_pose(rec, kin.paths[b], rows)
+        pos, quat = _world_pose(rec, kin.paths[b], rows, _ns(result.t))
         for j, i in enumerate(rows):
             d.qpos[jq] = result.theta[i]
             mujoco.mj_kinematics(m, d)
@@ -338,7 +414,7 @@ def test_a_axis_side_follows_theta_as_mujoco_computes_it(fsmc_run, rec):
 def test_gear_turns_by_theta_about_plus_y(fsmc_run, rec):
     result = fsmc_run[0]
     rows = np.arange(0, len(result.t), 37)
-    tr, q = _tf_at(rec, "world/gear", rows)
+    tr, q = _tf_at(rec, "world/gear", rows, _ns(result.t))
     np.testing.assert_allclose(angle_about(q, [0, 1, 0]), result.theta[rows], atol=2e-6)
     np.testing.assert_allclose(np.linalg.norm(q[:, [0, 2]], axis=1), 0, atol=1e-7)
     np.testing.assert_allclose(tr, [[0, 0, 1]] * len(rows), atol=1e-6)
@@ -353,7 +429,7 @@ def test_motor_side_spins_about_local_z_by_the_ratio(fsmc_run, rec, body, ratio)
     assert result.derived["i_wg"] * (result.derived["i_b"] if ratio == 180 else 1) == ratio
     b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
     rows = np.arange(0, len(result.t), 53)
-    tr, q = _tf_at(rec, f"world/support/{body}", rows)
+    tr, q = _tf_at(rec, f"world/support/{body}", rows, _ns(result.t))
     q_body = np.roll(m.body_quat[b], -1)
     spin = qmul(np.tile(qconj(q_body), (len(rows), 1)), q)     # q = q_body ⊗ q_z(φ)
     np.testing.assert_allclose(np.linalg.norm(spin[:, :2], axis=1), 0, atol=1e-6)
@@ -380,8 +456,8 @@ def test_cli_run_writes_the_recording(tmp_path):
                      str(tmp_path / "out"), "--rrd", str(rrd)])
     assert code in (0, 4)        # [expect] bounds are for the full run
     rec = Recording(rrd)
-    t, _, v = rec.temporal("signals/theta", "Scalars:scalars")
-    assert len(v) == 601 and math.isclose(t[-1], 3e9)
+    t, v = rec.temporal("signals/position", "Scalars:scalars")
+    assert v.shape == (601, 2) and math.isclose(t[-1], 3e9)
     assert sorted(p.name for p in rrd.parent.iterdir()) == ["run.rrd"]
 
 
@@ -392,7 +468,7 @@ def test_a_diverged_run_records_and_skips_non_finite_poses(fsmc_run, tmp_path):
     theta[-3:] = np.nan
     bad = dataclasses.replace(result, theta=theta, status="diverged", message="test")
     rec = Recording(recording.write_rrd(bad, tmp_path / "div.rrd"))
-    _, step, _ = rec.temporal("world/gear", "Transform3D:quaternion")
-    np.testing.assert_array_equal(step, np.arange(len(theta) - 3))
-    _, _, v = rec.temporal("signals/theta", "Scalars:scalars")
-    assert np.isnan(v[-3:, 0]).all() and len(v) == len(theta)
+    t, _ = rec.temporal("world/gear", "Transform3D:quaternion")
+    np.testing.assert_array_equal(t, _ns(result.t[:-3]))
+    _, v = _series(rec, "theta")
+    assert np.isnan(v[-3:]).all() and len(v) == len(theta)

@@ -23,15 +23,25 @@ Layout (docs/recording.md is the user's guide):
     both pulleys the same way, so one sign serves the whole motor side.
 
   The poses are computed here in closed form from θ, vectorised over all rows.
-* ``signals/...``: the plant at the physics rate; ``controller/...``: the controller's
-  output before saturation and its internal signals at the control instants;
-  ``events/mesh_mode``: a text line at every change of the mesh mode; ``run/summary``.
+* ``signals/...``: the plant at the physics rate; series drawn alike and plotted together
+  share one entity as a multi-series Scalars column (``signals/position`` holds θ and θ_ref,
+  ``signals/speed`` θ̇ and θ̇_ref, one column each, named in its SeriesLines);
+  ``controller/...``: the controller's output before saturation and its internal signals
+  at the control instants; ``events/mesh_mode``: a text line at every change of the mesh
+  mode; ``run/summary``.
 
-Times: the ``sim_time`` timeline (a duration, the simulated time in exact integer ns) and
-the ``step`` sequence (physics-step index; control instant k is step k·n_sub). Everything
-time-varying is sent with ``send_columns``: there is no per-step log call. The file is
-written headless (no viewer is started) to a temporary name beside the target and renamed
-into place.
+Time: one timeline, ``sim_time`` (a duration, the simulated time in exact integer ns; the
+physics step k is at k·dt, control instant k at step k·n_sub). Everything time-varying is
+sent with ``send_columns``: there is no per-step log call. The file is written headless (no
+viewer is started) to a temporary name beside the target and renamed into place.
+
+Cost (the issue: recording a 10 s run must add < 20 % to its wall time). Nearly all of it
+is per chunk (~0.1 ms each to send, encode and index in the footer, whatever its size), so
+the layout keeps the chunk count low: one entity per body, grouped series, one timeline.
+What depends only on the model or on the controller's signal names is built once per
+process: the static scene chunks, the series styles, and the default blueprint, whose
+chunks are replayed into each file through rerun's (private) bindings, falling back to the
+public ``rec.save(default_blueprint=...)`` if those are missing.
 """
 
 from __future__ import annotations
@@ -46,7 +56,7 @@ import mujoco
 import numpy as np
 import rerun as rr          # imported here, so that importing this module checks it is there
 import rerun.blueprint as rrb
-from rerun.chunk import Chunk
+from rerun.chunk import Chunk, RrdReader
 
 from twin.wormgear import MODE_NAMES
 
@@ -56,17 +66,20 @@ JOINT = "a_axis"
 MOTOR_SIDE = {"worm": "i_wg", "big_pulley": "i_wg", "small_pulley": "i_b*i_wg",
               "expansion_sleeve": "i_b*i_wg", "motor_rotor": "i_b*i_wg"}
 
-# entity, Result attribute, series name (with unit), colour, zero-order hold
+# entity, zero-order hold, and per series: Result attribute, series name (with unit), colour.
+# Series drawn alike and plotted together share one entity (one chunk instead of several:
+# every chunk costs far more to send and encode than its bytes).
 PLANT_SERIES = (
-    ("signals/theta", "theta", "θ (rad)", (31, 119, 180), False),
-    ("signals/theta_ref", "theta_ref", "θ_ref = x_d (rad)", (255, 127, 14), False),
-    ("signals/theta_meas", "theta_meas", "θ measured, encoder (rad)", (148, 103, 189), True),
-    ("signals/error", "error", "e = θ − x_d (rad)", (214, 39, 40), False),
-    ("signals/theta_dot", "theta_dot", "θ̇ (rad/s)", (31, 119, 180), False),
-    ("signals/theta_ref_dot", "theta_ref_dot", "θ̇_ref = ẋ_d (rad/s)", (255, 127, 14), False),
-    ("signals/tau_m", "tau_m", "τ_m motor torque (Nm)", (44, 160, 44), True),
-    ("signals/tau_load", "tau_load", "τ_lt load torque on the gear (Nm)", (140, 86, 75), False),
-    ("signals/p_loss", "p_loss", "P_loss mesh loss power (W)", (227, 119, 194), True),
+    ("signals/position", False, (("theta", "θ (rad)", (31, 119, 180)),
+                                 ("theta_ref", "θ_ref = x_d (rad)", (255, 127, 14)))),
+    ("signals/theta_meas", True, (("theta_meas", "θ measured, encoder (rad)", (148, 103, 189)),)),
+    ("signals/error", False, (("error", "e = θ − x_d (rad)", (214, 39, 40)),)),
+    ("signals/speed", False, (("theta_dot", "θ̇ (rad/s)", (31, 119, 180)),
+                              ("theta_ref_dot", "θ̇_ref = ẋ_d (rad/s)", (255, 127, 14)))),
+    ("signals/tau_m", True, (("tau_m", "τ_m motor torque (Nm)", (44, 160, 44)),)),
+    ("signals/tau_load", False, (("tau_load", "τ_lt load torque on the gear (Nm)",
+                                  (140, 86, 75)),)),
+    ("signals/p_loss", True, (("p_loss", "P_loss mesh loss power (W)", (227, 119, 194)),)),
 )
 MODE_SERIES = ("signals/mode", "mesh mode (0 stuck, 1 fwd, 2 back)", (127, 127, 127))
 TAU_CMD = ("controller/tau_cmd", "τ_cmd controller output before saturation (Nm)",
@@ -156,6 +169,30 @@ class Kinematics:
         spin = _axis_quat(np.array([0.0, 0.0, 1.0]), self.ratio[body] * theta)
         return np.broadcast_to(p0, (len(theta), 3)), spin @ L.T
 
+    def columns(self, theta) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """(entity path, translation (N, 3) float32, quaternion xyzw (N, 4) float32) of every
+        moving body: ``local_pose`` for all of them, the spin of each motor-side ratio
+        computed once (the five motor-side bodies share two ratios)."""
+        theta = np.asarray(theta, dtype=float)
+        out = []
+        spins: dict[float, np.ndarray] = {}
+        z = np.array([0.0, 0.0, 1.0])
+        for b in self.moving:
+            if b == self.joint_body:
+                pos, q = self.local_pose(b, theta)
+                out.append((self.paths[b], np.asarray(pos, dtype=np.float32), _xyzw(q)))
+                continue
+            r = self.ratio[b]
+            spin = spins.get(r)
+            if spin is None:
+                spin = spins[r] = _axis_quat(z, r * theta)
+            p0, q0 = self.local[b]
+            # q0 ⊗ spin, straight to xyzw: permute the columns of Lᵀ instead of the result
+            q = (spin @ _left_matrix(q0).T[:, [1, 2, 3, 0]]).astype(np.float32)
+            out.append((self.paths[b], np.broadcast_to(p0.astype(np.float32),
+                                                       (len(theta), 3)), q))
+        return out
+
 
 # --------------------------------------------------------------------------- static scene
 
@@ -241,24 +278,27 @@ def _static_chunk(path: str, *archs):
 
 
 @functools.lru_cache(maxsize=256)
-def _series_style(path: str, name: str, color: tuple, hold: bool):
+def _series_style(path: str, names: tuple, colors: tuple, hold: bool):
+    """The static SeriesLines chunk of ``path`` (one name and colour per series)."""
     if hold:   # zero-order hold: the value of row i holds on [t_i, t_i+1)
-        style = rr.SeriesLines(names=[name], colors=[color], interpolation_mode="StepAfter")
+        style = rr.SeriesLines(names=list(names), colors=list(colors),
+                               interpolation_mode="StepAfter")
     else:
-        style = rr.SeriesLines(names=[name], colors=[color])
+        style = rr.SeriesLines(names=list(names), colors=list(colors))
     return _static_chunk(path, style)
 
 
 # --------------------------------------------------------------------------- the recording
 
-def _indexes(t: np.ndarray, steps: np.ndarray) -> list:
+def _indexes(t: np.ndarray) -> list:
+    """The ``sim_time`` index of rows at the times ``t`` (s), in exact integer ns."""
     ns = np.rint(np.asarray(t, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-    return [rr.TimeColumn("sim_time", duration=ns),
-            rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64))]
+    return [rr.TimeColumn("sim_time", duration=ns)]
 
 
-def _send_series(rec, path, values, name, color, hold, idx, statics: list) -> None:
-    statics.append(_series_style(path, name, color, hold))
+def _send_series(rec, path, values, names, colors, hold, idx, statics: list) -> None:
+    """``values``: (rows,) for one series or (rows, k) for k series on one entity."""
+    statics.append(_series_style(path, tuple(names), tuple(colors), hold))
     rec.send_columns(path, indexes=idx,
                      columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
 
@@ -284,10 +324,9 @@ def blueprint(result):
     TS = rrb.TimeSeriesView
     plant = rrb.Vertical(
         TS(name="Position θ, θ_ref (rad)", origin="/signals",
-           contents=["/signals/theta", "/signals/theta_ref", "/signals/theta_meas"]),
+           contents=["/signals/position", "/signals/theta_meas"]),
         TS(name="Tracking error e (rad)", origin="/signals", contents=["/signals/error"]),
-        TS(name="Speed θ̇, θ̇_ref (rad/s)", origin="/signals",
-           contents=["/signals/theta_dot", "/signals/theta_ref_dot"]),
+        TS(name="Speed θ̇, θ̇_ref (rad/s)", origin="/signals", contents=["/signals/speed"]),
         TS(name="Torque τ_m, τ_lt (Nm)", origin="/signals",
            contents=["/signals/tau_m", "/signals/tau_load", "/controller/tau_cmd"]),
         TS(name="Mesh loss power (W), mode", origin="/signals",
@@ -310,11 +349,10 @@ def log_result(rec, result) -> None:
 
     n = len(result.t)
     t = np.asarray(result.t, dtype=float)
-    steps = np.arange(n, dtype=np.int64)
-    idx = _indexes(t, steps)
+    idx = _indexes(t)
     statics = []     # static chunks, sent together at the end
-    rec.log("run/summary", rr.TextDocument(_summary(result), media_type="text/markdown"),
-            static=True)
+    statics.append(_static_chunk(
+        "run/summary", rr.TextDocument(_summary(result), media_type="text/markdown")))
 
     # 3D scene: the static part is cached per model; the moving bodies are columns
     model = getattr(result.plant, "model", None)
@@ -324,15 +362,16 @@ def log_result(rec, result) -> None:
         kin = Kinematics(model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)))
         theta = np.asarray(result.theta, dtype=float)
         ok = np.isfinite(theta)   # a diverged run's last row may not be
-        body_idx = idx if ok.all() else _indexes(t[ok], steps[ok])
-        for b in kin.moving:
-            pos, quat = kin.local_pose(b, theta[ok])
-            rec.send_columns(kin.paths[b], indexes=body_idx, columns=rr.Transform3D.columns(
-                translation=np.asarray(pos, dtype=np.float32), quaternion=_xyzw(quat)))
+        body_idx = idx if ok.all() else _indexes(t[ok])
+        for path, pos, quat in kin.columns(theta[ok]):
+            rec.send_columns(path, indexes=body_idx, columns=rr.Transform3D.columns(
+                translation=pos, quaternion=quat))
 
     # the plant, physics rate
-    for path, attr, name, color, hold in PLANT_SERIES:
-        _send_series(rec, path, getattr(result, attr), name, color, hold, idx, statics)
+    for path, hold, series in PLANT_SERIES:
+        values = [np.asarray(getattr(result, attr), dtype=np.float64) for attr, _, _ in series]
+        _send_series(rec, path, values[0] if len(values) == 1 else np.column_stack(values),
+                     [nm for _, nm, _ in series], [c for _, _, c in series], hold, idx, statics)
 
     # the mesh mode: piecewise constant, so only its changes (and the last row) are sent,
     # drawn as steps; the same changes as text lines
@@ -340,9 +379,9 @@ def log_result(rec, result) -> None:
         mode = np.asarray(result.mode)
         change = np.flatnonzero(np.r_[True, mode[1:] != mode[:-1]])
         rows = change if change[-1] == n - 1 else np.r_[change, n - 1]
-        _send_series(rec, MODE_SERIES[0], mode[rows].astype(np.float64), MODE_SERIES[1],
-                     MODE_SERIES[2], True, _indexes(t[rows], rows), statics)
-        rec.send_columns("events/mesh_mode", indexes=_indexes(t[change], change),
+        _send_series(rec, MODE_SERIES[0], mode[rows].astype(np.float64), [MODE_SERIES[1]],
+                     [MODE_SERIES[2]], True, _indexes(t[rows]), statics)
+        rec.send_columns("events/mesh_mode", indexes=_indexes(t[change]),
                          columns=rr.TextLog.columns(
                              text=[f"mesh mode → {MODE_NAMES[k]} ({k})" for k in mode[change]],
                              level=[MODE_LEVELS[k] for k in mode[change]]))
@@ -350,30 +389,113 @@ def log_result(rec, result) -> None:
     # the controller, control rate
     tc = np.asarray(result.t_control, dtype=float)
     if len(tc):
-        nsub = int(getattr(getattr(result.scenario, "sim", None), "n_sub", 0) or 0)
-        if nsub <= 0:
-            nsub = max(int(round((tc[1] - tc[0]) / (t[1] - t[0]))), 1) if len(tc) > 1 and n > 1 \
-                else 1
-        cidx = _indexes(tc, np.arange(len(tc), dtype=np.int64) * nsub)
+        cidx = _indexes(tc)
         if result.tau_cmd is not None and len(result.tau_cmd) == len(tc):
-            _send_series(rec, TAU_CMD[0], result.tau_cmd, TAU_CMD[1], TAU_CMD[2], True,
+            _send_series(rec, TAU_CMD[0], result.tau_cmd, [TAU_CMD[1]], [TAU_CMD[2]], True,
                          cidx, statics)
         for name, values in result.signals.items():
             unit = result.signal_units.get(name, "")
             _send_series(rec, f"controller/{name}", np.asarray(values)[:len(tc)],
-                         f"{name} ({unit})" if unit else name, CONTROLLER_COLOR, True, cidx,
-                         statics)
+                         [f"{name} ({unit})" if unit else name], [CONTROLLER_COLOR], True,
+                         cidx, statics)
     rec.send_chunks(statics)
+
+
+# ------------------------------------------------------------------- the blueprint, cached
+
+def _blueprint_key(result) -> tuple:
+    """What the blueprint depends on: the controller's signal names and units."""
+    return tuple((n, result.signal_units.get(n, "-")) for n in result.signals)
+
+
+class _CachedBlueprint:
+    """The default blueprint of one controller-signal layout, built once per process.
+
+    ``chunks`` is the blueprint already converted to chunks (or None): converting a
+    blueprint to its ~30 chunks costs several ms in Python on every ``save``; replaying
+    the converted chunks into a fresh blueprint stream costs a fraction of that.
+    """
+
+    def __init__(self, bp):
+        self.blueprint = bp
+        self.chunks = None
+        self.tried = False
+
+
+_BLUEPRINTS: dict[tuple, _CachedBlueprint] = {}
+
+
+def cached_blueprint(result) -> _CachedBlueprint:
+    key = _blueprint_key(result)
+    hit = _BLUEPRINTS.get(key)
+    if hit is None:
+        if len(_BLUEPRINTS) >= 16:
+            _BLUEPRINTS.clear()
+        hit = _BLUEPRINTS[key] = _CachedBlueprint(blueprint(result))
+    return hit
+
+
+def _new_blueprint_stream():
+    return rr.bindings.new_blueprint(application_id=APP_ID, make_default=False,
+                                     make_thread_default=False, default_enabled=True)
+
+
+def _encode_blueprint(bp) -> list | None:
+    """The blueprint ``bp`` as a list of (native) chunks, exactly as ``rec.save`` would send
+    them, or None if this rerun-sdk lacks the (private) pieces this needs.
+
+    Done once per layout: logged into a blueprint stream as ``save`` does
+    (``rerun.blueprint.api.create_in_memory_blueprint``), written to a temporary .rbl and
+    read back as chunks."""
+    try:
+        b = rr.bindings
+        stream = _new_blueprint_stream()
+        storage = b.memory_recording(stream)
+        wrapped = rr.RecordingStream._from_native(stream)
+        wrapped.set_time("blueprint", sequence=0)
+        bp.to_blueprint()._log_to_stream(wrapped)
+        data = storage.drain_as_bytes()
+        with tempfile.TemporaryDirectory() as d:
+            p = Path(d) / "blueprint.rbl"
+            p.write_bytes(data)
+            reader = RrdReader(p)
+            stores = reader.blueprints()
+            if len(stores) != 1:
+                return None
+            chunks = [c._internal for c in reader.stream(store=stores[0]).to_chunks()]
+        return chunks or None
+    except Exception:   # noqa: BLE001 - any change in the private API: use the public path
+        return None
+
+
+def _save_with_blueprint(rec, path, cached: _CachedBlueprint) -> None:
+    """``rec.save(path, default_blueprint=...)``, replaying the blueprint's cached chunks
+    when possible (private bindings; falls back to the public call if they are missing)."""
+    if not cached.tried:
+        cached.tried = True
+        cached.chunks = _encode_blueprint(cached.blueprint)
+    if cached.chunks is not None:
+        try:
+            b = rr.bindings
+            stream = _new_blueprint_stream()
+            storage = b.memory_recording(stream)
+            b.send_chunks(cached.chunks, recording=stream)
+            b.save(path=str(path), default_blueprint=storage, recording=rec.to_native(),
+                   write_footer=True)
+            return
+        except (AttributeError, TypeError):
+            cached.chunks = None
+    rec.save(path, default_blueprint=cached.blueprint)
 
 
 def recording_stream(result, *, recording_id=None):
     """A new RecordingStream (buffered, no sink yet) and the default blueprint for ``result``.
 
     Log into it with ``log_result(rec, result)`` after giving it a sink (``rec.save``,
-    ``rec.memory_recording()``, ...).
+    ``rec.memory_recording()``, ...). The blueprint object is cached per signal layout.
     """
     rid = str(recording_id) if recording_id is not None else str(uuid.uuid4())
-    return rr.RecordingStream(APP_ID, recording_id=rid), blueprint(result)
+    return rr.RecordingStream(APP_ID, recording_id=rid), cached_blueprint(result).blueprint
 
 
 def write_rrd(result, path, *, recording_id=None) -> Path:
@@ -388,8 +510,9 @@ def write_rrd(result, path, *, recording_id=None) -> Path:
     os.close(fd)
     rec = None
     try:
-        rec, bp = recording_stream(result, recording_id=recording_id)
-        rec.save(tmp, default_blueprint=bp)
+        rid = str(recording_id) if recording_id is not None else str(uuid.uuid4())
+        rec = rr.RecordingStream(APP_ID, recording_id=rid)
+        _save_with_blueprint(rec, tmp, cached_blueprint(result))
         name = getattr(result.scenario, "name", None)
         if name:
             rec.send_recording_name(str(name))
