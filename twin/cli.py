@@ -12,6 +12,7 @@ import importlib
 import os
 import sys
 import tempfile
+import time
 import warnings
 from pathlib import Path
 
@@ -103,8 +104,25 @@ def cmd_run(args) -> int:
     for w in caught:
         warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     sc, prep, out, rrd, write_rrd = checked
-    result = run(prep)
+    result = run(prep, progress=_tty_progress(sc.name, sc.sim.duration))
     return _write_outputs(sc, result, out, rrd, write_rrd)
+
+
+def _tty_progress(name: str, duration: float):
+    """A progress line on a terminal (nothing when stderr is a file or a pipe)."""
+    if not sys.stderr.isatty():
+        return None
+    start = time.perf_counter()
+
+    def show(fraction: float) -> None:
+        wall = time.perf_counter() - start
+        if wall < 0.5 and fraction < 1.0:   # short runs stay silent
+            return
+        eta = wall * (1 - fraction) / fraction if fraction > 0 else float("nan")
+        end = "\n" if fraction >= 1.0 else ""
+        print(f"\r{name}: {fraction * duration:8.2f} / {duration:g} s simulated "
+              f"({fraction:4.0%}), ETA {eta:5.1f} s", end=end, file=sys.stderr, flush=True)
+    return show
 
 
 def _check_run(args):
