@@ -4,6 +4,7 @@ nothing that was there before."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -28,17 +29,19 @@ def _umask() -> int:
 FILE_MODE = 0o666 & ~_umask()
 
 
-def write_atomic(path: str | Path, data: str | bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file beside it and a rename: on any
-    failure the previous file is left as it was and the temporary file is removed."""
+@contextlib.contextmanager
+def atomic_path(path: str | Path):
+    """Yield a temporary path beside ``path`` for a writer to fill (e.g. a library that wants
+    a file name); on success it is fsynced, given FILE_MODE and renamed to ``path``; on any
+    failure it is removed and the previous file is left as it was."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
+        yield Path(tmp)
+        with open(tmp, "rb+") as f:
             os.fchmod(f.fileno(), FILE_MODE)
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
-            f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -47,7 +50,15 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
         except FileNotFoundError:
             pass
         raise
-    return path
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file beside it and a rename: on any
+    failure the previous file is left as it was and the temporary file is removed."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+    return Path(path)
 
 
 def timeseries_csv(result) -> str:
