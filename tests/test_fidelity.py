@@ -8,7 +8,6 @@ loop), default physics step unless a test says otherwise.
 from __future__ import annotations
 
 import functools
-import math
 import warnings
 
 import numpy as np

@@ -251,7 +251,7 @@ def test_every_plant_series_is_there_with_a_named_unit_label(fsmc_run, rec):
     expect = {"theta_ref": result.theta_ref, "error": result.error,
               "theta_dot": result.theta_dot, "theta_ref_dot": result.theta_ref_dot,
               "tau_load": result.tau_load, "p_loss": result.p_loss,
-              "theta_meas": result.theta_meas}
+              "theta_meas": result.theta_meas, "mode": result.mode}
     for name, values in expect.items():
         t, v = _series(rec, name)
         np.testing.assert_array_equal(v, values)
@@ -267,32 +267,56 @@ def test_every_plant_series_is_there_with_a_named_unit_label(fsmc_run, rec):
 
 
 def test_mesh_mode_series_holds_the_mode_of_every_step(fsmc_run, rec):
-    """Sent at its changes only and drawn as steps: holding each value reproduces every row."""
+    """The mode is series 1 of signals/mesh (with P_loss, plotted together), every row, drawn
+    as steps."""
     result = fsmc_run[0]
-    t, v = rec.temporal("signals/mode", "Scalars:scalars")
-    ts = _ns(result.t)
-    assert t[0] == ts[0] and t[-1] == ts[-1]
-    held = v[np.searchsorted(t, ts, side="right") - 1, 0]
-    np.testing.assert_array_equal(held, result.mode)
-    assert "0 stuck, 1 fwd, 2 back" in rec.static("signals/mode")["SeriesLines:names"].to_pylist()[0][0]
-    style = rec.static("signals/mode")
+    t, v = rec.temporal("signals/mesh", "Scalars:scalars")
+    np.testing.assert_array_equal(t, _ns(result.t))
+    np.testing.assert_array_equal(v, np.column_stack([result.p_loss, result.mode]))
+    style = rec.static("signals/mesh")
+    assert "0 stuck, 1 fwd, 2 back" in style["SeriesLines:names"].to_pylist()[0][1]
     assert any("interpolation" in k.lower() for k in style)
 
 
+def _controller_entities(rec):
+    """label -> (entity, column) of every controller series in the file, from the entities'
+    SeriesLines names."""
+    out = {}
+    for entity in rec.chunks:
+        if entity.startswith("controller/") and entity != "controller/tau_cmd":
+            for k, label in enumerate(rec.static(entity)["SeriesLines:names"].to_pylist()[0]):
+                assert label not in out
+                out[label] = (entity, k)
+    return out
+
+
 def test_controller_signals_are_at_the_control_instants(fsmc_run, rec):
+    """Every signal once, labelled with its unit, its own numbers at the control instants;
+    FSMC's fuzzy estimates and adaptive gains share a plot (and an entity) pairwise."""
     result = fsmc_run[0]
     assert set(result.signals) == {"s", "f_hat", "g_hat", "theta_p1", "theta_p2", "u"}
     n_sub = result.scenario.sim.n_sub
+    where = _controller_entities(rec)
+    assert len(where) == len(result.signals)
     for name, values in result.signals.items():
-        t, v = rec.temporal(f"controller/{name}", "Scalars:scalars")
-        np.testing.assert_array_equal(v[:, 0], values)
+        entity, k = where[f"{name} ({result.signal_units[name]})"]
+        t, v = rec.temporal(entity, "Scalars:scalars")
+        np.testing.assert_array_equal(v[:, k], values)
         np.testing.assert_array_equal(t, _ns(result.t_control))
         # control instant k is physics step k·n_sub
         np.testing.assert_array_equal(t, _ns(result.t[np.arange(len(values)) * n_sub]))
-        label = rec.static(f"controller/{name}")["SeriesLines:names"].to_pylist()[0][0]
-        assert label == f"{name} ({result.signal_units[name]})"
+    assert where["f_hat (rad/s²)"][0] == where["g_hat (1/(kg m²))"][0] == "controller/estimates"
+    assert where["theta_p1 (1/s)"][0] == where["theta_p2 (1/s²)"][0] == "controller/pi_gains"
+    assert where["s (rad/s)"][0] == "controller/s" and where["u (Nm)"][0] == "controller/u"
     _, v = rec.temporal("controller/tau_cmd", "Scalars:scalars")
     np.testing.assert_array_equal(v[:, 0], result.tau_cmd)
+    # one plot per controller entity, each titled with its units
+    titles = _blueprint_chunks(fsmc_run[1])[1]       # str() of each one-element list
+    plots = recording.controller_plots(result)
+    assert sorted(p for p, _, _ in plots) == sorted(set(e for e, _ in where.values()))
+    for path, title, names in plots:
+        assert str([title]) in titles and all(result.signal_units[n] in title for n in names)
+    assert sum(t.startswith(("['Fuzzy", "['Adaptive", "['s (", "['u (")) for t in titles) == 4
 
 
 def test_mesh_mode_changes_are_logged_as_text(fsmc_run, rec):
@@ -314,6 +338,8 @@ def test_pid_signals_are_recorded(tmp_path):
     for name in ("p", "i", "d", "integral"):
         _, v = rec.temporal(f"controller/{name}", "Scalars:scalars")
         np.testing.assert_array_equal(v[:, 0], result.signals[name])
+        assert rec.static(f"controller/{name}")["SeriesLines:names"].to_pylist() == [
+            [f"{name} ({result.signal_units[name]})"]]
 
 
 def test_open_loop_run_without_controller_signals_records(tmp_path):
@@ -329,26 +355,66 @@ def test_open_loop_run_without_controller_signals_records(tmp_path):
 
 # ------------------------------------------------------------------ the 3D scene
 
-def test_every_geom_is_drawn_with_its_colour_under_its_body(fsmc_run, rec):
+# the rigid groups, written out independently of twin.recording: entity -> its bodies, and
+# for the motor shafts the body giving the frame and the ratio (the worm turns by i_wg·θ, the
+# motor by i_b·i_wg·θ)
+GROUPS = {
+    "world/frame": {"world", "support", "motor_housing", "belt", "locking_mechanism",
+                    "encoder_head"},
+    "world/a_axis": {"gear", "spindle_box", "support_shaft", "brake_fixed", "encoder_scale",
+                     "load_block"},
+    "world/worm_shaft": {"worm", "big_pulley"},
+    "world/motor_shaft": {"motor_rotor", "expansion_sleeve", "small_pulley"},
+}
+SHAFT = {"world/worm_shaft": ("worm", 90.0), "world/motor_shaft": ("motor_rotor", 180.0)}
+KINDS = ("Boxes3D", "Cylinders3D", "Capsules3D", "Ellipsoids3D")
+
+
+def _group_of(m):
+    """body id -> group entity, from GROUPS (every body in exactly one group)."""
+    out = {}
+    for path, names in GROUPS.items():
+        for nm in names:
+            out[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, nm)] = path
+    assert sorted(out) == list(range(m.nbody))
+    return out
+
+
+def _drawn_geoms(rec):
+    """geom label -> list of (entity, kind, colour, pos, quat xyzw) as recorded (pos: the
+    instance's centre; Capsules3D's translation is its start, shifted here to its centre)."""
+    seen = defaultdict(list)
+    for entity in rec.chunks:
+        static = rec.static(entity)
+        for k in KINDS:
+            if f"{k}:labels" not in static:
+                continue
+            labels = static[f"{k}:labels"].to_pylist()[0]
+            colors = static[f"{k}:colors"].to_pylist()[0]
+            quats = np.array(static[f"{k}:quaternions"].to_pylist()[0], float)
+            if k == "Capsules3D":
+                start = np.array(static[f"{k}:translations"].to_pylist()[0], float)
+                half = np.array(static[f"{k}:lengths"].to_pylist()[0], float)[:, None] / 2
+                pos = start + qrot(quats, np.tile([0, 0, 1.0], (len(half), 1))) * half
+            else:
+                pos = np.array(static[f"{k}:centers"].to_pylist()[0], float)
+            for lab, c, p, q in zip(labels, colors, pos, quats):
+                seen[lab].append((entity, k, c, p, q))
+    return seen
+
+
+def test_every_geom_is_drawn_once_with_its_colour_in_its_group(fsmc_run, rec):
     m = fsmc_run[0].plant.model
-    kin = recording.Kinematics(m, 2.0, 90.0)
-    kinds = ("Boxes3D", "Cylinders3D", "Capsules3D", "Ellipsoids3D")
-    seen = {}
-    for b in range(m.nbody):
-        static = rec.static(kin.paths[b])
-        for k in kinds:
-            if f"{k}:labels" in static:
-                labels = static[f"{k}:labels"].to_pylist()[0]
-                colors = static[f"{k}:colors"].to_pylist()[0]
-                for lab, c in zip(labels, colors):
-                    seen[lab] = (b, k, c)
+    group = _group_of(m)
+    seen = _drawn_geoms(rec)
     for g in range(m.ngeom):
         name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
         if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
             assert name not in seen
             continue
-        body, kind, color = seen[name]
-        assert body == m.geom_bodyid[g]
+        assert len(seen[name]) == 1, name
+        entity, kind, color, _, _ = seen[name][0]
+        assert entity == group[int(m.geom_bodyid[g])], name
         expect_kind = {mujoco.mjtGeom.mjGEOM_BOX: "Boxes3D",
                        mujoco.mjtGeom.mjGEOM_CYLINDER: "Cylinders3D",
                        mujoco.mjtGeom.mjGEOM_CAPSULE: "Capsules3D"}.get(
@@ -358,17 +424,17 @@ def test_every_geom_is_drawn_with_its_colour_under_its_body(fsmc_run, rec):
         assert color == (int(rgba[0]) << 24 | int(rgba[1]) << 16 | int(rgba[2]) << 8
                          | int(rgba[3]))
     assert len(seen) == m.ngeom
+    # the scene entities: the view coordinates on world, one entity per group
+    scene = sorted(e for e in rec.chunks if e.startswith("world"))
+    assert scene == sorted(["world", *GROUPS])
 
 
 def _tf_at(rec, entity, rows, t_ns):
-    """(translation, quaternion xyzw) of an entity at physics rows (static or per step);
-    ``t_ns``: the run's sim_time of every row."""
+    """(translation, quaternion xyzw) of a group entity at physics rows (identity if it has
+    no transform); ``t_ns``: the run's sim_time of every row."""
     static = rec.static(entity)
-    if "Transform3D:quaternion" in static:
-        tr = np.array(static["Transform3D:translation"].to_pylist()[0][0], float)
-        q = np.array(static["Transform3D:quaternion"].to_pylist()[0][0], float)
-        return np.tile(tr, (len(rows), 1)), np.tile(q, (len(rows), 1))
-    if not rec.chunks.get(entity):
+    assert "Transform3D:quaternion" not in static and "Transform3D:translation" not in static
+    if not [c for c in rec.chunks[entity] if not c.is_static]:
         return np.zeros((len(rows), 3)), np.tile([0, 0, 0, 1.0], (len(rows), 1))
     t, q = rec.temporal(entity, "Transform3D:quaternion")
     t2, tr = rec.temporal(entity, "Transform3D:translation")
@@ -378,64 +444,128 @@ def _tf_at(rec, entity, rows, t_ns):
     return tr[pos].astype(float), q[pos].astype(float)
 
 
-def _world_pose(rec, path, rows, t_ns):
-    parts = path.split("/")
-    pos = np.zeros((len(rows), 3))
-    quat = np.tile([0, 0, 0, 1.0], (len(rows), 1))
-    for k in range(2, len(parts) + 1):
-        tr, q = _tf_at(rec, "/".join(parts[:k]), rows, t_ns)
-        pos = pos + qrot(quat, tr)
-        quat = qmul(quat, q)
-    return pos, quat
+def _mj_poses(m, theta, what):
+    """World poses (pos (3,), quat xyzw) of the bodies (what="body") or geoms (what="geom")
+    at θ as the drawing must show them: MuJoCo's mj_kinematics at θ; for the motor side,
+    static in MuJoCo, its model pose followed by the spin ratio·θ about the shaft body's
+    local z (its frame at qpos0 composed with the spin: the same axis for every member)."""
+    d = mujoco.MjData(m)
+    jq = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "a_axis")]
+    d.qpos[jq] = theta
+    mujoco.mj_kinematics(m, d)
+    group = _group_of(m)
+    n = m.nbody if what == "body" else m.ngeom
+    out = []
+    for i in range(n):
+        b = i if what == "body" else int(m.geom_bodyid[i])
+        if what == "body":
+            p, q = d.xpos[i].copy(), d.xquat[i].copy()
+        else:
+            q = np.empty(4)
+            mujoco.mju_mat2Quat(q, d.geom_xmat[i])
+            p = d.geom_xpos[i].copy()
+        q = np.roll(q, -1)
+        if group[b] in SHAFT:
+            frame_body, ratio = SHAFT[group[b]]
+            f = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, frame_body)
+            qf = np.roll(d.xquat[f], -1)
+            half = 0.5 * ratio * theta
+            spin = qmul(qmul(qf, np.array([0, 0, np.sin(half), np.cos(half)])), qconj(qf))
+            p = d.xpos[f] + qrot(spin, p - d.xpos[f])     # turn about the shaft's axis
+            q = qmul(spin, q)
+        out.append((p, q))
+    return out
 
 
-def test_a_axis_side_follows_theta_as_mujoco_computes_it(fsmc_run, rec):
-    """Compose the recorded transforms down the entity tree and compare every body's world
-    pose with mj_kinematics at the recorded θ (the motor side is static in MuJoCo)."""
+def _same_rotation(q1, q2, tol=2e-6):
+    return abs(abs(np.dot(q1, q2)) - 1) < tol
+
+
+def test_every_geom_is_where_mujoco_puts_it(fsmc_run, rec):
+    """Compose each group's recorded transform with each geom's recorded pose in the group
+    and compare with the geom's world pose at the recorded θ (mj_kinematics; for the motor
+    side its spin about its shaft by the ratio)."""
     result = fsmc_run[0]
     m = result.plant.model
-    kin = recording.Kinematics(m, 2.0, 90.0)
-    d = mujoco.MjData(m)
-    rows = np.linspace(0, len(result.t) - 1, 7).astype(int)
-    jq = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "a_axis")]
-    motor = set(kin.ratio) - {kin.joint_body}
-    for b in range(1, m.nbody):
-        if b in motor:
-            continue
-        pos, quat = _world_pose(rec, kin.paths[b], rows, _ns(result.t))
-        for j, i in enumerate(rows):
-            d.qpos[jq] = result.theta[i]
-            mujoco.mj_kinematics(m, d)
-            np.testing.assert_allclose(pos[j], d.xpos[b], atol=2e-6)
-            q_mj = np.roll(d.xquat[b], -1)
-            assert abs(abs(q_mj @ quat[j]) - 1) < 2e-6, kin.names[b]
+    seen = _drawn_geoms(rec)
+    rows = np.linspace(0, len(result.t) - 1, 6).astype(int)
+    tfs = {e: _tf_at(rec, e, rows, _ns(result.t)) for e in GROUPS}
+    for j, i in enumerate(rows):
+        expect = _mj_poses(m, result.theta[i], "geom")
+        for g in range(m.ngeom):
+            entity, _, _, p, q = seen[mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)][0]
+            tr, qg = tfs[entity][0][j], tfs[entity][1][j]
+            np.testing.assert_allclose(tr + qrot(qg, p), expect[g][0], atol=2e-6)
+            assert _same_rotation(qmul(qg, q), expect[g][1]), (g, i)
 
 
-def test_gear_turns_by_theta_about_plus_y(fsmc_run, rec):
+def test_member_bodies_follow_their_group_with_a_fixed_offset(fsmc_run, rec):
+    """For every body: group transform × a fixed offset = its world pose at the recorded θ
+    (the offset taken at the first row and then held for all others)."""
+    result = fsmc_run[0]
+    m = result.plant.model
+    group = _group_of(m)
+    rows = np.linspace(0, len(result.t) - 1, 9).astype(int)
+    tfs = {e: _tf_at(rec, e, rows, _ns(result.t)) for e in GROUPS}
+    poses = [_mj_poses(m, result.theta[i], "body") for i in rows]
+    moved = set()
+    for b in range(m.nbody):
+        tr, q = tfs[group[b]]
+        off_p = qrot(qconj(q[0]), poses[0][b][0] - tr[0])
+        off_q = qmul(qconj(q[0]), poses[0][b][1])
+        for j in range(1, len(rows)):
+            np.testing.assert_allclose(tr[j] + qrot(q[j], off_p), poses[j][b][0], atol=2e-6)
+            assert _same_rotation(qmul(q[j], off_q), poses[j][b][1])
+            if not _same_rotation(poses[j][b][1], poses[0][b][1], 1e-6):
+                moved.add(group[b])
+    assert moved == {"world/a_axis", "world/worm_shaft", "world/motor_shaft"}
+
+
+def test_a_axis_turns_by_theta_about_plus_y(fsmc_run, rec):
     result = fsmc_run[0]
     rows = np.arange(0, len(result.t), 37)
-    tr, q = _tf_at(rec, "world/gear", rows, _ns(result.t))
+    tr, q = _tf_at(rec, "world/a_axis", rows, _ns(result.t))
     np.testing.assert_allclose(angle_about(q, [0, 1, 0]), result.theta[rows], atol=2e-6)
     np.testing.assert_allclose(np.linalg.norm(q[:, [0, 2]], axis=1), 0, atol=1e-7)
     np.testing.assert_allclose(tr, [[0, 0, 1]] * len(rows), atol=1e-6)
 
 
-@pytest.mark.parametrize("body, ratio", [("worm", 90.0), ("big_pulley", 90.0),
-                                         ("small_pulley", 180.0), ("expansion_sleeve", 180.0),
-                                         ("motor_rotor", 180.0)])
-def test_motor_side_spins_about_local_z_by_the_ratio(fsmc_run, rec, body, ratio):
+@pytest.mark.parametrize("entity", sorted(SHAFT))
+def test_motor_shafts_spin_about_world_x_by_the_ratio(fsmc_run, rec, entity):
     result = fsmc_run[0]
     m = result.plant.model
+    body, ratio = SHAFT[entity]
     assert result.derived["i_wg"] * (result.derived["i_b"] if ratio == 180 else 1) == ratio
     b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
     rows = np.arange(0, len(result.t), 53)
-    tr, q = _tf_at(rec, f"world/support/{body}", rows, _ns(result.t))
-    q_body = np.roll(m.body_quat[b], -1)
+    tr, q = _tf_at(rec, entity, rows, _ns(result.t))
+    q_body = np.roll(m.body_quat[b], -1)                      # support = world frame
     spin = qmul(np.tile(qconj(q_body), (len(rows), 1)), q)     # q = q_body ⊗ q_z(φ)
     np.testing.assert_allclose(np.linalg.norm(spin[:, :2], axis=1), 0, atol=1e-6)
     phi = angle_about(spin, [0, 0, 1])
     np.testing.assert_allclose(wrap(phi - ratio * result.theta[rows]), 0, atol=2e-5)
     np.testing.assert_allclose(tr, np.tile(m.body_pos[b], (len(rows), 1)), atol=1e-6)
+    np.testing.assert_allclose(qrot(q_body, np.array([0, 0, 1.0])), [1, 0, 0], atol=1e-9)
+
+
+def test_a_body_off_its_shaft_gets_its_own_group():
+    """Grouping needs coaxial bodies: a pulley moved off the worm's axis is drawn apart,
+    still turning about its own local z."""
+    xml = (ROOT / "models" / "a_axis" / "a_axis.xml").read_text()
+    old = '<body name="big_pulley" pos="-0.30 0.40 0.78"'
+    assert old in xml
+    m = mujoco.MjModel.from_xml_string(xml.replace(old, old.replace("0.78", "0.80")))
+    kin = recording.Kinematics(m, 2.0, 90.0)
+    paths = {g.path: sorted(kin.names[b] for b in g.bodies) for g in kin.groups}
+    assert paths["world/worm_shaft"] == ["worm"]
+    assert paths["world/big_pulley"] == ["big_pulley"]
+    assert paths["world/motor_shaft"] == sorted(GROUPS["world/motor_shaft"])
+    theta = np.array([0.0, 0.3])
+    (pos, q), = [(p, q) for path, p, q in kin.columns(theta) if path == "world/big_pulley"]
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "big_pulley")
+    np.testing.assert_allclose(pos, np.tile(m.body_pos[b], (2, 1)), atol=1e-6)
+    spin = qmul(qconj(np.roll(m.body_quat[b], -1)), q.astype(float))
+    np.testing.assert_allclose(wrap(angle_about(spin, [0, 0, 1]) - 90.0 * theta), 0, atol=1e-5)
 
 
 # ------------------------------------------------------------------ the command line
@@ -468,7 +598,8 @@ def test_a_diverged_run_records_and_skips_non_finite_poses(fsmc_run, tmp_path):
     theta[-3:] = np.nan
     bad = dataclasses.replace(result, theta=theta, status="diverged", message="test")
     rec = Recording(recording.write_rrd(bad, tmp_path / "div.rrd"))
-    t, _ = rec.temporal("world/gear", "Transform3D:quaternion")
-    np.testing.assert_array_equal(t, _ns(result.t[:-3]))
+    for entity in ("world/a_axis", "world/worm_shaft", "world/motor_shaft"):
+        t, _ = rec.temporal(entity, "Transform3D:quaternion")
+        np.testing.assert_array_equal(t, _ns(result.t[:-3]))
     _, v = _series(rec, "theta")
     assert np.isnan(v[-3:]).all() and len(v) == len(theta)

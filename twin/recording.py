@@ -2,33 +2,37 @@
 
 Layout (docs/recording.md is the user's guide):
 
-* ``world/<body path>``: one entity per body of the run's compiled MJCF
-  (``result.plant.model``), nested as in the MJCF tree (``world/support/worm``,
-  ``world/gear/load_block``), each holding its pose **relative to its parent body**, as
-  MuJoCo's ``body_pos``/``body_quat`` do; Rerun composes them down the tree. The same entity
-  holds the body's geoms as Rerun primitives in the body frame (static, one batch per kind,
-  one instance per geom labelled with its name, the geom's colour; planes, height fields and
-  meshes are skipped). Per-body rather than per-geom entities: every chunk costs ~0.2 ms to
-  encode whatever its size, and the scene is sent with every recording.
-* Moving bodies get one transform row per physics step, sent as columns:
+* ``world``: the view coordinates (z up). The scene is drawn as four rigid groups, each one
+  entity directly under ``world`` holding the geoms of all its bodies (transformed once,
+  from the compiled model ``result.plant.model`` at qpos0, into the group's frame; static,
+  one batch per primitive kind, one instance per geom labelled with its name, the geom's
+  colour; planes, height fields and meshes are skipped) and the group's world transform:
 
-  - ``world/gear`` (the body of the ``a_axis`` hinge): its model pose followed by the
-    rotation by θ about the joint axis through the joint anchor (world +y through
-    (0, 0, 1)). Its children (spindle box, support shaft, brake, encoder scale, load block)
-    have static poses relative to it and so turn with it.
-  - the motor side (static in MuJoCo, spin axis = local z = world +x): ``worm`` and
-    ``big_pulley`` turn by i_wg·θ, ``small_pulley``, ``expansion_sleeve`` and ``motor_rotor``
-    by i_b·i_wg·θ about their local z. Sign convention (the model does not fix the worm's
-    hand): positive θ turns the motor side positively about its local z. An open belt turns
-    both pulleys the same way, so one sign serves the whole motor side.
+  - ``world/frame``: every static body (support, motor housing, belt, locking mechanism,
+    encoder head, ...), in the world frame, no transform;
+  - ``world/a_axis``: the body of the ``a_axis`` hinge (the gear) and everything under it
+    (spindle box, support shaft, brake, encoder scale, load block), in the gear's frame,
+    turned by θ about the joint axis through the joint anchor (world +y through (0, 0, 1));
+  - ``world/worm_shaft`` (worm, big pulley) and ``world/motor_shaft`` (motor rotor,
+    expansion sleeve, small pulley): the motor side, static in MuJoCo, each body spinning
+    about its local z (world +x); the bodies of one shaft are coaxial (checked: a body whose
+    local z is not its shaft frame's z line gets a group of its own, ``world/<body>``), so
+    the whole shaft turns as one, by i_wg·θ resp. i_b·i_wg·θ about the local z of its first
+    body (worm, motor rotor). Sign convention (the model does not fix the worm's hand):
+    positive θ turns the motor side positively about its local z. An open belt turns both
+    pulleys the same way, so one sign serves the whole motor side.
 
-  The poses are computed here in closed form from θ, vectorised over all rows.
+  The three moving groups get one transform row per physics step (translation and
+  quaternion columns), computed here in closed form from θ, vectorised over all rows.
+  Per-group rather than per-body or per-geom entities: every chunk costs ~0.1-0.2 ms to
+  send, encode and index whatever its size, and the scene is sent with every recording.
 * ``signals/...``: the plant at the physics rate; series drawn alike and plotted together
   share one entity as a multi-series Scalars column (``signals/position`` holds θ and θ_ref,
-  ``signals/speed`` θ̇ and θ̇_ref, one column each, named in its SeriesLines);
-  ``controller/...``: the controller's output before saturation and its internal signals
-  at the control instants; ``events/mesh_mode``: a text line at every change of the mesh
-  mode; ``run/summary``.
+  ``signals/speed`` θ̇ and θ̇_ref, ``signals/mesh`` P_loss and the mesh mode, one column
+  each, named in its SeriesLines); ``controller/...``: the controller's output before
+  saturation and its internal signals at the control instants, likewise grouped where
+  they share a plot (``CONTROLLER_PLOTS``: FSMC's f̂, ĝ and θ_p1, θ_p2);
+  ``events/mesh_mode``: a text line at every change of the mesh mode; ``run/summary``.
 
 Time: one timeline, ``sim_time`` (a duration, the simulated time in exact integer ns; the
 physics step k is at k·dt, control instant k at step k·n_sub). Everything time-varying is
@@ -37,7 +41,8 @@ viewer is started) to a temporary name beside the target and renamed into place.
 
 Cost (the issue: recording a 10 s run must add < 20 % to its wall time). Nearly all of it
 is per chunk (~0.1 ms each to send, encode and index in the footer, whatever its size), so
-the layout keeps the chunk count low: one entity per body, grouped series, one timeline.
+the layout keeps the chunk count low: one entity per rigid group, grouped series, one
+timeline, no time-panel entity in the blueprint.
 What depends only on the model or on the controller's signal names is built once per
 process: the static scene chunks, the series styles, and the default blueprint, whose
 chunks are replayed into each file through rerun's (private) bindings, falling back to the
@@ -47,7 +52,6 @@ public ``rec.save(default_blueprint=...)`` if those are missing.
 from __future__ import annotations
 
 import functools
-import os
 import tempfile
 import uuid
 from pathlib import Path
@@ -58,13 +62,19 @@ import rerun as rr          # imported here, so that importing this module check
 import rerun.blueprint as rrb
 from rerun.chunk import Chunk, RrdReader
 
+from twin.io import atomic_path
 from twin.wormgear import MODE_NAMES
 
 APP_ID = "a_axis"
 JOINT = "a_axis"
-# motor-side bodies (static in MuJoCo, spin about local z) -> the ratio they turn with
-MOTOR_SIDE = {"worm": "i_wg", "big_pulley": "i_wg", "small_pulley": "i_b*i_wg",
-              "expansion_sleeve": "i_b*i_wg", "motor_rotor": "i_b*i_wg"}
+# the rigid groups drawn as one entity each (see Kinematics)
+FRAME = "world/frame"       # every static body
+A_AXIS = "world/a_axis"     # the hinge's body and its descendants: turn by θ
+# the motor side (static in MuJoCo, each body spins about its local z): per shaft, its path,
+# the ratio it turns with, its bodies (the first one present gives the shaft's frame)
+SHAFTS = (("world/worm_shaft", "i_wg", ("worm", "big_pulley")),
+          ("world/motor_shaft", "i_b*i_wg", ("motor_rotor", "expansion_sleeve",
+                                             "small_pulley")))
 
 # entity, zero-order hold, and per series: Result attribute, series name (with unit), colour.
 # Series drawn alike and plotted together share one entity (one chunk instead of several:
@@ -79,12 +89,20 @@ PLANT_SERIES = (
     ("signals/tau_m", True, (("tau_m", "τ_m motor torque (Nm)", (44, 160, 44)),)),
     ("signals/tau_load", False, (("tau_load", "τ_lt load torque on the gear (Nm)",
                                   (140, 86, 75)),)),
-    ("signals/p_loss", True, (("p_loss", "P_loss mesh loss power (W)", (227, 119, 194)),)),
+    ("signals/mesh", True, (("p_loss", "P_loss mesh loss power (W)", (227, 119, 194)),
+                            ("mode", "mesh mode (0 stuck, 1 fwd, 2 back)", (127, 127, 127)))),
 )
-MODE_SERIES = ("signals/mode", "mesh mode (0 stuck, 1 fwd, 2 back)", (127, 127, 127))
 TAU_CMD = ("controller/tau_cmd", "τ_cmd controller output before saturation (Nm)",
            (188, 189, 34))
 CONTROLLER_COLOR = (23, 190, 207)
+# controller signals drawn in one plot (and so sent as one multi-series entity) when the
+# controller has all of them: entity, plot title, signal names; every other signal gets its
+# own entity controller/<name> and plot
+CONTROLLER_PLOTS = (
+    ("controller/estimates", "Fuzzy estimates f̂, ĝ", ("f_hat", "g_hat")),
+    ("controller/pi_gains", "Adaptive PI gains θ_p1, θ_p2", ("theta_p1", "theta_p2")),
+)
+CONTROLLER_COLORS = (CONTROLLER_COLOR, (214, 39, 40))
 MODE_LEVELS = ("WARN", "INFO", "DEBUG")   # stuck, fwd, back: a stop stands out in the log
 
 
@@ -118,13 +136,50 @@ def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- kinematics
 
-class Kinematics:
-    """The bodies' transforms relative to their parent body, as functions of θ.
+def _qmul(a, b) -> np.ndarray:
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+    return out
 
-    For a static body: the model's ``body_pos``/``body_quat``. For the hinge's body: that
-    pose followed by the rotation by θ − qpos0 about the joint axis through the joint anchor
-    (both in the body frame), as MuJoCo composes it. For a motor-side body: that pose followed
-    by the rotation by ratio·θ about its local z. Built once per model.
+
+def _qconj(q) -> np.ndarray:
+    return np.asarray(q, dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _mat_quat(mat9) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.asarray(mat9, dtype=float).ravel())
+    return q
+
+
+class Group:
+    """One rigid group of bodies drawn as one entity: ``path``, its member ``bodies``, the
+    pose of its frame in the world at qpos0 (``pos0``, ``quat0`` wxyz), and how it moves:
+    ``kind`` "static", "joint" (the hinge's body and its descendants) or "shaft" (turns by
+    ``ratio``·θ about the local z of its frame)."""
+
+    def __init__(self, path, kind, frame_body, pos0, quat0, ratio=None):
+        self.path, self.kind, self.frame_body = path, kind, frame_body
+        self.pos0, self.quat0, self.ratio = pos0, quat0, ratio
+        self.bodies: list[int] = []
+
+
+class Kinematics:
+    """The rigid groups of the compiled model and their world transforms as functions of θ.
+
+    Every body is assigned to one group: the hinge's body and all its descendants to
+    ``world/a_axis`` (frame: the hinge's body); a motor-side body to its shaft (frame: the
+    first of its ``SHAFTS`` bodies in the model) if it is coaxial with that frame (same
+    local z line, so that turning the whole group about the frame's z turns the body about
+    its own z), else to a group of its own, ``world/<body>``; its descendants with it;
+    every other body to ``world/frame`` (the world frame). The world poses at qpos0 come from mj_kinematics;
+    ``relative`` expresses one (a member body's, a geom's) in a group's frame, where it stays
+    fixed.
+
+    Transforms: ``world/frame`` none (identity); ``world/a_axis`` the hinge body's parent
+    pose (static) ∘ its model pose ∘ the rotation by θ − qpos0 about the joint axis through
+    the joint anchor, as MuJoCo composes it; a shaft its frame's pose ∘ the rotation by
+    ratio·θ about local z.
     """
 
     def __init__(self, model: mujoco.MjModel, i_b: float, i_wg: float):
@@ -132,98 +187,148 @@ class Kinematics:
         jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)
         if jid < 0:
             raise ValueError(f"the model has no joint {JOINT!r}")
-        self.joint_body = int(m.jnt_bodyid[jid])
+        d = mujoco.MjData(m)            # qpos = qpos0
+        mujoco.mj_kinematics(m, d)
+        self.joint_body = jb = int(m.jnt_bodyid[jid])
         self.axis = np.array(m.jnt_axis[jid], dtype=float)      # body frame, unit
         self.anchor = np.array(m.jnt_pos[jid], dtype=float)     # body frame
         self.qpos0 = float(m.qpos0[m.jnt_qposadr[jid]])
         self.names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}"
                       for b in range(m.nbody)]
         self.parent = [int(p) for p in m.body_parentid]
-        self.paths = ["world"] * m.nbody
-        for b in range(1, m.nbody):     # MuJoCo numbers parents before their children
-            self.paths[b] = f"{self.paths[self.parent[b]]}/{self.names[b]}"
-        self.local = {b: (np.array(m.body_pos[b], dtype=float),
-                          np.array(m.body_quat[b], dtype=float)) for b in range(1, m.nbody)}
+        self.xpos = np.array(d.xpos, dtype=float)          # world poses at qpos0
+        self.xquat = np.array(d.xquat, dtype=float)
+        self.geom_xpos = np.array(d.geom_xpos, dtype=float)
+        self.geom_xquat = np.array([_mat_quat(x) for x in d.geom_xmat]).reshape(-1, 4)
         ratios = {"i_wg": i_wg, "i_b*i_wg": i_b * i_wg}
-        self.ratio = {b: ratios[MOTOR_SIDE[self.names[b]]] for b in range(1, m.nbody)
-                      if self.names[b] in MOTOR_SIDE and m.body_jntnum[b] == 0}
-        self.ratio[self.joint_body] = 1.0
-        self.moving = [self.joint_body] + [b for b in self.ratio if b != self.joint_body]
-        self.static = [b for b in range(1, m.nbody) if b not in self.ratio]
-
-    def local_pose(self, body: int, theta) -> tuple[np.ndarray, np.ndarray]:
-        """(translation (N, 3), quaternion wxyz (N, 4)) of a moving body in its parent frame."""
-        theta = np.asarray(theta, dtype=float)
-        p0, q0 = self.local[body]
-        L = _left_matrix(q0)
-        if body == self.joint_body:
-            ang = theta - self.qpos0
-            a = self.anchor
-            if a.any():   # p = p0 + R0 (a − Rj a): the anchor stays put while the body turns
-                c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
-                ra = a * c + np.cross(self.axis, a) * s + self.axis * (self.axis @ a) * (1 - c)
-                pos = p0 + (a - ra) @ _quat_mat(q0).T
+        ident = (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+        frame = Group(FRAME, "static", 0, *ident)
+        b = self.parent[jb]
+        while b:
+            if m.body_jntnum[b]:
+                raise ValueError(f"the body of {JOINT!r} must hang from static bodies")
+            b = self.parent[b]
+        a_axis = Group(A_AXIS, "joint", jb, self.xpos[jb], self.xquat[jb], 1.0)
+        self.groups = [frame, a_axis]
+        shaft_of = {}                       # body name -> (group path, ratio key)
+        shaft_frame = {}                    # group path -> the body giving its frame
+        ids = {nm: b for b, nm in enumerate(self.names)}
+        for path, key, members in SHAFTS:
+            for nm in members:
+                shaft_of[nm] = (path, key)
+            present = [ids[nm] for nm in members if nm in ids]
+            if present:
+                shaft_frame[path] = present[0]
+        shafts: dict[str, Group] = {}
+        self.group_of = [frame] * m.nbody
+        for b in range(1, m.nbody):     # MuJoCo numbers parents before their children
+            nm = self.names[b]
+            if b == jb:
+                g = a_axis
+            elif (nm in shaft_of and m.body_jntnum[b] == 0
+                    and self.group_of[self.parent[b]] is frame):
+                path, key = shaft_of[nm]
+                g = shafts.get(path)
+                if g is None:
+                    f = shaft_frame[path]
+                    g = shafts[path] = Group(path, "shaft", f, self.xpos[f], self.xquat[f],
+                                             ratios[key])
+                    self.groups.append(g)
+                if not self._coaxial(g, b):
+                    g = Group(f"world/{nm}", "shaft", b, self.xpos[b], self.xquat[b],
+                              ratios[key])
+                    self.groups.append(g)
             else:
-                pos = np.broadcast_to(p0, (len(ang), 3))
-            return pos, _axis_quat(self.axis, ang) @ L.T
-        spin = _axis_quat(np.array([0.0, 0.0, 1.0]), self.ratio[body] * theta)
-        return np.broadcast_to(p0, (len(theta), 3)), spin @ L.T
+                g = self.group_of[self.parent[b]]
+                if g is not a_axis and g is not frame and m.body_jntnum[b]:
+                    raise ValueError(f"body {nm!r} has a joint under a drawn shaft")
+            if g is a_axis and b != jb and m.body_jntnum[b]:
+                raise ValueError(f"body {nm!r}: only the one hinge {JOINT!r} is drawn")
+            self.group_of[b] = g
+            g.bodies.append(b)
+        frame.bodies.insert(0, 0)
+        self.moving = [g for g in self.groups if g.kind != "static"]
+
+    def _coaxial(self, g: Group, b: int, tol: float = 1e-9) -> bool:
+        """Whether body ``b`` turning about its own local z equals it turning with the group
+        ``g`` about the group frame's z: its pose in that frame is a rotation about z and a
+        shift along z."""
+        p, q = self.relative(g, self.xpos[b], self.xquat[b])
+        return abs(p[0]) < tol and abs(p[1]) < tol and abs(q[1]) < tol and abs(q[2]) < tol
+
+    @staticmethod
+    def relative(g: Group, pos, quat) -> tuple[np.ndarray, np.ndarray]:
+        """A world pose at qpos0 (pos, wxyz) expressed in the frame of group ``g``."""
+        qi = _qconj(g.quat0)
+        p = np.empty(3)
+        mujoco.mju_rotVecQuat(p, np.asarray(pos, dtype=float) - g.pos0, qi)
+        return p, _qmul(qi, quat)
+
+    def pose(self, g: Group, theta) -> tuple[np.ndarray, np.ndarray]:
+        """(translation (N, 3), quaternion wxyz (N, 4)) of the frame of group ``g`` in the
+        world at the angles ``theta`` (N,)."""
+        theta = np.asarray(theta, dtype=float)
+        n = len(theta)
+        if g.kind == "static":
+            return np.broadcast_to(g.pos0, (n, 3)), np.broadcast_to(g.quat0, (n, 4))
+        if g.kind == "shaft":
+            spin = _axis_quat(np.array([0.0, 0.0, 1.0]), g.ratio * theta)
+            return np.broadcast_to(g.pos0, (n, 3)), spin @ _left_matrix(g.quat0).T
+        # the hinge: its world pose at qpos0 (parent pose ∘ model pose, the parent static)
+        # followed by the rotation by θ − qpos0 about the joint axis through the anchor
+        jb = g.frame_body
+        ang = theta - self.qpos0
+        a = self.anchor
+        if a.any():   # p = p0 + R0 (a − Rj a): the anchor stays put while the body turns
+            c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
+            ra = a * c + np.cross(self.axis, a) * s + self.axis * (self.axis @ a) * (1 - c)
+            pos = self.xpos[jb] + (a - ra) @ _quat_mat(g.quat0).T
+        else:
+            pos = np.broadcast_to(self.xpos[jb], (n, 3))
+        return pos, _axis_quat(self.axis, ang) @ _left_matrix(g.quat0).T
 
     def columns(self, theta) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """(entity path, translation (N, 3) float32, quaternion xyzw (N, 4) float32) of every
-        moving body: ``local_pose`` for all of them, the spin of each motor-side ratio
-        computed once (the five motor-side bodies share two ratios)."""
-        theta = np.asarray(theta, dtype=float)
+        moving group, in the world frame (the groups are children of ``world``)."""
         out = []
-        spins: dict[float, np.ndarray] = {}
-        z = np.array([0.0, 0.0, 1.0])
-        for b in self.moving:
-            if b == self.joint_body:
-                pos, q = self.local_pose(b, theta)
-                out.append((self.paths[b], np.asarray(pos, dtype=np.float32), _xyzw(q)))
-                continue
-            r = self.ratio[b]
-            spin = spins.get(r)
-            if spin is None:
-                spin = spins[r] = _axis_quat(z, r * theta)
-            p0, q0 = self.local[b]
-            # q0 ⊗ spin, straight to xyzw: permute the columns of Lᵀ instead of the result
-            q = (spin @ _left_matrix(q0).T[:, [1, 2, 3, 0]]).astype(np.float32)
-            out.append((self.paths[b], np.broadcast_to(p0.astype(np.float32),
-                                                       (len(theta), 3)), q))
+        for g in self.moving:
+            pos, q = self.pose(g, theta)
+            out.append((g.path, np.asarray(pos, dtype=np.float32), _xyzw(q)))
         return out
 
 
 # --------------------------------------------------------------------------- static scene
 
-def _body_primitives(m: mujoco.MjModel, geoms: list[int]) -> list:
-    """The geoms of one body as Rerun primitives in the body frame: one batch per kind, one
-    instance per geom (labelled with its name), MuJoCo's rgba as the colour."""
+def _primitives(m: mujoco.MjModel, geoms: list[int], pos: np.ndarray, quat: np.ndarray) -> list:
+    """The geoms ``geoms`` as Rerun primitives, at the poses ``pos`` (n, 3), ``quat`` (n, 4)
+    wxyz in their entity's frame: one batch per kind, one instance per geom (labelled with
+    its name), MuJoCo's rgba as the colour."""
     G = mujoco.mjtGeom
     kinds: dict[int, list[int]] = {}
-    for g in geoms:
+    for i, g in enumerate(geoms):
         t = int(m.geom_type[g])
-        kinds.setdefault(G.mjGEOM_ELLIPSOID if t == G.mjGEOM_SPHERE else t, []).append(g)
+        kinds.setdefault(G.mjGEOM_ELLIPSOID if t == G.mjGEOM_SPHERE else t, []).append(i)
     out = []
-    for kind, gs in kinds.items():
-        size, pos, quat = m.geom_size[gs], m.geom_pos[gs], m.geom_quat[gs]
-        kw = dict(quaternions=_xyzw(quat), fill_mode="solid", show_labels=False,
+    for kind, ii in kinds.items():
+        gs = [geoms[i] for i in ii]
+        size, p, q = m.geom_size[gs], pos[ii], quat[ii]
+        kw = dict(quaternions=_xyzw(q), fill_mode="solid", show_labels=False,
                   labels=[mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
                           for g in gs],
                   colors=np.clip(np.round(m.geom_rgba[gs] * 255), 0, 255).astype(np.uint8))
         if kind == G.mjGEOM_BOX:
-            out.append(rr.Boxes3D(half_sizes=size, centers=pos, **kw))
+            out.append(rr.Boxes3D(half_sizes=size, centers=p, **kw))
         elif kind == G.mjGEOM_CYLINDER:   # MuJoCo: radius, half-length along local z
-            out.append(rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=pos,
+            out.append(rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=p,
                                       **kw))
         elif kind == G.mjGEOM_CAPSULE:
             # MuJoCo's capsule is centred on pos; Rerun's starts at its translation, along +z
-            zaxis = np.array([_quat_mat(q)[:, 2] for q in quat])
+            zaxis = np.array([_quat_mat(x)[:, 2] for x in q])
             out.append(rr.Capsules3D(lengths=2 * size[:, 1], radii=size[:, 0],
-                                     translations=pos - zaxis * size[:, 1:2], **kw))
+                                     translations=p - zaxis * size[:, 1:2], **kw))
         elif kind == G.mjGEOM_ELLIPSOID:   # a sphere is an ellipsoid of equal half sizes
             half = np.where((m.geom_type[gs] == G.mjGEOM_SPHERE)[:, None], size[:, :1], size)
-            out.append(rr.Ellipsoids3D(half_sizes=half, centers=pos, **kw))
+            out.append(rr.Ellipsoids3D(half_sizes=half, centers=p, **kw))
         # plane, height field, mesh, sdf: not drawn
     return out
 
@@ -231,7 +336,8 @@ def _body_primitives(m: mujoco.MjModel, geoms: list[int]) -> list:
 def _model_key(m: mujoco.MjModel) -> bytes:
     """What the static scene depends on (the twin rebuilds models per run, often identical)."""
     parts = (m.geom_type, m.geom_size, m.geom_pos, m.geom_quat, m.geom_rgba, m.geom_bodyid,
-             m.body_pos, m.body_quat, m.body_parentid, m.names)
+             m.body_pos, m.body_quat, m.body_parentid, m.body_jntnum, m.jnt_bodyid, m.jnt_axis,
+             m.jnt_pos, m.qpos0, m.names)
     return b"|".join(np.ascontiguousarray(a).tobytes() for a in parts)
 
 
@@ -239,34 +345,48 @@ _SCENES: dict[bytes, tuple] = {}   # model signature -> static scene
 
 
 def _build_static_scene(m: mujoco.MjModel) -> tuple:
-    """Static chunks: the view coordinates, and per body its geoms (and its transform if
-    the body does not move). One chunk per body: a chunk costs far more than its bytes."""
+    """Static chunks: the view coordinates on ``world``, and per rigid group one chunk with
+    all its geoms in the group's frame (a chunk costs far more than its bytes)."""
     kin = Kinematics(m, 1.0, 1.0)
-    geoms: dict[int, list[int]] = {}
-    for g in range(m.ngeom):
-        geoms.setdefault(int(m.geom_bodyid[g]), []).append(g)
-    chunks = [_static_chunk("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, *_body_primitives(
-        m, geoms.get(0, [])))]
-    for b in range(1, m.nbody):
-        archs = _body_primitives(m, geoms.get(b, []))
-        if b in kin.static:
-            p, q = kin.local[b]
-            archs.append(rr.Transform3D(translation=p, quaternion=_xyzw(q)))
+    chunks = [_static_chunk("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP)]
+    for g in kin.groups:
+        members = set(g.bodies)
+        geoms = [i for i in range(m.ngeom) if int(m.geom_bodyid[i]) in members]
+        if not geoms:
+            continue
+        poses = [kin.relative(g, kin.geom_xpos[i], kin.geom_xquat[i]) for i in geoms]
+        archs = _primitives(m, geoms, np.array([p for p, _ in poses]),
+                            np.array([q for _, q in poses]))
         if archs:
-            chunks.append(_static_chunk(kin.paths[b], *archs))
+            chunks.append(_static_chunk(g.path, *archs))
     return tuple(chunks)
 
 
-def static_scene(model: mujoco.MjModel) -> tuple:
+def static_scene(model: mujoco.MjModel, key: bytes | None = None) -> tuple:
     """The static scene of ``model``, built once per distinct geometry (the twin compiles a
-    fresh, usually identical, model for every run)."""
-    key = _model_key(model)
+    fresh, usually identical, model for every run). ``key``: ``_model_key(model)``."""
+    key = _model_key(model) if key is None else key
     scene = _SCENES.get(key)
     if scene is None:
         if len(_SCENES) >= 8:
             _SCENES.clear()
         scene = _SCENES[key] = _build_static_scene(model)
     return scene
+
+
+_KINEMATICS: dict[tuple, Kinematics] = {}
+
+
+def kinematics(model: mujoco.MjModel, i_b: float, i_wg: float,
+               key: bytes | None = None) -> Kinematics:
+    """``Kinematics(model, i_b, i_wg)``, cached per geometry and ratios."""
+    k = (_model_key(model) if key is None else key, float(i_b), float(i_wg))
+    kin = _KINEMATICS.get(k)
+    if kin is None:
+        if len(_KINEMATICS) >= 16:
+            _KINEMATICS.clear()
+        kin = _KINEMATICS[k] = Kinematics(model, i_b, i_wg)
+    return kin
 
 
 def _static_chunk(path: str, *archs):
@@ -319,6 +439,25 @@ def _summary(result) -> str:
     return "\n".join(lines) + "\n"
 
 
+def controller_plots(result) -> list[tuple[str, str, tuple]]:
+    """(entity, plot title, signal names) of the controller's signals, in order: the
+    ``CONTROLLER_PLOTS`` the controller has all the signals of (same length), then one per
+    remaining signal (``controller/<name>``, titled with its unit)."""
+    sig, units = result.signals, result.signal_units
+    out, used = [], set()
+    for path, title, names in CONTROLLER_PLOTS:
+        if (all(nm in sig for nm in names) and len({len(sig[nm]) for nm in names}) == 1
+                and path.rpartition("/")[2] not in sig):
+            us = ", ".join(units.get(nm, "-") for nm in names)
+            out.append((path, f"{title} ({us})", names))
+            used.update(names)
+    first = {nm: i for i, nm in enumerate(sig)}
+    out += [(f"controller/{nm}", f"{nm} ({units.get(nm, '-')})", (nm,)) for nm in sig
+            if nm not in used]
+    out.sort(key=lambda p: first[p[2][0]])
+    return out
+
+
 def blueprint(result):
     """The default layout: 3D scene and mode log | plant plots | controller state."""
     TS = rrb.TimeSeriesView
@@ -329,19 +468,20 @@ def blueprint(result):
         TS(name="Speed θ̇, θ̇_ref (rad/s)", origin="/signals", contents=["/signals/speed"]),
         TS(name="Torque τ_m, τ_lt (Nm)", origin="/signals",
            contents=["/signals/tau_m", "/signals/tau_load", "/controller/tau_cmd"]),
-        TS(name="Mesh loss power (W), mode", origin="/signals",
-           contents=["/signals/p_loss", "/signals/mode"]),
+        TS(name="Mesh loss power (W), mode", origin="/signals", contents=["/signals/mesh"]),
         name="Plant")
-    views = [TS(name=f"{n} ({result.signal_units.get(n, '-')})", origin="/controller",
-                contents=[f"/controller/{n}"]) for n in result.signals]
+    views = [TS(name=title, origin="/controller", contents=[f"/{path}"])
+             for path, title, _ in controller_plots(result)]
     side = rrb.Vertical(*views, name="Controller state") if views else \
         rrb.TextDocumentView(origin="/run/summary", name="Run")
     scene = rrb.Vertical(
         rrb.Spatial3DView(name="A-axis (MJCF geometry)", origin="/world"),
         rrb.TextLogView(name="Mesh mode changes", origin="/events"),
         row_shares=[4, 1], name="Scene")
+    # no TimePanel: sim_time is the recording's only timeline, so the viewer selects it (the
+    # panel's blueprint entity would be one more chunk in every file)
     return rrb.Blueprint(rrb.Horizontal(scene, plant, side, column_shares=[2, 2, 1.3]),
-                         rrb.TimePanel(timeline="sim_time"), collapse_panels=False)
+                         collapse_panels=False)
 
 
 def log_result(rec, result) -> None:
@@ -357,13 +497,14 @@ def log_result(rec, result) -> None:
     # 3D scene: the static part is cached per model; the moving bodies are columns
     model = getattr(result.plant, "model", None)
     if model is not None and n:
-        statics.extend(static_scene(model))
+        key = _model_key(model)
+        statics.extend(static_scene(model, key))
         der = result.derived or {}
-        kin = Kinematics(model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)))
+        kin = kinematics(model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)), key)
         theta = np.asarray(result.theta, dtype=float)
         ok = np.isfinite(theta)   # a diverged run's last row may not be
         body_idx = idx if ok.all() else _indexes(t[ok])
-        for path, pos, quat in kin.columns(theta[ok]):
+        for path, pos, quat in kin.columns(theta[ok]):   # one column set per moving group
             rec.send_columns(path, indexes=body_idx, columns=rr.Transform3D.columns(
                 translation=pos, quaternion=quat))
 
@@ -373,14 +514,10 @@ def log_result(rec, result) -> None:
         _send_series(rec, path, values[0] if len(values) == 1 else np.column_stack(values),
                      [nm for _, nm, _ in series], [c for _, _, c in series], hold, idx, statics)
 
-    # the mesh mode: piecewise constant, so only its changes (and the last row) are sent,
-    # drawn as steps; the same changes as text lines
+    # the mesh mode changes as text lines (the mode itself is a series of signals/mesh)
     if n:
         mode = np.asarray(result.mode)
         change = np.flatnonzero(np.r_[True, mode[1:] != mode[:-1]])
-        rows = change if change[-1] == n - 1 else np.r_[change, n - 1]
-        _send_series(rec, MODE_SERIES[0], mode[rows].astype(np.float64), [MODE_SERIES[1]],
-                     [MODE_SERIES[2]], True, _indexes(t[rows]), statics)
         rec.send_columns("events/mesh_mode", indexes=_indexes(t[change]),
                          columns=rr.TextLog.columns(
                              text=[f"mesh mode → {MODE_NAMES[k]} ({k})" for k in mode[change]],
@@ -393,19 +530,22 @@ def log_result(rec, result) -> None:
         if result.tau_cmd is not None and len(result.tau_cmd) == len(tc):
             _send_series(rec, TAU_CMD[0], result.tau_cmd, [TAU_CMD[1]], [TAU_CMD[2]], True,
                          cidx, statics)
-        for name, values in result.signals.items():
-            unit = result.signal_units.get(name, "")
-            _send_series(rec, f"controller/{name}", np.asarray(values)[:len(tc)],
-                         [f"{name} ({unit})" if unit else name], [CONTROLLER_COLOR], True,
-                         cidx, statics)
+        for path, _, names in controller_plots(result):
+            values = [np.asarray(result.signals[nm], dtype=np.float64)[:len(tc)] for nm in names]
+            labels = []
+            for nm in names:
+                unit = result.signal_units.get(nm, "")
+                labels.append(f"{nm} ({unit})" if unit else nm)
+            _send_series(rec, path, values[0] if len(values) == 1 else np.column_stack(values),
+                         labels, CONTROLLER_COLORS[:len(names)], True, cidx, statics)
     rec.send_chunks(statics)
 
 
 # ------------------------------------------------------------------- the blueprint, cached
 
 def _blueprint_key(result) -> tuple:
-    """What the blueprint depends on: the controller's signal names and units."""
-    return tuple((n, result.signal_units.get(n, "-")) for n in result.signals)
+    """What the blueprint depends on: the controller's plots (signal names and units)."""
+    return tuple(controller_plots(result))
 
 
 class _CachedBlueprint:
@@ -505,29 +645,15 @@ def write_rrd(result, path, *, recording_id=None) -> Path:
     opened in one viewer stay apart).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    rec = None
-    try:
+    with atomic_path(path) as tmp:
         rid = str(recording_id) if recording_id is not None else str(uuid.uuid4())
         rec = rr.RecordingStream(APP_ID, recording_id=rid)
-        _save_with_blueprint(rec, tmp, cached_blueprint(result))
-        name = getattr(result.scenario, "name", None)
-        if name:
-            rec.send_recording_name(str(name))
-        log_result(rec, result)
-        rec.disconnect()          # flushes, writes the footer, closes the file
-        rec = None
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if rec is not None:
-            rec.disconnect()      # close the temporary file before removing it
         try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+            _save_with_blueprint(rec, tmp, cached_blueprint(result))
+            name = getattr(result.scenario, "name", None)
+            if name:
+                rec.send_recording_name(str(name))
+            log_result(rec, result)
+        finally:
+            rec.disconnect()      # flushes, writes the footer, closes the file
     return path
