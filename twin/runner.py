@@ -131,9 +131,11 @@ def run(prep: Prepared, progress=None) -> Result:
     K = -(-N // nsub)
     t_rows = np.arange(N + 1) * dt
     t_ctrl = np.arange(K) * dtc
-    xd, xdd, xddd = sc.reference(t_ctrl)
+    # Python floats for the controller: arithmetic on numpy scalars is several times slower
+    xd, xdd, xddd = (a.tolist() for a in sc.reference(t_ctrl))
     cut = disturbance_profile(sc, t_rows)
     has_cut = bool(np.any(cut))
+    cutl = cut.tolist()
 
     m, d = plant.model, plant.data
     m.opt.timestep = dt
@@ -180,7 +182,7 @@ def run(prep: Prepared, progress=None) -> Result:
         ctrlv[im] = tau
         tb = ib * tau
         for _ in range(nsub if N - i >= nsub else N - i):
-            c = cut[i] if has_cut else 0.0
+            c = cutl[i] if has_cut else 0.0
             tlt = mgd * cth + c - visc * w
             if w == 0.0:
                 mode, sigma = start_mode(tb, tlt)
