@@ -44,8 +44,9 @@ class PlantParams:
     mesh: str = _f("-", "model.md: 'paper' keeps eq. 1 as printed, 'consistent' scales C "
                    "by 1/(C0·i_wg)", "paper", choices=("paper", "consistent"))
     load_inertia: bool = _f("-", "add the block's own inertia m·d² (the paper leaves it out)", False)
-    joint_limit: bool = _f("-", "A-axis range [-120°, +30°] as a MuJoCo joint limit (the paper's "
-                           "model has none; off by default, it costs ~30 % of a step)", False)
+    joint_limit: bool = _f("-", "A-axis range [-120°, +30°] (MJCF joint range) as a rigid end "
+                           "stop: the axis stops there (θ̇ := 0) and stays while pushed on it; "
+                           "off by default, the paper's model has none", False)
     J_w0: float | None = _f("kg m²", "Table 4", gt=0.0)
     J_b2: float | None = _f("kg m²", "Table 4", gt=0.0)
     J_m: float | None = _f("kg m²", "Table 4 / 1FT7105 datasheet", gt=0.0)

@@ -109,9 +109,10 @@ class Plant:
         if self.params.load_arm is not None and p["load_arm"] != base["load_arm"]:
             blk.pos = np.asarray(blk.pos) + self._arm_shift(base["load_arm"], p["load_arm"])
         spec.option.gravity = [0.0, 0.0, -p["gravity"]]
-        jnt = spec.joint(JOINT)
-        jnt.limited = (mujoco.mjtLimited.mjLIMITED_TRUE if self.params.joint_limit
-                       else mujoco.mjtLimited.mjLIMITED_FALSE)
+        # The A-axis range is enforced by the runner as a rigid end stop (an event like a
+        # stop of the mesh), not by MuJoCo's soft limit: that would act on the mode-scaled
+        # joint inertia and let the axis overshoot. The range stays in the model as data.
+        spec.joint(JOINT).limited = mujoco.mjtLimited.mjLIMITED_FALSE
         act = spec.actuator(MOTOR)
         tl = p["torque_limit"]
         if tl > 0:
@@ -151,12 +152,10 @@ class Plant:
         # Skip what contributes nothing here: no geom collides, the runner reads qpos/qvel
         # itself, and gravity on the A-axis parts is zero (their COMs lie on the axis, a model
         # test checks it; the block's weight goes through the mesh via the `load` actuator).
-        # Without the joint limit the model has no constraint at all.
+        # The model has no constraint at all (the range is the runner's end stop).
         off = mujoco.mjtDisableBit
         m.opt.disableflags |= int(off.mjDSBL_CONTACT) | int(off.mjDSBL_SENSOR) | \
-            int(off.mjDSBL_GRAVITY)
-        if not self.params.joint_limit:
-            m.opt.disableflags |= int(off.mjDSBL_CONSTRAINT)
+            int(off.mjDSBL_GRAVITY) | int(off.mjDSBL_CONSTRAINT)
         self.M = J_g + A / c0
         self._gains = self._mode_gains()
         self.mode = -1
@@ -219,10 +218,9 @@ class Plant:
 
     @property
     def joint_range(self) -> tuple[float, float]:
-        """A-axis range (rad) from the MJCF."""
-        j = _id(self.model, mujoco.mjtObj.mjOBJ_JOINT, JOINT)
-        lo, hi = self.model.jnt_range[j]
-        return float(lo), float(hi)
+        """A-axis range (rad) from the MJCF (read from the model as written: the compiled
+        plant has the limit switched off, and MuJoCo leaves an unused range unconverted)."""
+        return model_defaults(self.path)["joint_range"]
 
     def with_params(self, **changes) -> "Plant":
         return Plant(replace(self.params, **changes), self.path)

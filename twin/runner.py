@@ -152,6 +152,8 @@ def run(prep: Prepared, progress=None) -> Result:
     mgd, visc, ib = der.mgd, der.viscous, der.i_b
     lim = der.torque_limit if der.torque_limit is not None else math.inf
     step, set_mode, cos = mujoco.mj_step, plant.set_mode, math.cos
+    # the A-axis range as a rigid end stop (plant.joint_limit), else unbounded
+    lo, hi = plant.joint_range if sc.plant.joint_limit else (-math.inf, math.inf)
 
     # Python lists: a store is ~35 ns against ~170 ns into a numpy array.
     TH = [0.0] * (N + 1); W = [0.0] * (N + 1); MODE = [0] * (N + 1)
@@ -186,6 +188,8 @@ def run(prep: Prepared, progress=None) -> Result:
             tlt = mgd * cth + c - visc * w
             if w == 0.0:
                 mode, sigma = start_mode(tb, tlt)
+                if (sigma > 0 and th >= hi) or (sigma < 0 and th <= lo):
+                    mode = STUCK        # pushed against the end stop
             else:
                 sigma = 1.0 if w > 0.0 else -1.0
                 mode = FWD if (Jg * tb - A * tlt) * w > 0.0 else BACK
@@ -204,9 +208,9 @@ def run(prep: Prepared, progress=None) -> Result:
                 cth1 = cos(th1)
                 # An event inside the step (θ̇ through zero, or T_g through zero: the mesh
                 # changes between fwd and back) is redone exactly from the saved state.
-                if w1 * sigma <= 0.0 or \
+                if w1 * sigma <= 0.0 or not lo <= th1 <= hi or \
                         ((Jg * tb - A * (mgd * cth1 + c - visc * w1)) * w1 > 0.0) != (mode == FWD):
-                    _step_with_events(plant, th, w, i * dt, dt, tb, c)
+                    _step_with_events(plant, th, w, i * dt, dt, tb, c, lo, hi)
                     th1, w1 = qpos.item(qa), qvel.item(va)
                     cth1 = cos(th1)
                     cur = plant.mode
@@ -238,7 +242,9 @@ def run(prep: Prepared, progress=None) -> Result:
     MODE = np.asarray(MODE[:n + 1], dtype=np.int8)
     # the final row's mode from its own state, by the same rule as the loop
     if w == 0.0:
-        MODE[n] = start_mode(ib * TAU[n], TLT[n])[0]
+        MODE[n], sigma = start_mode(ib * TAU[n], TLT[n])
+        if (sigma > 0 and th >= hi) or (sigma < 0 and th <= lo):
+            MODE[n] = STUCK
     else:
         MODE[n] = FWD if (Jg * ib * TAU[n] - A * TLT[n]) * w > 0.0 else BACK
     t = t_rows[:n + 1]
@@ -258,12 +264,14 @@ def run(prep: Prepared, progress=None) -> Result:
         controller_params=prep.controller_params)
 
 
-def _step_with_events(plant, th0, w0, t0, dt, tb, cut):
+def _step_with_events(plant, th0, w0, t0, dt, tb, cut, lo=-math.inf, hi=math.inf):
     """Redo one physics step from (th0, w0) in sub-steps that end at its events.
 
-    Events: θ̇ reaching zero (a stop: θ̇ := 0, then the band rule) and the power-flow function
-    φ = J_g τ_b − A τ_lt changing sign while moving (fwd <-> back). Each is located by regula
-    falsi on the sub-step length (the functions are smooth and nearly linear over one step).
+    Events: θ̇ reaching zero (a stop: θ̇ := 0, then the band rule), θ reaching an end of the
+    range [lo, hi] (a rigid end stop: θ := the end, θ̇ := 0; pushed on, the axis stays), and
+    the power-flow function φ = J_g τ_b − A τ_lt changing sign while moving (fwd <-> back).
+    Each is located by regula falsi on the sub-step length (the functions are smooth and
+    nearly linear over one step); when several fall in one sub-step the earliest is taken.
     """
     m, d = plant.model, plant.data
     qpos, qvel, qa, va = d.qpos, d.qvel, plant.qadr, plant.dof
@@ -283,25 +291,25 @@ def _step_with_events(plant, th0, w0, t0, dt, tb, cut):
 
     def root(f_of_h, f0, f1, h1):
         """Regula falsi (Illinois) for f(h) = 0 on (0, h1), f0, f1 of opposite signs."""
-        lo, flo, hi, fhi = 0.0, f0, h1, f1
+        lo_, flo, hi_, fhi = 0.0, f0, h1, f1
         h, side = h1 * f0 / (f0 - f1), 0
         for _ in range(30):
             fh = f_of_h(h)
-            if fh == 0.0 or hi - lo <= 1e-15 * h1:
+            if fh == 0.0 or hi_ - lo_ <= 1e-15 * h1:
                 break
             if (fh > 0.0) == (flo > 0.0):
-                lo, flo = h, fh
+                lo_, flo = h, fh
                 if side == -1:
                     fhi *= 0.5
                 side = -1
             else:
-                hi, fhi = h, fh
+                hi_, fhi = h, fh
                 if side == 1:
                     flo *= 0.5
                 side = 1
             if abs(fh) <= 1e-14 * (abs(f0) + abs(f1)):
                 break
-            h = lo + (hi - lo) * flo / (flo - fhi)
+            h = lo_ + (hi_ - lo_) * flo / (flo - fhi)
         return h
 
     th, w, t, left = th0, w0, t0, dt
@@ -310,6 +318,8 @@ def _step_with_events(plant, th0, w0, t0, dt, tb, cut):
         for _ in range(8):   # a step holds at most a few events
             if w == 0.0:
                 mode, sigma = gear.start_mode(tb, mgd * math.cos(th) + cut)
+                if (sigma > 0 and th >= hi) or (sigma < 0 and th <= lo):
+                    mode = STUCK
             else:
                 sigma = 1.0 if w > 0.0 else -1.0
                 mode = forced if forced is not None else \
@@ -320,19 +330,31 @@ def _step_with_events(plant, th0, w0, t0, dt, tb, cut):
             if mode == STUCK:
                 qpos[qa], qvel[va] = th, 0.0
                 return
-            if w1 * sigma <= 0.0:               # stop inside: find θ̇(h) = 0
-                h = root(lambda h: trial(h)[1], w, w1, left)
-                th1, _ = trial(h)
-                qvel[va] = 0.0
-                th, w, t, left = th1, 0.0, t + h, left - h
-            elif ((phi(th1, w1) * w1 > 0.0) != (mode == FWD)):   # mesh switch inside
-                f0 = phi(th, w)
-                h = root(lambda h: phi(*trial(h)), f0, phi(th1, w1), left)
-                th1, w1 = trial(h)
-                forced = BACK if mode == FWD else FWD
-                th, w, t, left = th1, w1, t + h, left - h
-            else:
+            found = []   # (h, kind, limit) of each event inside the sub-step
+            if w1 * sigma <= 0.0:
+                found.append((root(lambda h: trial(h)[1], w, w1, left), "stop", None))
+            for end, out in ((hi, 1.0), (lo, -1.0)):
+                if (th1 - end) * out > 0.0:        # the sub-step ends beyond this end
+                    if (th - end) * out >= 0.0:    # already there, moving out: stop now
+                        found.append((0.0, "end", end))
+                    else:
+                        found.append((root(lambda h, e=end: trial(h)[0] - e, th - end,
+                                           th1 - end, left), "end", end))
+            if (phi(th1, w1) * w1 > 0.0) != (mode == FWD) and w1 * sigma > 0.0:
+                found.append((root(lambda h: phi(*trial(h)), phi(th, w), phi(th1, w1), left),
+                              "switch", None))
+            if not found:
                 return
+            h, kind, end = min(found)
+            th1, w1 = trial(h) if h > 0.0 else (th, w)
+            if kind == "stop":
+                w1 = 0.0
+            elif kind == "end":
+                th1, w1 = end, 0.0
+            else:
+                forced = BACK if mode == FWD else FWD
+            qpos[qa], qvel[va] = th1, w1
+            th, w, t, left = th1, w1, t + h, left - h
             if left <= 1e-12 * dt:
                 qpos[qa], qvel[va], d.time = th, w, t
                 return
