@@ -60,11 +60,11 @@ def check_writable(path: Path, what: str, source: str) -> None:
 def _user_controller(cls, spec: str, sc):
     """Build ``cls(nominal=..., dt=..., **[controller] parameters)``; ScenarioError if it fails."""
     from twin.plant import MODEL_XML, Plant
-    from twin.runner import _default_plant, nominal_plant
+    from twin.runner import default_plant, nominal_plant
     src = sc.source
     try:
         plant = Plant(sc.plant) if sc.controller.nominal == "plant" else \
-            _default_plant(str(MODEL_XML))
+            default_plant(str(MODEL_XML))
     except ValueError as e:
         raise ScenarioError("plant", str(e), src) from None
     try:

@@ -55,6 +55,17 @@ def spin_inertia(model: mujoco.MjModel, body_name: str,
     return float(a_principal @ (model.body_inertia[b] * a_principal))
 
 
+def axis_inertia(model: mujoco.MjModel, body_name: str) -> float:
+    """Moment of inertia (kg m²) of one A-axis-side body about the A-axis (the model's one
+    joint): its spin inertia about the joint axis expressed in the body's frame at qpos0.
+    Equal to its contribution to J_g when its centre of mass lies on the axis."""
+    b = _id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
+    d = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, d)
+    axis_world = d.xaxis[0] if model.njnt else np.array([0.0, 1.0, 0.0])
+    return spin_inertia(model, body_name, axis=d.xmat[b].reshape(3, 3).T @ axis_world)
+
+
 def gear_side_inertia(model: mujoco.MjModel) -> float:
     """J_g (kg m²): the joint-space inertia of ``a_axis`` as MuJoCo computes it.
 

@@ -18,7 +18,6 @@ the worm-gear friction. In ``stuck`` every gain is 0 and θ̇ = 0, so θ̈ = 0 e
 from __future__ import annotations
 
 import functools
-from dataclasses import replace
 from pathlib import Path
 
 import mujoco
@@ -59,7 +58,7 @@ def model_defaults(path: str = str(MODEL_XML)) -> dict:
     }
     for name, body in INERTIA_BODIES.items():
         vals[name] = (inertia.spin_inertia(m, body) if name in MOTOR_SIDE
-                      else _axis_inertia(m, body))
+                      else inertia.axis_inertia(m, body))
     return vals
 
 
@@ -68,21 +67,6 @@ def _id(m, kind, name) -> int:
     if i < 0:
         raise ModelError(f"the model has no {kind.name[6:].lower()} named {name!r}")
     return i
-
-
-def _axis_inertia(m: mujoco.MjModel, body: str) -> float:
-    """Inertia of one A-axis-side body about the A-axis (its COM lies on it)."""
-    b = _id(m, mujoco.mjtObj.mjOBJ_BODY, body)
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    axis = d.xaxis[0] if m.njnt else np.array([0.0, 1.0, 0.0])
-    rot = np.empty(9)
-    q = np.empty(4)
-    mujoco.mju_mulQuat(q, d.xquat[b], m.body_iquat[b])
-    mujoco.mju_quat2Mat(rot, q)
-    rot = rot.reshape(3, 3)
-    a_local = rot.T @ axis
-    return float(a_local @ (m.body_inertia[b] * a_local))
 
 
 class Plant:
@@ -221,6 +205,3 @@ class Plant:
         """A-axis range (rad) from the MJCF (read from the model as written: the compiled
         plant has the limit switched off, and MuJoCo leaves an unused range unconverted)."""
         return model_defaults(self.path)["joint_range"]
-
-    def with_params(self, **changes) -> "Plant":
-        return Plant(replace(self.params, **changes), self.path)

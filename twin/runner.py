@@ -41,7 +41,7 @@ def nominal_plant(plant: Plant):
 
 
 @functools.lru_cache(maxsize=4)
-def _default_plant(path: str) -> Plant:
+def default_plant(path: str) -> Plant:
     return Plant(PlantParams(), path)
 
 
@@ -76,7 +76,7 @@ def prepare(scenario, controller=None) -> Prepared:
     if controller is None:
         import controllers
         nominal = nominal_plant(plant if sc.controller.nominal == "plant"
-                                else _default_plant(plant.path))
+                                else default_plant(plant.path))
         try:
             controller = controllers.make(sc.controller.kind, dict(sc.controller.params),
                                           nominal=nominal, dt=sc.sim.dt_control)
