@@ -83,7 +83,7 @@ def test_J_s_override_raises_J_g_by_exactly_1_32():
 
 def test_J_s_override_is_the_compiled_spindle_box_inertia():
     p = Plant(PlantParams(J_s=7.92))
-    assert inertia.spin_inertia(p.model, "spindle_box", axis=(0, 1, 0)) == pytest.approx(7.92,
+    assert inertia.spin_inertia(p.full_model, "spindle_box", axis=(0, 1, 0)) == pytest.approx(7.92,
                                                                                           rel=1e-12)
     assert p.derived.J_g == pytest.approx(J_G0 + 1.32, rel=1e-12)
 
@@ -121,10 +121,10 @@ def _gravity_torque_of_block(model, theta: float, mass: float) -> float:
 @pytest.mark.parametrize("arm", [0.5, 0.4, 0.65])
 def test_load_arm_override_moves_block_so_gravity_gives_m_g_d_cos_theta(arm):
     p = Plant(PlantParams(load_arm=arm))
-    assert inertia.load_arm(p.model) == pytest.approx(arm, abs=1e-12)
+    assert inertia.load_arm(p.full_model) == pytest.approx(arm, abs=1e-12)
     assert p.derived.load_arm == pytest.approx(arm)
     for theta in (0.0, 0.3, -1.2, 0.5):
-        assert _gravity_torque_of_block(p.model, theta, M_BLOCK) == pytest.approx(
+        assert _gravity_torque_of_block(p.full_model, theta, M_BLOCK) == pytest.approx(
             M_BLOCK * G * arm * math.cos(theta), rel=1e-9, abs=1e-9)
 
 
@@ -262,3 +262,25 @@ def test_no_warning_for_self_locking_or_consistent_mesh():
         Plant(PlantParams())
         Plant(PlantParams(mu=0.01, mesh="consistent"))
         Plant(PlantParams(mu=0.0, mesh="consistent"))
+
+
+def test_the_stepped_model_is_the_full_model_with_static_bodies_fused():
+    """The runner steps a fusestatic compile of the same MJCF: same joint, same inertia about
+    it, same load torque; only the body count differs."""
+    p = Plant(PlantParams())
+    full, fused = p.full_model, p.model
+    assert fused.nbody < full.nbody and fused.nv == full.nv == 1
+    for theta in (-1.2, 0.0, 0.4):
+        d = mujoco.MjData(fused)
+        d.qpos[0] = theta
+        p.set_mode(1)                                   # fwd gains
+        mujoco.mj_forward(fused, d)
+        M = np.zeros((1, 1))
+        mujoco.mj_fullM(fused, d, M)
+        assert M[0, 0] == pytest.approx(p.derived.J_g + fused.dof_armature[0], rel=1e-12)
+        # the load actuator alone: m g d cos θ times the fwd load gain
+        k_l = p.M * p.gear.C1 / (p.gear.A + p.gear.C1 * p.gear.J_g)
+        d.ctrl[:] = 0.0
+        mujoco.mj_forward(fused, d)
+        assert d.qfrc_actuator[0] == pytest.approx(
+            k_l * 20.0 * 9.80665 * 0.5 * math.cos(theta), rel=1e-9, abs=1e-9)

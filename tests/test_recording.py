@@ -404,7 +404,7 @@ def _drawn_geoms(rec):
 
 
 def test_every_geom_is_drawn_once_with_its_colour_in_its_group(fsmc_run, rec):
-    m = fsmc_run[0].plant.model
+    m = fsmc_run[0].plant.full_model
     group = _group_of(m)
     seen = _drawn_geoms(rec)
     for g in range(m.ngeom):
@@ -486,7 +486,7 @@ def test_every_geom_is_where_mujoco_puts_it(fsmc_run, rec):
     and compare with the geom's world pose at the recorded θ (mj_kinematics; for the motor
     side its spin about its shaft by the ratio)."""
     result = fsmc_run[0]
-    m = result.plant.model
+    m = result.plant.full_model
     seen = _drawn_geoms(rec)
     rows = np.linspace(0, len(result.t) - 1, 6).astype(int)
     tfs = {e: _tf_at(rec, e, rows, _ns(result.t)) for e in GROUPS}
@@ -503,7 +503,7 @@ def test_member_bodies_follow_their_group_with_a_fixed_offset(fsmc_run, rec):
     """For every body: group transform × a fixed offset = its world pose at the recorded θ
     (the offset taken at the first row and then held for all others)."""
     result = fsmc_run[0]
-    m = result.plant.model
+    m = result.plant.full_model
     group = _group_of(m)
     rows = np.linspace(0, len(result.t) - 1, 9).astype(int)
     tfs = {e: _tf_at(rec, e, rows, _ns(result.t)) for e in GROUPS}
@@ -533,7 +533,7 @@ def test_a_axis_turns_by_theta_about_plus_y(fsmc_run, rec):
 @pytest.mark.parametrize("entity", sorted(SHAFT))
 def test_motor_shafts_spin_about_world_x_by_the_ratio(fsmc_run, rec, entity):
     result = fsmc_run[0]
-    m = result.plant.model
+    m = result.plant.full_model
     body, ratio = SHAFT[entity]
     assert result.derived["i_wg"] * (result.derived["i_b"] if ratio == 180 else 1) == ratio
     b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)

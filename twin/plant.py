@@ -105,6 +105,14 @@ class Plant:
         else:
             act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
         try:
+            # The model as written: every part its own body. The twin reads the inertias from
+            # it, and recordings draw it.
+            self.full_model = spec.compile()
+            # The model that is stepped: the same MJCF with MuJoCo's fusestatic, which merges
+            # every body without a joint into its parent (the motor side and the frame into the
+            # world, the A-axis parts into the gear; their inertias combine exactly). 3 bodies
+            # instead of 17: a third less per RK4 step, the same dynamics (tested).
+            spec.compiler.fusestatic = True
             self.model = spec.compile()
         except ValueError as e:  # mujoco reports compile errors as ValueError
             raise ModelError(f"{self.path}: {e}") from e
@@ -120,8 +128,8 @@ class Plant:
         if m.nv != 1:
             raise ModelError(f"the A-axis model must have exactly one DOF, it has {m.nv}")
 
-        J_w = inertia.worm_side_inertia(m, p["i_b"])
-        J_g = self._joint_inertia() if keep else inertia.gear_side_inertia(m)
+        J_w = inertia.worm_side_inertia(self.full_model, p["i_b"])
+        J_g = self._joint_inertia() if keep else inertia.gear_side_inertia(self.full_model)
         c1, c2, c0 = mesh_coefficients(p["alpha_deg"], p["lambda_deg"], p["r_w"], p["r_g"],
                                        p["mu"], self.params.mesh, p["i_wg"])
         A = J_w * p["i_wg"]
@@ -161,15 +169,14 @@ class Plant:
         return R.T @ (r_perp * (d_new / d_old - 1.0))
 
     def _joint_inertia(self) -> float:
-        """Joint-space inertia of the A-axis with no armature (MuJoCo's mass matrix)."""
-        m, d = self.model, mujoco.MjData(self.model)
-        arm = m.dof_armature[self.dof]
-        m.dof_armature[self.dof] = 0.0
+        """Joint-space inertia of the A-axis, block included (MuJoCo's mass matrix of the
+        model as written, which has no armature)."""
+        m = self.full_model
+        d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         full = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, d, full)
-        m.dof_armature[self.dof] = arm
-        return float(full[self.dof, self.dof])
+        return float(full[0, 0])
 
     def _mode_gains(self) -> dict[int, tuple[float, float, float, float]]:
         g, v = self.gear, self.values

@@ -4,7 +4,7 @@ Layout (docs/recording.md is the user's guide):
 
 * ``world``: the view coordinates (z up). The scene is drawn as four rigid groups, each one
   entity directly under ``world`` holding the geoms of all its bodies (transformed once,
-  from the compiled model ``result.plant.model`` at qpos0, into the group's frame; static,
+  from the compiled model as written (``result.plant.full_model``) at qpos0, into the group's frame; static,
   one batch per primitive kind, one instance per geom labelled with its name, the geom's
   colour; planes, height fields and meshes are skipped) and the group's world transform:
 
@@ -495,7 +495,7 @@ def log_result(rec, result) -> None:
         "run/summary", rr.TextDocument(_summary(result), media_type="text/markdown")))
 
     # 3D scene: the static part is cached per model; the moving bodies are columns
-    model = getattr(result.plant, "model", None)
+    model = getattr(result.plant, "full_model", None)
     if model is not None and n:
         key = _model_key(model)
         statics.extend(static_scene(model, key))
