@@ -67,17 +67,18 @@ def project_ball_floor(v: np.ndarray, radius: float, floor: float) -> np.ndarray
         v[:] = z
         return v
     n = v.size
-    y = np.sort(v)[::-1]            # descending
+    y = np.sort(v)[::-1].tolist()   # descending, as Python floats (the loop is scalar)
+    y.append(-math.inf)
     head = 0.0                      # Σ y_i² over the k largest entries
     alpha = 1.0
+    r2, f2 = radius * radius, floor * floor
     for k in range(1, n + 1):
-        yk = float(y[k - 1])
+        yk = y[k - 1]
         if yk <= 0.0:               # entries <= 0 stay on the floor for every α > 0
             break
         head += yk * yk
-        alpha = math.sqrt(max(radius * radius - (n - k) * floor * floor, 0.0) / head)
-        nxt = float(y[k]) if k < n else -math.inf
-        if alpha * yk > floor and alpha * nxt <= floor:
+        alpha = math.sqrt(max(r2 - (n - k) * f2, 0.0) / head)
+        if alpha * yk > floor and alpha * y[k] <= floor:
             break
     z = np.maximum(alpha * v, floor)
     r2 = radius * radius
