@@ -242,8 +242,11 @@ def test_theta_and_tau_m_series_equal_the_run_exactly(fsmc_run, rec):
         np.testing.assert_array_equal(v, getattr(result, attr))
         np.testing.assert_array_equal(v, _csv_column(csv_path, attr))   # written file
         np.testing.assert_array_equal(t, _ns(result.t))
-    _, v = rec.temporal("signals/position", "Scalars:scalars")     # θ and θ_ref together
-    np.testing.assert_array_equal(v, np.column_stack([result.theta, result.theta_ref]))
+    _, v = rec.temporal("signals/position", "Scalars:scalars")     # θ, θ_ref, θ_meas together
+    np.testing.assert_array_equal(
+        v, np.column_stack([result.theta, result.theta_ref, result.theta_meas]))
+    _, v = rec.temporal("signals/torque", "Scalars:scalars")       # τ_m and τ_lt together
+    np.testing.assert_array_equal(v, np.column_stack([result.tau_m, result.tau_load]))
 
 
 def test_every_plant_series_is_there_with_a_named_unit_label(fsmc_run, rec):
@@ -283,7 +286,7 @@ def _controller_entities(rec):
     SeriesLines names."""
     out = {}
     for entity in rec.chunks:
-        if entity.startswith("controller/") and entity != "controller/tau_cmd":
+        if entity.startswith("controller/"):
             for k, label in enumerate(rec.static(entity)["SeriesLines:names"].to_pylist()[0]):
                 assert label not in out
                 out[label] = (entity, k)
@@ -297,7 +300,7 @@ def test_controller_signals_are_at_the_control_instants(fsmc_run, rec):
     assert set(result.signals) == {"s", "f_hat", "g_hat", "theta_p1", "theta_p2", "u"}
     n_sub = result.scenario.sim.n_sub
     where = _controller_entities(rec)
-    assert len(where) == len(result.signals)
+    assert len(where) == len(result.signals) + 1          # and τ_cmd
     for name, values in result.signals.items():
         entity, k = where[f"{name} ({result.signal_units[name]})"]
         t, v = rec.temporal(entity, "Scalars:scalars")
@@ -305,41 +308,63 @@ def test_controller_signals_are_at_the_control_instants(fsmc_run, rec):
         np.testing.assert_array_equal(t, _ns(result.t_control))
         # control instant k is physics step k·n_sub
         np.testing.assert_array_equal(t, _ns(result.t[np.arange(len(values)) * n_sub]))
-    assert where["f_hat (rad/s²)"][0] == where["g_hat (1/(kg m²))"][0] == "controller/estimates"
+    assert (where["s (rad/s)"][0] == where["f_hat (rad/s²)"][0]
+            == where["g_hat (1/(kg m²))"][0] == "controller/estimates")
     assert where["theta_p1 (1/s)"][0] == where["theta_p2 (1/s²)"][0] == "controller/pi_gains"
-    assert where["s (rad/s)"][0] == "controller/s" and where["u (Nm)"][0] == "controller/u"
-    _, v = rec.temporal("controller/tau_cmd", "Scalars:scalars")
+    # the output before saturation and the signal in Nm share one entity and plot
+    assert where[recording.TAU_CMD_LABEL] == ("controller/output", 0)
+    assert where["u (Nm)"] == ("controller/output", 1)
+    t, v = rec.temporal("controller/output", "Scalars:scalars")
     np.testing.assert_array_equal(v[:, 0], result.tau_cmd)
+    np.testing.assert_array_equal(t, _ns(result.t_control))
     # one plot per controller entity, each titled with its units
     titles = _blueprint_chunks(fsmc_run[1])[1]       # str() of each one-element list
     plots = recording.controller_plots(result)
     assert sorted(p for p, _, _ in plots) == sorted(set(e for e, _ in where.values()))
     for path, title, names in plots:
-        assert str([title]) in titles and all(result.signal_units[n] in title for n in names)
-    assert sum(t.startswith(("['Fuzzy", "['Adaptive", "['s (", "['u (")) for t in titles) == 4
+        assert str([title]) in titles
+        assert all(result.signal_units.get(n, "Nm") in title for n in names)
+    assert sum(t.startswith(("['Controller output", "['Sliding", "['Adaptive"))
+               for t in titles) == 3
 
 
-def test_mesh_mode_changes_are_logged_as_text(fsmc_run, rec):
+def test_the_file_holds_the_asked_entities_and_a_lean_blueprint(fsmc_run, rec):
+    """Only the data asked for (the mesh mode is a series, not also a text log), and a
+    default blueprint of the 3D view beside the plant's and the controller's plots, each
+    time-series view showing exactly one entity."""
     result = fsmc_run[0]
-    ch = [c for c in rec.chunks["events/mesh_mode"] if not c.is_static]
-    rb = ch[0].to_record_batch()
-    texts = [x[0] for x in rb.column(rb.schema.names.index("TextLog:text")).to_pylist()]
-    times = rb.column(rb.schema.names.index("sim_time")).to_numpy().astype("int64")
-    mode = result.mode
-    changes = [0] + [i for i in range(1, len(mode)) if mode[i] != mode[i - 1]]
-    np.testing.assert_array_equal(times, _ns(result.t[changes]))
-    names = ("stuck", "fwd", "back")
-    assert texts == [f"mesh mode → {names[mode[i]]} ({mode[i]})" for i in changes]
+    plant = [p for p, _, _ in recording.PLANT_SERIES]
+    ctrl = [p for p, _, _ in recording.controller_plots(result)]
+    assert sorted(e for e in rec.chunks if not e.startswith(("world", "__properties"))) == \
+        sorted(plant + ctrl)
+    reader = RrdReader(fsmc_run[1])
+    (store,) = reader.blueprints()
+    classes, queries = [], []
+    for ch in reader.stream(store=store):
+        rb = ch.to_record_batch()
+        names = rb.schema.names
+        if "ViewBlueprint:class_identifier" in names:
+            classes += [x for x in rb.column(names.index("ViewBlueprint:class_identifier"))
+                        .to_pylist()]
+        if "ViewContents:query" in names:
+            queries += rb.column(names.index("ViewContents:query")).to_pylist()
+    assert sorted(map(str, classes)) == sorted(map(str, [["3D"]] + [["TimeSeries"]] *
+                                                   (len(plant) + len(ctrl))))
+    assert len(queries) == len(classes)
 
 
 def test_pid_signals_are_recorded(tmp_path):
     result = _run(STEP_PID)
     rec = Recording(recording.write_rrd(result, tmp_path / "pid.rrd"))
+    where = _controller_entities(rec)
     for name in ("p", "i", "d", "integral"):
-        _, v = rec.temporal(f"controller/{name}", "Scalars:scalars")
-        np.testing.assert_array_equal(v[:, 0], result.signals[name])
-        assert rec.static(f"controller/{name}")["SeriesLines:names"].to_pylist() == [
-            [f"{name} ({result.signal_units[name]})"]]
+        label = f"{name} ({result.signal_units[name]})"
+        entity, k = where[label]
+        assert entity == ("controller/integral" if name == "integral" else "controller/output")
+        _, v = rec.temporal(entity, "Scalars:scalars")
+        np.testing.assert_array_equal(v[:, k], result.signals[name])
+    assert rec.static("controller/output")["SeriesLines:names"].to_pylist() == [
+        [recording.TAU_CMD_LABEL] + [f"{n} (Nm)" for n in ("p", "i", "d")]]
 
 
 def test_open_loop_run_without_controller_signals_records(tmp_path):
@@ -348,7 +373,9 @@ def test_open_loop_run_without_controller_signals_records(tmp_path):
     assert result.signals == {}
     path = recording.write_rrd(result, tmp_path / "ol.rrd")
     rec = Recording(path)
-    assert not [e for e in rec.chunks if e.startswith("controller/") and e != "controller/tau_cmd"]
+    assert [e for e in rec.chunks if e.startswith("controller/")] == ["controller/output"]
+    assert rec.static("controller/output")["SeriesLines:names"].to_pylist() == [
+        [recording.TAU_CMD_LABEL]]
     _, v = _series(rec, "theta")
     np.testing.assert_array_equal(v, result.theta)
 
@@ -587,7 +614,7 @@ def test_cli_run_writes_the_recording(tmp_path):
     assert code in (0, 4)        # [expect] bounds are for the full run
     rec = Recording(rrd)
     t, v = rec.temporal("signals/position", "Scalars:scalars")
-    assert v.shape == (601, 2) and math.isclose(t[-1], 3e9)
+    assert v.shape == (601, 3) and math.isclose(t[-1], 3e9)
     assert sorted(p.name for p in rrd.parent.iterdir()) == ["run.rrd"]
 
 

@@ -26,13 +26,15 @@ Layout (docs/recording.md is the user's guide):
   quaternion columns), computed here in closed form from θ, vectorised over all rows.
   Per-group rather than per-body or per-geom entities: every chunk costs ~0.1-0.2 ms to
   send, encode and index whatever its size, and the scene is sent with every recording.
-* ``signals/...``: the plant at the physics rate; series drawn alike and plotted together
-  share one entity as a multi-series Scalars column (``signals/position`` holds θ and θ_ref,
-  ``signals/speed`` θ̇ and θ̇_ref, ``signals/mesh`` P_loss and the mesh mode, one column
-  each, named in its SeriesLines); ``controller/...``: the controller's output before
-  saturation and its internal signals at the control instants, likewise grouped where
-  they share a plot (``CONTROLLER_PLOTS``: FSMC's f̂, ĝ and θ_p1, θ_p2);
-  ``events/mesh_mode``: a text line at every change of the mesh mode; ``run/summary``.
+* ``signals/...``: the plant at the physics rate, one entity per plot, series drawn alike
+  and plotted together sharing it as a multi-series Scalars column (``PLANT_SERIES``:
+  ``signals/position`` θ, θ_ref, θ_meas; ``signals/error`` e; ``signals/speed`` θ̇, θ̇_ref;
+  ``signals/torque`` τ_m, τ_lt; ``signals/mesh`` P_loss and the mesh mode; one column each,
+  named with its unit in its SeriesLines); ``controller/...``: at the control instants, one
+  entity per plot (``controller_plots``): ``controller/output`` τ_cmd (before saturation)
+  with every controller signal in Nm, FSMC's s, f̂, ĝ and θ_p1, θ_p2 pairwise grouped
+  (``CONTROLLER_PLOTS``), every other signal ``controller/<name>``. No text log or summary
+  document: each would be one more chunk (the mode is a series of ``signals/mesh``).
 
 Time: one timeline, ``sim_time`` (a duration, the simulated time in exact integer ns; the
 physics step k is at k·dt, control instant k at step k·n_sub). Everything time-varying is
@@ -41,8 +43,9 @@ viewer is started) to a temporary name beside the target and renamed into place.
 
 Cost (the issue: recording a 10 s run must add < 20 % to its wall time). Nearly all of it
 is per chunk (~0.1 ms each to send, encode and index in the footer, whatever its size), so
-the layout keeps the chunk count low: one entity per rigid group, grouped series, one
-timeline, no time-panel entity in the blueprint.
+the layout keeps the chunk count low: one entity per rigid group, one entity per plot, one
+timeline, and a blueprint of the 3D view and one view per plot entity only (no text views,
+no time-panel entity).
 What depends only on the model or on the controller's signal names is built once per
 process: the static scene chunks, the series styles, and the default blueprint, whose
 chunks are replayed into each file through rerun's (private) bindings, falling back to the
@@ -63,7 +66,6 @@ import rerun.blueprint as rrb
 from rerun.chunk import Chunk, RrdReader
 
 from twin.io import atomic_path
-from twin.wormgear import MODE_NAMES
 
 APP_ID = "a_axis"
 JOINT = "a_axis"
@@ -78,32 +80,37 @@ SHAFTS = (("world/worm_shaft", "i_wg", ("worm", "big_pulley")),
 
 # entity, zero-order hold, and per series: Result attribute, series name (with unit), colour.
 # Series drawn alike and plotted together share one entity (one chunk instead of several:
-# every chunk costs far more to send and encode than its bytes).
+# every chunk costs far more to send and encode than its bytes); one entity, one plot.
 PLANT_SERIES = (
     ("signals/position", False, (("theta", "θ (rad)", (31, 119, 180)),
-                                 ("theta_ref", "θ_ref = x_d (rad)", (255, 127, 14)))),
-    ("signals/theta_meas", True, (("theta_meas", "θ measured, encoder (rad)", (148, 103, 189)),)),
+                                 ("theta_ref", "θ_ref = x_d (rad)", (255, 127, 14)),
+                                 ("theta_meas", "θ measured, encoder (rad)", (148, 103, 189)))),
     ("signals/error", False, (("error", "e = θ − x_d (rad)", (214, 39, 40)),)),
     ("signals/speed", False, (("theta_dot", "θ̇ (rad/s)", (31, 119, 180)),
                               ("theta_ref_dot", "θ̇_ref = ẋ_d (rad/s)", (255, 127, 14)))),
-    ("signals/tau_m", True, (("tau_m", "τ_m motor torque (Nm)", (44, 160, 44)),)),
-    ("signals/tau_load", False, (("tau_load", "τ_lt load torque on the gear (Nm)",
-                                  (140, 86, 75)),)),
+    ("signals/torque", True, (("tau_m", "τ_m motor torque (Nm)", (44, 160, 44)),
+                              ("tau_load", "τ_lt load torque on the gear (Nm)", (140, 86, 75)))),
     ("signals/mesh", True, (("p_loss", "P_loss mesh loss power (W)", (227, 119, 194)),
                             ("mode", "mesh mode (0 stuck, 1 fwd, 2 back)", (127, 127, 127)))),
 )
-TAU_CMD = ("controller/tau_cmd", "τ_cmd controller output before saturation (Nm)",
-           (188, 189, 34))
-CONTROLLER_COLOR = (23, 190, 207)
-# controller signals drawn in one plot (and so sent as one multi-series entity) when the
-# controller has all of them: entity, plot title, signal names; every other signal gets its
-# own entity controller/<name> and plot
+PLANT_PLOTS = {"signals/position": "Position θ, θ_ref, θ_meas (rad)",
+               "signals/error": "Tracking error e (rad)",
+               "signals/speed": "Speed θ̇, θ̇_ref (rad/s)",
+               "signals/torque": "Torque τ_m, τ_lt (Nm)",
+               "signals/mesh": "Mesh loss power (W), mode"}
+# the controller, at the control instants: its output before saturation and every internal
+# signal in Nm share ``OUTPUT`` (one plot); then the ``CONTROLLER_PLOTS`` the controller has
+# all the signals of (entity, plot title, signal names); every other signal gets its own
+# entity controller/<name> and plot
+OUTPUT = "controller/output"
+TAU_CMD_LABEL = "τ_cmd controller output before saturation (Nm)"
 CONTROLLER_PLOTS = (
-    ("controller/estimates", "Fuzzy estimates f̂, ĝ", ("f_hat", "g_hat")),
+    ("controller/estimates", "Sliding variable s, fuzzy estimates f̂, ĝ",
+     ("s", "f_hat", "g_hat")),
     ("controller/pi_gains", "Adaptive PI gains θ_p1, θ_p2", ("theta_p1", "theta_p2")),
 )
-CONTROLLER_COLORS = (CONTROLLER_COLOR, (214, 39, 40))
-MODE_LEVELS = ("WARN", "INFO", "DEBUG")   # stuck, fwd, back: a stop stands out in the log
+CONTROLLER_COLORS = ((188, 189, 34), (23, 190, 207), (214, 39, 40), (148, 103, 189),
+                     (140, 86, 75))
 
 
 # --------------------------------------------------------------------------- quaternions
@@ -423,65 +430,55 @@ def _send_series(rec, path, values, names, colors, hold, idx, statics: list) -> 
                      columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
 
 
-def _summary(result) -> str:
-    sc = result.scenario
-    ctrl = getattr(getattr(sc, "controller", None), "kind", "?")
-    lines = [f"# {getattr(sc, 'name', 'run')}", "", getattr(sc, "description", "") or "", "",
-             f"- status: **{result.status}**" + (f" ({result.message})" if result.message else ""),
-             f"- simulated {result.duration:g} s in {result.wall_time_s:.3f} s wall time",
-             f"- controller: `{ctrl}`",
-             "- motor side sign: positive θ turns the worm (i_wg·θ) and the motor "
-             "(i_b·i_wg·θ) positively about their local z (world +x)"]
-    if result.derived:
-        lines += ["", "| derived | value |", "|---|---|"]
-        lines += [f"| {k} | {v:.6g} |" if isinstance(v, float) else f"| {k} | {v} |"
-                  for k, v in result.derived.items()]
-    return "\n".join(lines) + "\n"
+def _label(result, name: str) -> str:
+    unit = result.signal_units.get(name, "")
+    return f"{name} ({unit})" if unit else name
 
 
 def controller_plots(result) -> list[tuple[str, str, tuple]]:
-    """(entity, plot title, signal names) of the controller's signals, in order: the
-    ``CONTROLLER_PLOTS`` the controller has all the signals of (same length), then one per
-    remaining signal (``controller/<name>``, titled with its unit)."""
+    """(entity, plot title, signal names) of the controller's series at the control instants,
+    one entity and plot each, in order: ``OUTPUT`` (``"tau_cmd"``, the output before
+    saturation, if the run has it, and every signal in Nm), the ``CONTROLLER_PLOTS`` the
+    controller has all the signals of, then one per remaining signal (``controller/<name>``).
+    Titles carry the units."""
     sig, units = result.signals, result.signal_units
+    n = len(result.t_control)
+    sig = {nm: v for nm, v in sig.items() if len(v) >= n}
     out, used = [], set()
+    nm_out = [nm for nm in sig if units.get(nm) == "Nm"]
+    has_cmd = result.tau_cmd is not None and n and len(result.tau_cmd) == n
+    if has_cmd or nm_out:
+        names = (("tau_cmd",) if has_cmd else ()) + tuple(nm_out)
+        title = ", ".join((["τ_cmd"] if has_cmd else []) + nm_out)
+        out.append((OUTPUT, f"Controller output {title} (Nm)", names))
+        used.update(nm_out)
     for path, title, names in CONTROLLER_PLOTS:
-        if (all(nm in sig for nm in names) and len({len(sig[nm]) for nm in names}) == 1
+        if (all(nm in sig and nm not in used for nm in names)
                 and path.rpartition("/")[2] not in sig):
             us = ", ".join(units.get(nm, "-") for nm in names)
             out.append((path, f"{title} ({us})", names))
             used.update(names)
-    first = {nm: i for i, nm in enumerate(sig)}
     out += [(f"controller/{nm}", f"{nm} ({units.get(nm, '-')})", (nm,)) for nm in sig
             if nm not in used]
-    out.sort(key=lambda p: first[p[2][0]])
     return out
 
 
 def blueprint(result):
-    """The default layout: 3D scene and mode log | plant plots | controller state."""
+    """The default layout: the 3D scene | the plant's plots (position, tracking error, speed,
+    torque, mesh) | the controller's state. Nothing else: every view is two chunks and every
+    container one in each file."""
     TS = rrb.TimeSeriesView
-    plant = rrb.Vertical(
-        TS(name="Position θ, θ_ref (rad)", origin="/signals",
-           contents=["/signals/position", "/signals/theta_meas"]),
-        TS(name="Tracking error e (rad)", origin="/signals", contents=["/signals/error"]),
-        TS(name="Speed θ̇, θ̇_ref (rad/s)", origin="/signals", contents=["/signals/speed"]),
-        TS(name="Torque τ_m, τ_lt (Nm)", origin="/signals",
-           contents=["/signals/tau_m", "/signals/tau_load", "/controller/tau_cmd"]),
-        TS(name="Mesh loss power (W), mode", origin="/signals", contents=["/signals/mesh"]),
-        name="Plant")
-    views = [TS(name=title, origin="/controller", contents=[f"/{path}"])
-             for path, title, _ in controller_plots(result)]
-    side = rrb.Vertical(*views, name="Controller state") if views else \
-        rrb.TextDocumentView(origin="/run/summary", name="Run")
-    scene = rrb.Vertical(
-        rrb.Spatial3DView(name="A-axis (MJCF geometry)", origin="/world"),
-        rrb.TextLogView(name="Mesh mode changes", origin="/events"),
-        row_shares=[4, 1], name="Scene")
+    plant = rrb.Vertical(*[TS(name=title, origin=f"/{path}")
+                           for path, title in PLANT_PLOTS.items()], name="Plant")
+    views = [TS(name=title, origin=f"/{path}") for path, title, _ in controller_plots(result)]
+    cols = [rrb.Spatial3DView(name="A-axis (MJCF geometry)", origin="/world"), plant]
+    shares = [2, 2]
+    if views:
+        cols.append(rrb.Vertical(*views, name="Controller state"))
+        shares.append(1.3)
     # no TimePanel: sim_time is the recording's only timeline, so the viewer selects it (the
     # panel's blueprint entity would be one more chunk in every file)
-    return rrb.Blueprint(rrb.Horizontal(scene, plant, side, column_shares=[2, 2, 1.3]),
-                         collapse_panels=False)
+    return rrb.Blueprint(rrb.Horizontal(*cols, column_shares=shares), collapse_panels=False)
 
 
 def log_result(rec, result) -> None:
@@ -491,8 +488,6 @@ def log_result(rec, result) -> None:
     t = np.asarray(result.t, dtype=float)
     idx = _indexes(t)
     statics = []     # static chunks, sent together at the end
-    statics.append(_static_chunk(
-        "run/summary", rr.TextDocument(_summary(result), media_type="text/markdown")))
 
     # 3D scene: the static part is cached per model; the moving bodies are columns
     model = getattr(result.plant, "full_model", None)
@@ -514,30 +509,22 @@ def log_result(rec, result) -> None:
         _send_series(rec, path, values[0] if len(values) == 1 else np.column_stack(values),
                      [nm for _, nm, _ in series], [c for _, _, c in series], hold, idx, statics)
 
-    # the mesh mode changes as text lines (the mode itself is a series of signals/mesh)
-    if n:
-        mode = np.asarray(result.mode)
-        change = np.flatnonzero(np.r_[True, mode[1:] != mode[:-1]])
-        rec.send_columns("events/mesh_mode", indexes=_indexes(t[change]),
-                         columns=rr.TextLog.columns(
-                             text=[f"mesh mode → {MODE_NAMES[k]} ({k})" for k in mode[change]],
-                             level=[MODE_LEVELS[k] for k in mode[change]]))
-
     # the controller, control rate
     tc = np.asarray(result.t_control, dtype=float)
     if len(tc):
         cidx = _indexes(tc)
-        if result.tau_cmd is not None and len(result.tau_cmd) == len(tc):
-            _send_series(rec, TAU_CMD[0], result.tau_cmd, [TAU_CMD[1]], [TAU_CMD[2]], True,
-                         cidx, statics)
         for path, _, names in controller_plots(result):
-            values = [np.asarray(result.signals[nm], dtype=np.float64)[:len(tc)] for nm in names]
-            labels = []
+            values, labels = [], []
             for nm in names:
-                unit = result.signal_units.get(nm, "")
-                labels.append(f"{nm} ({unit})" if unit else nm)
+                if path == OUTPUT and nm == "tau_cmd":
+                    values.append(np.asarray(result.tau_cmd, dtype=np.float64))
+                    labels.append(TAU_CMD_LABEL)
+                else:
+                    values.append(np.asarray(result.signals[nm], dtype=np.float64)[:len(tc)])
+                    labels.append(_label(result, nm))
             _send_series(rec, path, values[0] if len(values) == 1 else np.column_stack(values),
-                         labels, CONTROLLER_COLORS[:len(names)], True, cidx, statics)
+                         labels, [CONTROLLER_COLORS[i % len(CONTROLLER_COLORS)]
+                                              for i in range(len(names))], True, cidx, statics)
     rec.send_chunks(statics)
 
 
