@@ -615,16 +615,6 @@ def _save_with_blueprint(rec, path, cached: _CachedBlueprint) -> None:
     rec.save(path, default_blueprint=cached.blueprint)
 
 
-def recording_stream(result, *, recording_id=None):
-    """A new RecordingStream (buffered, no sink yet) and the default blueprint for ``result``.
-
-    Log into it with ``log_result(rec, result)`` after giving it a sink (``rec.save``,
-    ``rec.memory_recording()``, ...). The blueprint object is cached per signal layout.
-    """
-    rid = str(recording_id) if recording_id is not None else str(uuid.uuid4())
-    return rr.RecordingStream(APP_ID, recording_id=rid), cached_blueprint(result).blueprint
-
-
 def write_rrd(result, path, *, recording_id=None) -> Path:
     """Write the recording of ``result`` to ``path`` (atomically, no viewer) and return it.
 

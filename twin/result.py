@@ -15,9 +15,6 @@ from twin.wormgear import MODE_NAMES
 
 COLUMNS = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas", "tau_m", "mode")
 EXTRA_COLUMNS = ("tau_load", "p_loss")
-UNITS = {"t": "s", "theta": "rad", "theta_dot": "rad/s", "theta_ref": "rad",
-         "theta_ref_dot": "rad/s", "theta_meas": "rad", "tau_m": "Nm", "mode": "-",
-         "tau_load": "Nm", "p_loss": "W"}
 
 
 @dataclass

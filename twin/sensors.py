@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 
 
 class Encoder:
@@ -38,6 +37,3 @@ class Encoder:
             w = theta_dot
         self.prev = th
         return th, w
-
-    def quantize_array(self, theta: np.ndarray) -> np.ndarray:
-        return np.floor(theta / self.q + 0.5) * self.q if self.q > 0.0 else np.asarray(theta)

@@ -51,7 +51,6 @@ SWEEP_KEYS = ("name", "description", "base", "runs", "seed", "vary", "controller
 DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std")}
 TABLE_SECTIONS = tuple(s for s in SECTIONS if s not in ("name", "description"))
 MAIN_METRICS = ("max_abs_error", "rms_error", "max_abs_speed_error", "chattering")
-TIMING_COLUMNS = ("wall_time_s", "real_time_factor")
 FORMAT = 1   # of sweep.json; part of the hash
 
 
