@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 
-
 class Encoder:
     """Angle quantized to ``step_deg`` (0 = ideal); velocity by backward difference at the
     control rate (``velocity = "estimate"``) or the true θ̇ (``"ideal"``).
