@@ -8,6 +8,7 @@ import math
 import os
 import shutil
 import subprocess
+import uuid
 from collections import defaultdict
 from pathlib import Path
 
@@ -157,40 +158,176 @@ def _blueprint_chunks(path):
     return sorted(kinds), sorted(map(str, titles))
 
 
-def test_cached_blueprint_is_replayed_and_equals_the_public_path(fsmc_run, tmp_path,
-                                                                 monkeypatch):
-    """The blueprint's chunks are built once per layout and replayed into every file (private
-    bindings); the file's blueprint is the one ``rec.save(default_blueprint=...)`` writes, and
-    without those bindings the public call is used."""
-    result = fsmc_run[0]
-    cached = recording.cached_blueprint(result)
-    assert cached.chunks, "the replay path is not in use with this rerun-sdk"
-    a = recording.write_rrd(result, tmp_path / "a.rrd")
-    b = recording.write_rrd(result, tmp_path / "b.rrd")          # replayed a second time
-    assert recording.cached_blueprint(result) is cached
+# ------------------------------------------------------------------ encoding = the public API
+
+def _public(archetype, fields, static):
+    """component -> (archetype, component type, Arrow array) of ``fields`` encoded by the public
+    rerun API: static, one archetype instance's batches; temporal, its ``.columns``."""
+    cls = getattr(rr, archetype)
+    if static:
+        items = [(b.component_descriptor(), b.as_arrow_array())
+                 for b in cls(**fields).as_component_batches()]
+    else:
+        items = [(c.component_descriptor(), c.as_arrow_array()) for c in cls.columns(**fields)]
+    return {d.component: (d.archetype, d.component_type, a) for d, a in items}
+
+
+def _every_chunk(result):
+    chunks, styles = recording.result_chunks(result)
+    return (chunks + recording.scene_chunks(result.plant.full_model)
+            + [recording.style_chunk(*s) for s in styles])
+
+
+@pytest.mark.parametrize("scenario", [SINE_FSMC, STEP_PID])
+def test_every_column_is_what_the_public_api_writes(fsmc_run, scenario):
+    """twin.recording encodes its chunks itself (rerun_bindings + pyarrow, without importing
+    the public package): every column of every chunk, data and metadata, equals what
+    ``rr.<Archetype>(...)`` / ``rr.<Archetype>.columns(...)`` make of the same values."""
+    result = fsmc_run[0] if scenario == SINE_FSMC else _run(scenario)
+    chunks = _every_chunk(result)
+    kinds = set()
+    for ch in chunks:
+        timelines, comps = recording.encode(ch)
+        static = ch.times is None
+        if static:
+            assert timelines == {}
+        else:
+            expect = rr.TimeColumn("sim_time", duration=ch.times.astype("timedelta64[ns]"))
+            assert list(timelines) == ["sim_time"]
+            assert timelines["sim_time"].equals(expect.as_arrow_array())
+        got = {d.component: (d.archetype, d.component_type, a) for d, a in comps.items()}
+        want = {}
+        for archetype, fields in ch.parts:
+            want.update(_public(archetype, fields, static))
+            kinds.add(archetype)
+        assert sorted(got) == sorted(want), ch.path
+        for comp, (arch, ctype, arr) in got.items():
+            w_arch, w_ctype, w_arr = want[comp]
+            assert (arch, ctype) == (w_arch, w_ctype), comp
+            if static:            # one row holding all the instances
+                assert len(arr) == 1 and arr.type.value_type == w_arr.type, comp
+                assert arr.flatten().equals(w_arr), (ch.path, comp)
+            else:
+                assert arr.type == w_arr.type and arr.equals(w_arr), (ch.path, comp)
+    assert {"Transform3D", "Scalars", "SeriesLines", "ViewCoordinates", "Boxes3D",
+            "Cylinders3D"} <= kinds
+    # the view coordinates are the public constant
+    (vc,) = [c for c in chunks if c.path == "world"]
+    mine = recording.encode(vc)[1]
+    (pub,) = rr.ViewCoordinates.RIGHT_HAND_Z_UP.as_component_batches()
+    assert list(mine.values())[0].flatten().equals(pub.as_arrow_array())
+
+
+def test_capsules_and_spheres_are_encoded_as_the_public_api_does():
+    """Kinds the A-axis model does not use: a capsule and a sphere (an ellipsoid)."""
+    m = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
+        <geom name="c" type="capsule" size="0.1 0.3" pos="1 0 0" euler="0 90 0" rgba="1 0 0 1"/>
+        <geom name="s" type="sphere" size="0.2" pos="0 1 0"/>
+        <body name="b"><joint name="a_axis" axis="0 1 0"/><geom type="box" size="1 1 1"/></body>
+        </worldbody></mujoco>""")
+    chunks = recording.scene_chunks(m)
+    kinds = set()
+    for ch in chunks:
+        comps = recording.encode(ch)[1]
+        got = {d.component: a for d, a in comps.items()}
+        for archetype, fields in ch.parts:
+            kinds.add(archetype)
+            for comp, (_, _, w_arr) in _public(archetype, fields, True).items():
+                assert got[comp].flatten().equals(w_arr), comp
+    assert {"Capsules3D", "Ellipsoids3D", "Boxes3D"} <= kinds
+
+
+def _blueprint_tree(path):
+    """The blueprint of a file as {entity: {component: (value, Arrow type, archetype,
+    component type)}}, its view and container ids replaced by their order in a walk from
+    the viewport (ids are random), and every entity reached by that walk."""
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    ents = defaultdict(dict)
+    for ch in reader.stream(store=store):
+        rb = ch.to_record_batch()
+        for f, col in zip(rb.schema, rb.columns):
+            md = f.metadata or {}
+            if md.get(b"rerun:kind") == b"data":
+                ents[str(ch.entity_path).strip("/")][f.name] = (
+                    col.to_pylist()[-1], str(f.type), md.get(b"rerun:archetype"),
+                    md.get(b"rerun:component_type"))
+            else:
+                assert f.name in ("rerun.controls.RowId", "blueprint", "log_time"), f.name
+    ids = {}
+
+    def walk(path):
+        ids[path.split("/")[1]] = f"#{len(ids)}"
+        for child in ents[path].get("ContainerBlueprint:contents", ([],))[0]:
+            walk(child)
+    (root,) = ents["viewport"]["ViewportBlueprint:root_container"][0]
+    walk(f"container/{uuid.UUID(bytes=bytes(root))}")
+
+    def relabel(v):
+        if isinstance(v, str):
+            for u, k in ids.items():
+                v = v.replace(u, k)
+            return v
+        if isinstance(v, list) and len(v) == 16 and all(isinstance(x, int) for x in v):
+            return ids[str(uuid.UUID(bytes=bytes(v)))]
+        return [relabel(x) for x in v] if isinstance(v, list) else v
+    out = {relabel(e): {c: (relabel(v[0]),) + v[1:] for c, v in comps.items()}
+           for e, comps in ents.items()}
+    reached = {e for e in out if e == "viewport" or e.split("/")[1] in ids.values()}
+    assert reached == set(out), set(out) - reached
+    return out
+
+
+def _public_blueprint(node):
+    """The layout node as the public blueprint API builds it."""
+    import rerun.blueprint as rrb
+    if node[0] in ("horizontal", "vertical"):
+        kind, name, shares, children = node
+        cls = rrb.Horizontal if kind == "horizontal" else rrb.Vertical
+        kw = {"column_shares": list(shares)} if shares else {}
+        return cls(*[_public_blueprint(c) for c in children], name=name, **kw)
+    cls, name, origin = node
+    view = rrb.Spatial3DView if cls == "3D" else rrb.TimeSeriesView
+    return view(name=name, origin=origin)
+
+
+@pytest.mark.parametrize("scenario", [SINE_FSMC, STEP_PID])
+def test_blueprint_is_the_one_the_public_api_saves(fsmc_run, tmp_path, scenario):
+    """The file's default blueprint equals, component for component (ids aside), the one
+    ``rec.save(path, default_blueprint=rrb.Blueprint(...))`` writes for the same layout."""
+    import rerun.blueprint as rrb
+    result = fsmc_run[0] if scenario == SINE_FSMC else _run(scenario)
+    mine = recording.write_rrd(result, tmp_path / "mine.rrd")
     rec = rr.RecordingStream(recording.APP_ID, recording_id="public")
-    rec.save(tmp_path / "public.rrd", default_blueprint=recording.blueprint(result))
+    rec.save(tmp_path / "public.rrd", default_blueprint=rrb.Blueprint(
+        _public_blueprint(recording.layout(result)), collapse_panels=False))
     rec.disconnect()
-    public = _blueprint_chunks(tmp_path / "public.rrd")
-    assert len(public[0]) >= 20 and "A-axis (MJCF geometry)" in str(public[1])
-    assert _blueprint_chunks(a) == _blueprint_chunks(b) == public
-    # without the private pieces: the public path, same blueprint
-    def missing(*a, **k):
-        raise AttributeError("private piece gone")
-    monkeypatch.setattr(recording, "_BLUEPRINTS", {})
-    monkeypatch.setattr(recording, "RrdReader", missing)       # encoding fails: public path
-    c = recording.write_rrd(result, tmp_path / "c.rrd")
-    assert recording.cached_blueprint(result).tried
-    assert recording.cached_blueprint(result).chunks is None
-    monkeypatch.undo()
-    assert _blueprint_chunks(c) == public
-    monkeypatch.setattr(recording, "_BLUEPRINTS", {})
-    recording.cached_blueprint(result).tried = True             # replay fails: public path
-    recording.cached_blueprint(result).chunks = [object()]
-    d = recording.write_rrd(result, tmp_path / "d.rrd")
-    assert recording.cached_blueprint(result).chunks is None
-    assert _blueprint_chunks(d) == public
-    assert len(RrdReader(d).recordings()) == 1
+    public = _blueprint_tree(tmp_path / "public.rrd")
+    assert _blueprint_tree(mine) == public
+    views = [c for e, c in public.items() if "ViewBlueprint:class_identifier" in c]
+    assert len(views) == 1 + len(recording.PLANT_PLOTS) + len(
+        recording.controller_plots(result))
+    # written a second time from the per-process cache: the same blueprint
+    again = recording.write_rrd(result, tmp_path / "again.rrd")
+    assert _blueprint_tree(again) == public
+
+
+def test_writing_a_recording_does_not_import_the_rerun_package(tmp_path):
+    """The point of encoding here: ``import rerun`` costs ~0.5 s; the CLI's --rrd run must
+    not pay it."""
+    code = (
+        "import sys\n"
+        "from twin import cli\n"
+        f"rc = cli.main(['run', {str(SINE_FSMC)!r}, '--set', 'sim.duration=3', "
+        f"'--out', {str(tmp_path / 'out')!r}, '--rrd', {str(tmp_path / 'r.rrd')!r}])\n"
+        "assert rc in (0, 4), rc\n"
+        "bad = sorted(m for m in sys.modules if m == 'rerun' or m.startswith('rerun.'))\n"
+        "assert not bad, bad\n")
+    proc = subprocess.run([os.sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert Recording(tmp_path / "r.rrd").temporal("signals/position", "Scalars:scalars")[
+        1].shape == (601, 3)
 
 
 def test_write_is_atomic_and_leaves_no_temporary_files(fsmc_run, tmp_path, monkeypatch):

@@ -8,6 +8,7 @@ outputs could not be written after the run (one line ``error: <file>: <why>``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
 import sys
@@ -146,7 +147,7 @@ def _check_run(args):
         if rrd is not None:
             check_writable(rrd, "--rrd", src)
             try:  # before the run: a missing recorder must not cost the run
-                from twin.recording import write_rrd
+                from twin.recording import writing_rrd as write_rrd
             except ImportError as e:
                 raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
                                     src) from None
@@ -161,9 +162,10 @@ def _write_outputs(sc, result, out, rrd, write_rrd) -> int:
 
     met = metrics_mod.compute(result)
     try:
-        write_run(result, met, out)
-        if write_rrd is not None:
-            write_rrd(result, rrd)
+        # the recording first: rerun encodes it in its own thread while the other outputs
+        # are written (the block), then it is closed and renamed into place
+        with write_rrd(result, rrd) if write_rrd is not None else contextlib.nullcontext():
+            write_run(result, met, out)
     except OSError as e:
         print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
               file=sys.stderr)

@@ -38,32 +38,42 @@ Layout (docs/recording.md is the user's guide):
 
 Time: one timeline, ``sim_time`` (a duration, the simulated time in exact integer ns; the
 physics step k is at k·dt, control instant k at step k·n_sub). Everything time-varying is
-sent with ``send_columns``: there is no per-step log call. The file is written headless (no
-viewer is started) to a temporary name beside the target and renamed into place.
+sent as whole columns, one chunk per entity: there is no per-step log call. The file is
+written headless (no viewer is started) to a temporary name beside the target and renamed
+into place.
 
-Cost (the issue: recording a 10 s run must add < 20 % to its wall time). Nearly all of it
-is per chunk (~0.1 ms each to send, encode and index in the footer, whatever its size), so
-the layout keeps the chunk count low: one entity per rigid group, one entity per plot, one
+How it is written: each chunk is described (``Chunk``: entity, times, archetype fields),
+encoded to Arrow here (``encode``) and handed to rerun-sdk's native layer,
+``rerun_bindings`` (``send_arrow_chunk``, ``save``), the module under the public ``rerun``
+package. The public package is not imported: ``import rerun`` alone takes ~0.55 s (it loads
+every archetype and the blueprint API) against ~0.05 s for ``rerun_bindings`` and pyarrow,
+so a single ``a-axis run --rrd`` would pay more for the import than for the run.
+tests/test_recording.py checks every column this module writes against the public API's
+encoding of the same values (``rr.<Archetype>(...)``, ``.columns(...)``, ``rrb`` for the
+blueprint), so a change of the format in a new rerun-sdk shows up as a failing test
+(pyproject.toml pins rerun-sdk to 0.41.x).
+
+Cost (the issue: recording a 10 s run must add < 20 % to its wall time). Most of it is in
+the native encoder: ~0.07 ms per chunk plus ~0.025 ms per component column whatever their
+size, and ~8 ms per MB of rows (each row also carries a 16-byte row id). Hence the layout
+keeps chunks and columns few: one entity per rigid group, one entity per plot, one
 timeline, and a blueprint of the 3D view and one view per plot entity only (no text views,
-no time-panel entity).
-What depends only on the model or on the controller's signal names is built once per
-process: the static scene chunks, the series styles, and the default blueprint, whose
-chunks are replayed into each file through rerun's (private) bindings, falling back to the
-public ``rec.save(default_blueprint=...)`` if those are missing.
+no time-panel entity). What depends only on the model or on the controller's signal names
+is encoded once per process: the static scene, the series styles, the default blueprint.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
-import tempfile
 import uuid
 from pathlib import Path
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
-import rerun as rr          # imported here, so that importing this module checks it is there
-import rerun.blueprint as rrb
-from rerun.chunk import Chunk, RrdReader
+import pyarrow as pa
+import rerun_bindings as _rb   # rerun-sdk's native layer (see "encoding" below)
 
 from twin.io import atomic_path
 
@@ -304,12 +314,169 @@ class Kinematics:
         return out
 
 
+# --------------------------------------------------------------------------- encoding
+#
+# A chunk is described as ``Chunk(path, times, parts)`` and ``encode`` turns it into the Arrow
+# columns ``rerun_bindings.send_arrow_chunk`` takes, as the public API would (see the module
+# docstring; tests/test_recording.py compares every column with the public API's).
+
+VEC3, VEC4, F32, F64, COLOR, U8, TEXT, BOOL, UUID = ("vec3", "vec4", "f32", "f64", "color",
+                                                     "u8", "text", "bool", "uuid")
+_C, _BC = "rerun.components.", "rerun.blueprint.components."
+_INSTANCES = {"colors": (_C + "Color", COLOR), "fill_mode": (_C + "FillMode", U8),
+              "labels": (_C + "Text", TEXT), "show_labels": (_C + "ShowLabels", BOOL),
+              "quaternions": (_C + "RotationQuat", VEC4)}
+# archetype -> (its full name, {field: (component type, encoding)})
+ARCHETYPES = {
+    "Boxes3D": {"half_sizes": (_C + "HalfSize3D", VEC3), "centers": (_C + "Translation3D", VEC3),
+                **_INSTANCES},
+    "Cylinders3D": {"lengths": (_C + "Length", F32), "radii": (_C + "Radius", F32),
+                    "centers": (_C + "Translation3D", VEC3), **_INSTANCES},
+    "Capsules3D": {"lengths": (_C + "Length", F32), "radii": (_C + "Radius", F32),
+                   "translations": (_C + "Translation3D", VEC3), **_INSTANCES},
+    "Ellipsoids3D": {"half_sizes": (_C + "HalfSize3D", VEC3),
+                     "centers": (_C + "Translation3D", VEC3), **_INSTANCES},
+    "ViewCoordinates": {"xyz": (_C + "ViewCoordinates", "u8x3")},
+    "Transform3D": {"translation": (_C + "Translation3D", VEC3),
+                    "quaternion": (_C + "RotationQuat", VEC4)},
+    "Scalars": {"scalars": (_C + "Scalar", F64)},
+    "SeriesLines": {"names": (_C + "Name", TEXT), "colors": (_C + "Color", COLOR),
+                    "interpolation_mode": (_C + "InterpolationMode", U8)},
+    # the blueprint's
+    "ViewBlueprint": {"class_identifier": (_BC + "ViewClass", TEXT),
+                      "display_name": (_C + "Name", TEXT),
+                      "space_origin": (_BC + "ViewOrigin", TEXT)},
+    "ViewContents": {"query": (_BC + "QueryExpression", TEXT)},
+    "ContainerBlueprint": {"container_kind": (_BC + "ContainerKind", U8),
+                           "display_name": (_C + "Name", TEXT),
+                           "contents": (_BC + "IncludedContent", TEXT),
+                           "col_shares": (_BC + "ColumnShare", F32)},
+    "ViewportBlueprint": {"root_container": (_BC + "RootContainer", UUID)},
+}
+BLUEPRINT_ARCHETYPES = ("ViewBlueprint", "ViewContents", "ContainerBlueprint",
+                        "ViewportBlueprint")
+# enum values as the public API writes them (rerun.components.FillMode, InterpolationMode)
+ENUMS = {"fill_mode": {"solid": 3}, "interpolation_mode": {"StepAfter": 2},
+         "container_kind": {"Horizontal": 2, "Vertical": 3}}
+RIGHT_HAND_Z_UP = (3, 5, 1)      # rerun.components.ViewCoordinates: X=Right Y=Forward Z=Up
+
+
+class Chunk(NamedTuple):
+    """One chunk of the file: entity ``path``, ``times`` (sim_time, int64 ns, one per row) or
+    None for static data (one row), and ``parts``: ((archetype, {field: values}), ...); a
+    static field holds all its instances, a temporal one (rows, k) values (k per row)."""
+    path: str
+    times: np.ndarray | None
+    parts: tuple
+
+
+def _numeric(values, item) -> pa.Array:
+    """A numpy array as an Arrow array of ``item`` without copying (``pa.array`` on an ndarray
+    imports numpy.ma on first use, ~15 ms a process)."""
+    a = np.ascontiguousarray(values, dtype=_NUMPY[item]).reshape(-1)
+    return pa.Array.from_buffers(item, len(a), [None, pa.py_buffer(a)])
+
+
+_NUMPY = {pa.float32(): np.float32, pa.float64(): np.float64, pa.uint8(): np.uint8,
+          pa.uint32(): np.uint32, pa.int64(): np.int64, pa.duration("ns"): np.int64}
+
+
+def _fsl(values, size, item) -> pa.Array:
+    return pa.FixedSizeListArray.from_arrays(
+        _numeric(values, item), type=pa.list_(pa.field("item", item, nullable=False), size))
+
+
+def _instances(field: str, kind: str, values) -> pa.Array:
+    """The instances of ``values`` (all rows') as one flat Arrow array."""
+    if kind in (VEC3, VEC4):
+        d = 3 if kind == VEC3 else 4
+        a = np.asarray(values, dtype=np.float32)
+        return _fsl(a, d, pa.float32())
+    if kind == "u8x3":
+        return _fsl(np.asarray(values, dtype=np.uint8), 3, pa.uint8())
+    if kind == UUID:
+        return _fsl(np.frombuffer(bytes(values), dtype=np.uint8), 16, pa.uint8())
+    if kind in (F32, F64):
+        a = np.asarray(values, dtype=np.float32 if kind == F32 else np.float64)
+        return _numeric(a, pa.float32() if kind == F32 else pa.float64())
+    if kind == COLOR:   # rgba (n, 4) uint8 -> 0xRRGGBBAA
+        c = np.asarray(values, dtype=np.uint32).reshape(-1, np.shape(values)[-1])
+        if c.shape[1] == 3:
+            c = np.column_stack([c, np.full(len(c), 255, dtype=np.uint32)])
+        return _numeric(c[:, 0] << 24 | c[:, 1] << 16 | c[:, 2] << 8 | c[:, 3], pa.uint32())
+    if kind == U8:
+        v = [values] if isinstance(values, (str, int)) else list(values)
+        table = ENUMS.get(field, {})
+        return pa.array([table[x] if isinstance(x, str) else int(x) for x in v],
+                        type=pa.uint8())
+    if kind == TEXT:
+        v = [values] if isinstance(values, str) else list(values)
+        return pa.array(v, type=pa.utf8())
+    if kind == BOOL:
+        v = [values] if isinstance(values, bool) else list(values)
+        return pa.array(v, type=pa.bool_())
+    raise ValueError(f"unknown encoding {kind!r}")
+
+
+@functools.lru_cache(maxsize=None)
+def descriptor(archetype: str, field: str):
+    """The native ComponentDescriptor of an archetype's field (e.g. "Boxes3D:centers")."""
+    ctype = ARCHETYPES[archetype][field][0]
+    ns = "rerun.blueprint.archetypes." if archetype in BLUEPRINT_ARCHETYPES else \
+        "rerun.archetypes."
+    return _rb.ComponentDescriptor(f"{archetype}:{field}", archetype=ns + archetype,
+                                   component_type=ctype)
+
+
+def encode(chunk: Chunk, timeline: str = "sim_time") -> tuple[dict, dict]:
+    """(timelines, components) of ``chunk`` as ``rerun_bindings.send_arrow_chunk`` takes them:
+    each component a list array, one list per row (static: one row of all instances)."""
+    rows = 1 if chunk.times is None else len(chunk.times)
+    comps = {}
+    for archetype, fields in chunk.parts:
+        spec = ARCHETYPES[archetype]
+        for field, values in fields.items():
+            flat = _instances(field, spec[field][1], values)
+            k = len(flat) // rows if rows else 0      # values per row
+            if k * rows != len(flat):
+                raise ValueError(f"{chunk.path}: {archetype}:{field} has {len(flat)} values "
+                                 f"for {rows} rows")
+            offsets = np.arange(rows + 1, dtype=np.int32) * np.int32(k)
+            # (from_buffers: ListArray.from_arrays imports numpy.ma on first use, ~15 ms)
+            comps[descriptor(archetype, field)] = pa.Array.from_buffers(
+                pa.list_(flat.type), len(offsets) - 1, [None, pa.py_buffer(offsets)],
+                children=[flat])
+    if chunk.times is None:
+        return {}, comps
+    # sim_time a duration in ns; the blueprint's timeline a sequence (its edit history)
+    return {timeline: _numeric(chunk.times, pa.int64() if timeline == "blueprint"
+                               else pa.duration("ns"))}, comps
+
+
+def native(chunks, timeline: str = "sim_time") -> tuple:
+    """``chunks`` encoded and built into rerun's native chunks (row ids assigned now), for
+    content sent unchanged to every file: built once, sent with one call (``send``)."""
+    return tuple(_rb.ChunkInternal.from_columns(ch.path, *encode(ch, timeline))
+                 for ch in chunks)
+
+
+def send(stream, chunks) -> None:
+    """Send ``Chunk``s (encoded now) or native chunks to the native recording ``stream``."""
+    built = [ch if isinstance(ch, _rb.ChunkInternal) else
+             _rb.ChunkInternal.from_columns(ch.path, *encode(ch)) for ch in chunks]
+    _rb.send_chunks(built, recording=stream)
+
+
 # --------------------------------------------------------------------------- static scene
 
+def _rgba(m: mujoco.MjModel, gs) -> np.ndarray:
+    return np.clip(np.round(m.geom_rgba[gs] * 255), 0, 255).astype(np.uint8)
+
+
 def _primitives(m: mujoco.MjModel, geoms: list[int], pos: np.ndarray, quat: np.ndarray) -> list:
-    """The geoms ``geoms`` as Rerun primitives, at the poses ``pos`` (n, 3), ``quat`` (n, 4)
-    wxyz in their entity's frame: one batch per kind, one instance per geom (labelled with
-    its name), MuJoCo's rgba as the colour."""
+    """The geoms ``geoms`` as (archetype, fields) of Rerun primitives, at the poses ``pos``
+    (n, 3), ``quat`` (n, 4) wxyz in their entity's frame: one batch per kind, one instance per
+    geom (labelled with its name), MuJoCo's rgba as the colour."""
     G = mujoco.mjtGeom
     kinds: dict[int, list[int]] = {}
     for i, g in enumerate(geoms):
@@ -319,23 +486,22 @@ def _primitives(m: mujoco.MjModel, geoms: list[int], pos: np.ndarray, quat: np.n
     for kind, ii in kinds.items():
         gs = [geoms[i] for i in ii]
         size, p, q = m.geom_size[gs], pos[ii], quat[ii]
-        kw = dict(quaternions=_xyzw(q), fill_mode="solid", show_labels=False,
-                  labels=[mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
-                          for g in gs],
-                  colors=np.clip(np.round(m.geom_rgba[gs] * 255), 0, 255).astype(np.uint8))
+        common = dict(quaternions=_xyzw(q), colors=_rgba(m, gs), fill_mode="solid",
+                      labels=[mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
+                              for g in gs], show_labels=False)
         if kind == G.mjGEOM_BOX:
-            out.append(rr.Boxes3D(half_sizes=size, centers=p, **kw))
+            out.append(("Boxes3D", dict(half_sizes=size, centers=p, **common)))
         elif kind == G.mjGEOM_CYLINDER:   # MuJoCo: radius, half-length along local z
-            out.append(rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=p,
-                                      **kw))
+            out.append(("Cylinders3D", dict(lengths=2 * size[:, 1], radii=size[:, 0],
+                                            centers=p, **common)))
         elif kind == G.mjGEOM_CAPSULE:
             # MuJoCo's capsule is centred on pos; Rerun's starts at its translation, along +z
             zaxis = np.array([_quat_mat(x)[:, 2] for x in q])
-            out.append(rr.Capsules3D(lengths=2 * size[:, 1], radii=size[:, 0],
-                                     translations=p - zaxis * size[:, 1:2], **kw))
+            out.append(("Capsules3D", dict(lengths=2 * size[:, 1], radii=size[:, 0],
+                                           translations=p - zaxis * size[:, 1:2], **common)))
         elif kind == G.mjGEOM_ELLIPSOID:   # a sphere is an ellipsoid of equal half sizes
             half = np.where((m.geom_type[gs] == G.mjGEOM_SPHERE)[:, None], size[:, :1], size)
-            out.append(rr.Ellipsoids3D(half_sizes=half, centers=p, **kw))
+            out.append(("Ellipsoids3D", dict(half_sizes=half, centers=p, **common)))
         # plane, height field, mesh, sdf: not drawn
     return out
 
@@ -348,36 +514,36 @@ def _model_key(m: mujoco.MjModel) -> bytes:
     return b"|".join(np.ascontiguousarray(a).tobytes() for a in parts)
 
 
-_SCENES: dict[bytes, tuple] = {}   # model signature -> static scene
-
-
-def _build_static_scene(m: mujoco.MjModel) -> tuple:
+def scene_chunks(m: mujoco.MjModel) -> list[Chunk]:
     """Static chunks: the view coordinates on ``world``, and per rigid group one chunk with
     all its geoms in the group's frame (a chunk costs far more than its bytes)."""
     kin = Kinematics(m, 1.0, 1.0)
-    chunks = [_static_chunk("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP)]
+    chunks = [Chunk("world", None, (("ViewCoordinates", {"xyz": RIGHT_HAND_Z_UP}),))]
     for g in kin.groups:
         members = set(g.bodies)
         geoms = [i for i in range(m.ngeom) if int(m.geom_bodyid[i]) in members]
         if not geoms:
             continue
         poses = [kin.relative(g, kin.geom_xpos[i], kin.geom_xquat[i]) for i in geoms]
-        archs = _primitives(m, geoms, np.array([p for p, _ in poses]),
+        parts = _primitives(m, geoms, np.array([p for p, _ in poses]),
                             np.array([q for _, q in poses]))
-        if archs:
-            chunks.append(_static_chunk(g.path, *archs))
-    return tuple(chunks)
+        if parts:
+            chunks.append(Chunk(g.path, None, tuple(parts)))
+    return chunks
+
+
+_SCENES: dict[bytes, tuple] = {}   # model signature -> static scene, native chunks
 
 
 def static_scene(model: mujoco.MjModel, key: bytes | None = None) -> tuple:
-    """The static scene of ``model``, built once per distinct geometry (the twin compiles a
-    fresh, usually identical, model for every run). ``key``: ``_model_key(model)``."""
+    """The static scene of ``model`` (native chunks), built once per distinct geometry (the twin
+    compiles a fresh, usually identical, model for every run). ``key``: ``_model_key``."""
     key = _model_key(model) if key is None else key
     scene = _SCENES.get(key)
     if scene is None:
         if len(_SCENES) >= 8:
             _SCENES.clear()
-        scene = _SCENES[key] = _build_static_scene(model)
+        scene = _SCENES[key] = native(scene_chunks(model))
     return scene
 
 
@@ -396,38 +562,26 @@ def kinematics(model: mujoco.MjModel, i_b: float, i_wg: float,
     return kin
 
 
-def _static_chunk(path: str, *archs):
-    """One static chunk holding the archetypes ``archs``: built once, sent to every recording
-    (sending a prebuilt chunk skips the conversion that dominates a small ``log``)."""
-    cols = [b.partition([len(b.as_arrow_array())])
-            for arch in archs for b in arch.as_component_batches()]
-    return Chunk.from_columns(path, indexes=[], columns=cols)
+def style_chunk(path: str, names, colors, hold: bool) -> Chunk:
+    """The static SeriesLines chunk of ``path``: one name and colour per series; ``hold``:
+    drawn as a zero-order hold (the value of row i holds on [t_i, t_i+1))."""
+    fields = {"names": list(names), "colors": np.array(colors, dtype=np.uint8)}
+    if hold:
+        fields["interpolation_mode"] = "StepAfter"
+    return Chunk(path, None, (("SeriesLines", fields),))
 
 
 @functools.lru_cache(maxsize=256)
 def _series_style(path: str, names: tuple, colors: tuple, hold: bool):
-    """The static SeriesLines chunk of ``path`` (one name and colour per series)."""
-    if hold:   # zero-order hold: the value of row i holds on [t_i, t_i+1)
-        style = rr.SeriesLines(names=list(names), colors=list(colors),
-                               interpolation_mode="StepAfter")
-    else:
-        style = rr.SeriesLines(names=list(names), colors=list(colors))
-    return _static_chunk(path, style)
+    """``style_chunk``, built once per process."""
+    return native([style_chunk(path, names, colors, hold)])[0]
 
 
 # --------------------------------------------------------------------------- the recording
 
-def _indexes(t: np.ndarray) -> list:
-    """The ``sim_time`` index of rows at the times ``t`` (s), in exact integer ns."""
-    ns = np.rint(np.asarray(t, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-    return [rr.TimeColumn("sim_time", duration=ns)]
-
-
-def _send_series(rec, path, values, names, colors, hold, idx, statics: list) -> None:
-    """``values``: (rows,) for one series or (rows, k) for k series on one entity."""
-    statics.append(_series_style(path, tuple(names), tuple(colors), hold))
-    rec.send_columns(path, indexes=idx,
-                     columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
+def _ns(t) -> np.ndarray:
+    """Times (s) as exact integer ns."""
+    return np.rint(np.asarray(t, dtype=float) * 1e9).astype(np.int64)
 
 
 def _label(result, name: str) -> str:
@@ -463,56 +617,37 @@ def controller_plots(result) -> list[tuple[str, str, tuple]]:
     return out
 
 
-def blueprint(result):
-    """The default layout: the 3D scene | the plant's plots (position, tracking error, speed,
-    torque, mesh) | the controller's state. Nothing else: every view is two chunks and every
-    container one in each file."""
-    TS = rrb.TimeSeriesView
-    plant = rrb.Vertical(*[TS(name=title, origin=f"/{path}")
-                           for path, title in PLANT_PLOTS.items()], name="Plant")
-    views = [TS(name=title, origin=f"/{path}") for path, title, _ in controller_plots(result)]
-    cols = [rrb.Spatial3DView(name="A-axis (MJCF geometry)", origin="/world"), plant]
-    shares = [2, 2]
-    if views:
-        cols.append(rrb.Vertical(*views, name="Controller state"))
-        shares.append(1.3)
-    # no TimePanel: sim_time is the recording's only timeline, so the viewer selects it (the
-    # panel's blueprint entity would be one more chunk in every file)
-    return rrb.Blueprint(rrb.Horizontal(*cols, column_shares=shares), collapse_panels=False)
-
-
-def log_result(rec, result) -> None:
-    """Log everything about ``result`` into the recording stream ``rec``."""
-
+def result_chunks(result) -> tuple[list[Chunk], list]:
+    """The time-varying chunks of ``result`` (body transforms, plant and controller series),
+    and the keys of the static series styles they need (``_series_style`` arguments)."""
     n = len(result.t)
-    t = np.asarray(result.t, dtype=float)
-    idx = _indexes(t)
-    statics = []     # static chunks, sent together at the end
+    t_ns = _ns(result.t)
+    chunks, styles = [], []
 
-    # 3D scene: the static part is cached per model; the moving bodies are columns
+    # 3D scene: the moving groups, one transform row per physics step
     model = getattr(result.plant, "full_model", None)
     if model is not None and n:
-        key = _model_key(model)
-        statics.extend(static_scene(model, key))
         der = result.derived or {}
-        kin = kinematics(model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)), key)
+        kin = kinematics(model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)))
         theta = np.asarray(result.theta, dtype=float)
         ok = np.isfinite(theta)   # a diverged run's last row may not be
-        body_idx = idx if ok.all() else _indexes(t[ok])
+        body_t = t_ns if ok.all() else t_ns[ok]
         for path, pos, quat in kin.columns(theta[ok]):   # one column set per moving group
-            rec.send_columns(path, indexes=body_idx, columns=rr.Transform3D.columns(
-                translation=pos, quaternion=quat))
+            chunks.append(Chunk(path, body_t, (("Transform3D", {"translation": pos,
+                                                                "quaternion": quat}),)))
 
     # the plant, physics rate
     for path, hold, series in PLANT_SERIES:
-        values = [np.asarray(getattr(result, attr), dtype=np.float64) for attr, _, _ in series]
-        _send_series(rec, path, values[0] if len(values) == 1 else np.column_stack(values),
-                     [nm for _, nm, _ in series], [c for _, _, c in series], hold, idx, statics)
+        values = np.column_stack([np.asarray(getattr(result, attr), dtype=np.float64)
+                                  for attr, _, _ in series])
+        chunks.append(Chunk(path, t_ns, (("Scalars", {"scalars": values}),)))
+        styles.append((path, tuple(nm for _, nm, _ in series),
+                       tuple(c for _, _, c in series), hold))
 
     # the controller, control rate
     tc = np.asarray(result.t_control, dtype=float)
     if len(tc):
-        cidx = _indexes(tc)
+        tc_ns = _ns(tc)
         for path, _, names in controller_plots(result):
             values, labels = [], []
             for nm in names:
@@ -522,115 +657,131 @@ def log_result(rec, result) -> None:
                 else:
                     values.append(np.asarray(result.signals[nm], dtype=np.float64)[:len(tc)])
                     labels.append(_label(result, nm))
-            _send_series(rec, path, values[0] if len(values) == 1 else np.column_stack(values),
-                         labels, [CONTROLLER_COLORS[i % len(CONTROLLER_COLORS)]
-                                              for i in range(len(names))], True, cidx, statics)
-    rec.send_chunks(statics)
+            chunks.append(Chunk(path, tc_ns, (("Scalars", {"scalars":
+                                                           np.column_stack(values)}),)))
+            styles.append((path, tuple(labels), tuple(
+                CONTROLLER_COLORS[i % len(CONTROLLER_COLORS)] for i in range(len(names))),
+                True))
+    return chunks, styles
 
 
-# ------------------------------------------------------------------- the blueprint, cached
-
-def _blueprint_key(result) -> tuple:
-    """What the blueprint depends on: the controller's plots (signal names and units)."""
-    return tuple(controller_plots(result))
-
-
-class _CachedBlueprint:
-    """The default blueprint of one controller-signal layout, built once per process.
-
-    ``chunks`` is the blueprint already converted to chunks (or None): converting a
-    blueprint to its ~30 chunks costs several ms in Python on every ``save``; replaying
-    the converted chunks into a fresh blueprint stream costs a fraction of that.
-    """
-
-    def __init__(self, bp):
-        self.blueprint = bp
-        self.chunks = None
-        self.tried = False
+def log_result(stream, result) -> None:
+    """Send everything about ``result`` into the native recording stream ``stream``: the
+    time-varying columns, then the static scene (cached per model) and series styles."""
+    chunks, styles = result_chunks(result)
+    model = getattr(result.plant, "full_model", None)
+    if model is not None and len(result.t):
+        chunks += static_scene(model)
+    send(stream, chunks + [_series_style(*s) for s in styles])
 
 
-_BLUEPRINTS: dict[tuple, _CachedBlueprint] = {}
+# --------------------------------------------------------------------------- the blueprint
+
+def layout(result) -> tuple:
+    """The default layout, as nested tuples: ("horizontal"|"vertical", name, column shares,
+    children) and ("3D"|"TimeSeries", view name, origin). The 3D scene | the plant's plots
+    (position, tracking error, speed, torque, mesh) | the controller's state. Nothing else:
+    every view is two chunks and every container one in each file."""
+    plant = ("vertical", "Plant", None,
+             tuple(("TimeSeries", title, f"/{path}") for path, title in PLANT_PLOTS.items()))
+    views = tuple(("TimeSeries", title, f"/{path}") for path, title, _ in
+                  controller_plots(result))
+    cols, shares = [("3D", "A-axis (MJCF geometry)", "/world"), plant], [2.0, 2.0]
+    if views:
+        cols.append(("vertical", "Controller state", None, views))
+        shares.append(1.3)
+    # no time panel: sim_time is the recording's only timeline, so the viewer selects it
+    return ("horizontal", None, tuple(shares), tuple(cols))
 
 
-def cached_blueprint(result) -> _CachedBlueprint:
-    key = _blueprint_key(result)
-    hit = _BLUEPRINTS.get(key)
+def blueprint_chunks(lay) -> list[Chunk]:
+    """The blueprint chunks of a layout (fresh view and container ids), as
+    ``rrb.Blueprint(...)`` logs them: per view its ViewBlueprint and its ViewContents (the
+    origin's subtree), per container its ContainerBlueprint, and the viewport's root."""
+    chunks = []
+    t0 = np.zeros(1, dtype=np.int64)
+
+    def add(node) -> tuple[str, uuid.UUID]:
+        """Append the chunks of ``node`` (children first); its (entity path, id)."""
+        if node[0] in ("horizontal", "vertical"):
+            kind, name, shares, children = node
+            fields = {"container_kind": kind.capitalize(),
+                      "contents": [add(c)[0] for c in children]}
+            if name:
+                fields["display_name"] = name
+            if shares:
+                fields["col_shares"] = np.asarray(shares, dtype=np.float32)
+            cid = uuid.uuid4()
+            chunks.append(Chunk(f"container/{cid}", t0, (("ContainerBlueprint", fields),)))
+            return f"container/{cid}", cid
+        cls, name, origin = node
+        vid = uuid.uuid4()
+        chunks.append(Chunk(f"view/{vid}", t0, (("ViewBlueprint", {
+            "class_identifier": cls, "display_name": name, "space_origin": origin}),)))
+        chunks.append(Chunk(f"view/{vid}/ViewContents", t0,
+                            (("ViewContents", {"query": ["$origin/**"]}),)))
+        return f"view/{vid}", vid
+
+    _, root = add(lay)
+    chunks.append(Chunk("viewport", t0, (("ViewportBlueprint",
+                                          {"root_container": root.bytes}),)))
+    return chunks
+
+
+_BLUEPRINTS: dict[tuple, tuple] = {}   # layout -> its blueprint, native chunks
+
+
+def cached_blueprint(result) -> tuple:
+    """The default blueprint of ``result``'s layout (native chunks), built once per layout and
+    process (the same view ids in every file of a process, as one blueprint)."""
+    lay = layout(result)
+    hit = _BLUEPRINTS.get(lay)
     if hit is None:
         if len(_BLUEPRINTS) >= 16:
             _BLUEPRINTS.clear()
-        hit = _BLUEPRINTS[key] = _CachedBlueprint(blueprint(result))
+        hit = _BLUEPRINTS[lay] = native(blueprint_chunks(lay), "blueprint")
     return hit
 
 
-def _new_blueprint_stream():
-    return rr.bindings.new_blueprint(application_id=APP_ID, make_default=False,
-                                     make_thread_default=False, default_enabled=True)
+# --------------------------------------------------------------------------- the file
 
-
-def _encode_blueprint(bp) -> list | None:
-    """The blueprint ``bp`` as a list of (native) chunks, exactly as ``rec.save`` would send
-    them, or None if this rerun-sdk lacks the (private) pieces this needs.
-
-    Done once per layout: logged into a blueprint stream as ``save`` does
-    (``rerun.blueprint.api.create_in_memory_blueprint``), written to a temporary .rbl and
-    read back as chunks."""
-    try:
-        b = rr.bindings
-        stream = _new_blueprint_stream()
-        storage = b.memory_recording(stream)
-        wrapped = rr.RecordingStream._from_native(stream)
-        wrapped.set_time("blueprint", sequence=0)
-        bp.to_blueprint()._log_to_stream(wrapped)
-        data = storage.drain_as_bytes()
-        with tempfile.TemporaryDirectory() as d:
-            p = Path(d) / "blueprint.rbl"
-            p.write_bytes(data)
-            reader = RrdReader(p)
-            stores = reader.blueprints()
-            if len(stores) != 1:
-                return None
-            chunks = [c._internal for c in reader.stream(store=stores[0]).to_chunks()]
-        return chunks or None
-    except Exception:   # noqa: BLE001 - any change in the private API: use the public path
-        return None
-
-
-def _save_with_blueprint(rec, path, cached: _CachedBlueprint) -> None:
-    """``rec.save(path, default_blueprint=...)``, replaying the blueprint's cached chunks
-    when possible (private bindings; falls back to the public call if they are missing)."""
-    if not cached.tried:
-        cached.tried = True
-        cached.chunks = _encode_blueprint(cached.blueprint)
-    if cached.chunks is not None:
-        try:
-            b = rr.bindings
-            stream = _new_blueprint_stream()
-            storage = b.memory_recording(stream)
-            b.send_chunks(cached.chunks, recording=stream)
-            b.save(path=str(path), default_blueprint=storage, recording=rec.to_native(),
-                   write_footer=True)
-            return
-        except (AttributeError, TypeError):
-            cached.chunks = None
-    rec.save(path, default_blueprint=cached.blueprint)
-
-
-def write_rrd(result, path, *, recording_id=None) -> Path:
-    """Write the recording of ``result`` to ``path`` (atomically, no viewer) and return it.
+@contextlib.contextmanager
+def writing_rrd(result, path, *, recording_id=None):
+    """Send the recording of ``result`` to ``path`` and yield while rerun's writer thread
+    encodes and writes it: work done inside the block (other outputs of the run) overlaps
+    with that. Leaving the block waits for the writer, writes the footer and renames the
+    file into place; an exception inside the block (or while sending) leaves no file, and
+    a previous file at ``path`` as it was.
 
     ``recording_id``: the Rerun recording id (default: a fresh UUID, so that several runs
     opened in one viewer stay apart).
     """
     path = Path(path)
+    bp = cached_blueprint(result)
     with atomic_path(path) as tmp:
         rid = str(recording_id) if recording_id is not None else str(uuid.uuid4())
-        rec = rr.RecordingStream(APP_ID, recording_id=rid)
+        stream = _rb.new_recording(application_id=APP_ID, recording_id=rid,
+                                   make_default=False, make_thread_default=False,
+                                   default_enabled=True, send_properties=True)
         try:
-            _save_with_blueprint(rec, tmp, cached_blueprint(result))
+            bp_stream = _rb.new_blueprint(application_id=APP_ID, make_default=False,
+                                          make_thread_default=False, default_enabled=True)
+            storage = _rb.memory_recording(bp_stream)
+            send(bp_stream, bp)
+            _rb.save(path=str(tmp), default_blueprint=storage, recording=stream,
+                     write_footer=True)
             name = getattr(result.scenario, "name", None)
             if name:
-                rec.send_recording_name(str(name))
-            log_result(rec, result)
+                _rb.send_recording_name(str(name), recording=stream)
+            log_result(stream, result)
+            yield path
         finally:
-            rec.disconnect()      # flushes, writes the footer, closes the file
-    return path
+            _rb.disconnect(recording=stream)      # flushes, writes the footer, closes the file
+
+
+def write_rrd(result, path, *, recording_id=None) -> Path:
+    """Write the recording of ``result`` to ``path`` (atomically, no viewer) and return it
+    (``writing_rrd`` with nothing to overlap)."""
+    with writing_rrd(result, path, recording_id=recording_id):
+        pass
+    return Path(path)

@@ -15,6 +15,7 @@ second on the same window (Nm/s); the paper grades it only in words.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import sys
@@ -69,7 +70,7 @@ def main(args) -> int:
     write_rrd = None
     if not getattr(args, "no_rrd", False):
         try:
-            from twin.recording import write_rrd
+            from twin.recording import writing_rrd as write_rrd
         except ImportError:  # recording module not available
             write_rrd = None
     from twin.figures import comparison_figure, run_figure, save
@@ -81,10 +82,12 @@ def main(args) -> int:
         sc = prep.scenario
         r = run(prep)
         met = metrics_mod.compute(r)
-        write_run(r, met, out / "runs" / sc.name)
-        if write_rrd is not None:
-            write_rrd(r, out / "rrd" / f"{sc.name}.rrd")
-        save(run_figure(r, f"{sc.name}: {sc.description[:90]}"), out / "figures" / f"{sc.name}.png")
+        # the recording is encoded in rerun's own thread while the other outputs are written
+        with (write_rrd(r, out / "rrd" / f"{sc.name}.rrd") if write_rrd is not None
+              else contextlib.nullcontext()):
+            write_run(r, met, out / "runs" / sc.name)
+            save(run_figure(r, f"{sc.name}: {sc.description[:90]}"),
+                 out / "figures" / f"{sc.name}.png")
         results[sc.name] = (cond, sc, r, met)
         if cond == "machine":
             failed_expect += [f"{sc.name}: {x}" for x in metrics_mod.check_expect(met, sc.expect)]
