@@ -7,6 +7,10 @@
   on the same compiled model (same integrator, timestep and step count), best of as many.
 - ``steps_per_second``: physics steps of that run per wall second; ``open_loop_*`` the same
   for a 10 s open-loop run (no controller cost: the runner's own per-step cost).
+- recording (the Rerun .rrd of that run, ``twin.recording.write_rrd``): in this process, its
+  best wall time against the run's (``runner.run``) and against ``runner.simulate`` (compile
+  + run); and from the command line, the median wall time of ``a-axis run`` of that scenario
+  with and without ``--rrd`` (fresh processes, interleaved: start-up and imports included).
 - sweep throughput (runs per wall s) of a small sweep of short runs on a LocalCluster with 1
   worker and with one per core, cluster start-up excluded (reported apart); skipped in --quick.
 """
@@ -81,6 +85,46 @@ def open_loop(reps: int) -> dict:
             "open_loop_real_time_factor": prep.scenario.sim.duration / wall}
 
 
+def recording(reps: int, cli_reps: int) -> dict:
+    import statistics
+    import subprocess
+
+    from twin.recording import write_rrd
+    from twin.runner import prepare, run, simulate
+    from twin.scenario import load_scenario
+
+    sc = load_scenario(FSMC_SINE)
+    prep = prepare(sc)
+    result = run(prep)
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="a-axis-bench-") as tmp:
+        rrd = Path(tmp, "run.rrd")
+        write_rrd(result, rrd)                    # warm-up (caches: scene, blueprint)
+        out["recording_wall_time_s"] = rec = _best(lambda: write_rrd(result, rrd), reps)
+        out["recording_bytes"] = rrd.stat().st_size
+        run_wall = _best(lambda: run(prep), reps)
+        sim_wall = _best(lambda: simulate(sc), reps)
+        out.update(recording_vs_run=rec / run_wall, recording_vs_simulate=rec / sim_wall,
+                   recording_run_wall_time_s=run_wall, recording_simulate_wall_time_s=sim_wall)
+        if cli_reps:
+            cmd = [sys.executable, "-c", "import sys; from twin.cli import main; "
+                   "sys.exit(main(sys.argv[1:]))", "run", str(FSMC_SINE), "--out",
+                   str(Path(tmp, "out"))]
+            env = {**os.environ, "RERUN_ANALYTICS": "0"}
+            walls = {"plain": [], "rrd": []}
+            for _ in range(cli_reps):
+                for kind, extra in (("plain", []), ("rrd", ["--rrd", str(rrd)])):
+                    t = time.perf_counter()
+                    proc = subprocess.run(cmd + extra, capture_output=True, env=env)
+                    walls[kind].append(time.perf_counter() - t)
+                    if proc.returncode not in (0, 4):
+                        raise RuntimeError(f"a-axis run failed: {proc.stderr.decode()[-500:]}")
+            plain, with_rrd = (statistics.median(walls[k]) for k in ("plain", "rrd"))
+            out.update(cli_run_wall_time_s=plain, cli_run_rrd_wall_time_s=with_rrd,
+                       cli_recording_overhead=with_rrd / plain - 1, cli_repetitions=cli_reps)
+    return out
+
+
 def sweep_throughput(workers_all: int) -> dict:
     from twin.scenario import read_toml, to_toml
     from twin.sweep import dask_client, execute, load_sweep
@@ -120,6 +164,7 @@ def measure(quick: bool = False) -> dict:
     res = {"quick": quick, "repetitions": reps}
     res.update(closed_loop(reps))
     res.update(open_loop(reps))
+    res.update(recording(reps, 2 if quick else 7))
     if quick:
         res.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None)
     else:
@@ -143,6 +188,16 @@ def report(r: dict) -> str:
          "open loop (10 s, scheduled torque):",
          f"  steps_per_second       {r['open_loop_steps_per_second']:10.0f} steps/s",
          f"  real_time_factor       {r['open_loop_real_time_factor']:10.1f} simulated s / wall s"]
+    L += ["recording (Rerun .rrd of the closed-loop run):",
+          f"  write_rrd              {r['recording_wall_time_s'] * 1e3:10.1f} ms "
+          f"({r['recording_bytes'] / 1e6:.2f} MB)",
+          f"  vs the run             {r['recording_vs_run']:10.1%} of runner.run "
+          f"({r['recording_run_wall_time_s'] * 1e3:.1f} ms)",
+          f"  vs compile + run       {r['recording_vs_simulate']:10.1%} of runner.simulate "
+          f"({r['recording_simulate_wall_time_s'] * 1e3:.1f} ms)",
+          f"  a-axis run, --rrd      {r['cli_recording_overhead']:+10.1%} wall time "
+          f"({r['cli_run_wall_time_s']:.2f} s -> {r['cli_run_rrd_wall_time_s']:.2f} s, "
+          f"median of {r['cli_repetitions']}, fresh processes)"]
     if r.get("sweep_runs_per_second_1_worker") is None:
         L.append("sweep throughput: skipped (--quick)")
     else:
