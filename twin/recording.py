@@ -514,10 +514,10 @@ def _model_key(m: mujoco.MjModel) -> bytes:
     return b"|".join(np.ascontiguousarray(a).tobytes() for a in parts)
 
 
-def scene_chunks(m: mujoco.MjModel) -> list[Chunk]:
+def scene_chunks(m: mujoco.MjModel, kin: Kinematics | None = None) -> list[Chunk]:
     """Static chunks: the view coordinates on ``world``, and per rigid group one chunk with
     all its geoms in the group's frame (a chunk costs far more than its bytes)."""
-    kin = Kinematics(m, 1.0, 1.0)
+    kin = Kinematics(m, 1.0, 1.0) if kin is None else kin   # (the groups: any ratios)
     chunks = [Chunk("world", None, (("ViewCoordinates", {"xyz": RIGHT_HAND_Z_UP}),))]
     for g in kin.groups:
         members = set(g.bodies)
@@ -535,15 +535,17 @@ def scene_chunks(m: mujoco.MjModel) -> list[Chunk]:
 _SCENES: dict[bytes, tuple] = {}   # model signature -> static scene, native chunks
 
 
-def static_scene(model: mujoco.MjModel, key: bytes | None = None) -> tuple:
-    """The static scene of ``model`` (native chunks), built once per distinct geometry (the twin
-    compiles a fresh, usually identical, model for every run). ``key``: ``_model_key``."""
+def static_scene(model: mujoco.MjModel, key: bytes | None = None,
+                 kin: Kinematics | None = None) -> tuple:
+    """The static scene of ``model`` (native chunks), built once per distinct geometry (the
+    twin compiles a fresh, usually identical, model for every run). ``key``: its
+    ``_model_key``; ``kin``: its Kinematics if already built (any ratios)."""
     key = _model_key(model) if key is None else key
     scene = _SCENES.get(key)
     if scene is None:
         if len(_SCENES) >= 8:
             _SCENES.clear()
-        scene = _SCENES[key] = native(scene_chunks(model))
+        scene = _SCENES[key] = native(scene_chunks(model, kin))
     return scene
 
 
@@ -671,7 +673,10 @@ def log_result(stream, result) -> None:
     chunks, styles = result_chunks(result)
     model = getattr(result.plant, "full_model", None)
     if model is not None and len(result.t):
-        chunks += static_scene(model)
+        key = _model_key(model)
+        der = result.derived or {}
+        chunks += static_scene(model, key, kinematics(
+            model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)), key))
     send(stream, chunks + [_series_style(*s) for s in styles])
 
 
