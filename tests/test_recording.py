@@ -348,6 +348,21 @@ def test_write_is_atomic_and_leaves_no_temporary_files(fsmc_run, tmp_path, monke
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]
 
 
+def test_an_error_inside_writing_rrd_leaves_no_recording(fsmc_run, tmp_path):
+    """The CLI writes the run's other outputs inside ``writing_rrd``: if that fails, the
+    recording is dropped and a previous file is left as it was."""
+    target = tmp_path / "run.rrd"
+    target.write_bytes(b"old")
+    with pytest.raises(OSError, match="disk full"):
+        with recording.writing_rrd(fsmc_run[0], target):
+            raise OSError("disk full")
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]
+    with recording.writing_rrd(fsmc_run[0], target) as path:
+        assert path == target and target.read_bytes() == b"old"   # renamed on leaving
+    assert Recording(target).temporal("signals/error", "Scalars:scalars")[1].shape == (601, 1)
+
+
 # ------------------------------------------------------------------ time series
 
 def _csv_column(path, name):
