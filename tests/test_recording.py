@@ -237,6 +237,51 @@ def test_capsules_and_spheres_are_encoded_as_the_public_api_does():
     assert {"Capsules3D", "Ellipsoids3D", "Boxes3D"} <= kinds
 
 
+def _store(path):
+    """(entity, static) -> [(schema metadata, {field: (type, metadata, column)})] of a file's
+    recording, without row ids, chunk ids and the recording's start time."""
+    out = defaultdict(list)
+    for ch in RrdReader(path).stream():
+        rb = ch.to_record_batch()
+        fields = {f.name: (str(f.type), dict(f.metadata or {}), col)
+                  for f, col in zip(rb.schema, rb.columns)
+                  if f.name not in ("rerun.controls.RowId", "RecordingInfo:start_time")}
+        meta = {k: v for k, v in (rb.schema.metadata or {}).items() if k != b"rerun:id"}
+        out[(str(ch.entity_path), ch.is_static)].append((meta, fields))
+    return out
+
+
+def test_the_file_equals_one_written_through_the_public_api(fsmc_run, tmp_path):
+    """End to end: the same chunks logged with the public API (``rr.send_columns`` for the
+    columns, ``rr.log(..., static=True)`` for the static parts) give the same recording,
+    chunk for chunk: schema and field metadata, Arrow types, values."""
+    result = fsmc_run[0]
+    mine = recording.write_rrd(result, tmp_path / "mine.rrd", recording_id="same")
+    rec = rr.RecordingStream(recording.APP_ID, recording_id="same")
+    rec.save(tmp_path / "public.rrd")
+    rec.send_recording_name(result.scenario.name)
+    for ch in _every_chunk(result):
+        if ch.times is None:        # one log call: one chunk with every archetype's batches
+            rec.log(ch.path, *[getattr(rr, a)(**f) for a, f in ch.parts], static=True)
+            continue
+        for archetype, fields in ch.parts:
+            rec.send_columns(ch.path, indexes=[rr.TimeColumn(
+                "sim_time", duration=ch.times.astype("timedelta64[ns]"))],
+                columns=getattr(rr, archetype).columns(**fields))
+    rec.disconnect()
+    a, b = _store(mine), _store(tmp_path / "public.rrd")
+    assert sorted(a) == sorted(b)
+    for key in a:   # one chunk per entity and kind (the properties: start time, name)
+        assert len(a[key]) == len(b[key]) == (2 if key[0] == "/__properties" else 1), key
+        for (ma, fa), (mb, fb) in zip(a[key], b[key]):
+            assert ma == mb, key
+            assert sorted(fa) == sorted(fb), key
+            for name, (ta, mda, ca) in fa.items():
+                tb, mdb, cb = fb[name]
+                assert (ta, mda) == (tb, mdb), (key, name)
+                assert ca.equals(cb), (key, name)
+
+
 def _blueprint_tree(path):
     """The blueprint of a file as {entity: {component: (value, Arrow type, archetype,
     component type)}}, its view and container ids replaced by their order in a walk from
