@@ -371,10 +371,20 @@ class Chunk(NamedTuple):
 
 
 def _numeric(values, item) -> pa.Array:
-    """A numpy array as an Arrow array of ``item`` without copying (``pa.array`` on an ndarray
-    imports numpy.ma on first use, ~15 ms a process)."""
+    """A numpy array as an Arrow array of ``item``, in a buffer of Arrow's own (``_owned``;
+    ``pa.array`` on an ndarray also imports numpy.ma on first use, ~15 ms a process)."""
     a = np.ascontiguousarray(values, dtype=_NUMPY[item]).reshape(-1)
-    return pa.Array.from_buffers(item, len(a), [None, pa.py_buffer(a)])
+    return pa.Array.from_buffers(item, len(a), [None, _owned(a)])
+
+
+def _owned(a: np.ndarray) -> pa.Buffer:
+    """A copy of ``a`` in a buffer allocated by Arrow. rerun's writer thread releases the
+    arrays once written; a buffer wrapping a numpy array needs the GIL to be released, so a
+    busy main thread (writing the other outputs inside ``writing_rrd``) stalls the writer:
+    measured, 4.7 ms instead of 6.6 ms left to wait after 30 ms of Python work."""
+    buf = pa.allocate_buffer(a.nbytes)
+    np.frombuffer(buf, dtype=a.dtype)[:] = a
+    return buf
 
 
 _NUMPY = {pa.float32(): np.float32, pa.float64(): np.float64, pa.uint8(): np.uint8,
@@ -444,7 +454,7 @@ def encode(chunk: Chunk, timeline: str = "sim_time") -> tuple[dict, dict]:
             offsets = np.arange(rows + 1, dtype=np.int32) * np.int32(k)
             # (from_buffers: ListArray.from_arrays imports numpy.ma on first use, ~15 ms)
             comps[descriptor(archetype, field)] = pa.Array.from_buffers(
-                pa.list_(flat.type), len(offsets) - 1, [None, pa.py_buffer(offsets)],
+                pa.list_(flat.type), len(offsets) - 1, [None, _owned(offsets)],
                 children=[flat])
     if chunk.times is None:
         return {}, comps
