@@ -26,6 +26,11 @@ from twin.cli import main
 from twin.params import PlantParams
 from twin.scenario import to_toml
 
+try:                                   # tests/ as a package or as a plain directory
+    from tests.junk import insert_junk
+except ImportError:                    # pragma: no cover
+    from junk import insert_junk
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 HEADER = "t,theta,theta_dot,theta_ref,theta_ref_dot,theta_meas,tau_m,mode"
 A_AXIS = pathlib.Path(sys.executable).with_name("a-axis")
@@ -253,12 +258,7 @@ SLOTS = [("name",), ("description",), ("bogus",), ("sim",), ("sim", "duration"),
 def test_cli_never_prints_a_traceback_for_junk_scenarios(edits):
     d = json.loads(json.dumps(BASE))
     for path, value in edits:
-        t = d
-        for k in path[:-1]:
-            if not isinstance(t.get(k), dict):
-                t[k] = {}
-            t = t[k]
-        t[path[-1]] = value
+        insert_junk(d, path, value)
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
         tmp = pathlib.Path(tmp)
         p = tmp / "junk.toml"

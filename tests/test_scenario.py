@@ -14,6 +14,11 @@ from twin.errors import ScenarioError
 from twin.scenario import (THETA_RANGE, Scenario, apply_override, from_dict, load_scenario,
                            parse_value, read_toml, to_toml)
 
+try:                                   # tests/ as a package or as a plain directory
+    from tests.junk import insert_junk
+except ImportError:                    # pragma: no cover
+    from junk import insert_junk
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENARIO_FILES = sorted([*(ROOT / "scenarios" / "paper").glob("*.toml"),
                          *(ROOT / "scenarios" / "examples").glob("*.toml")])  # not sweeps/
@@ -218,15 +223,6 @@ scalars = st.one_of(
 junk = st.recursive(scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=6), inner, max_size=3)),
     max_leaves=6)
-
-
-def insert_junk(raw: dict, path: tuple, value) -> None:
-    t = raw
-    for k in path[:-1]:
-        if not isinstance(t.get(k), dict):
-            t[k] = {}
-        t = t[k]
-    t[path[-1]] = value
 
 
 junk_edits = st.lists(st.tuples(st.sampled_from(PATHS + EXTRA_PATHS), junk), min_size=1,
