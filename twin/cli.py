@@ -104,9 +104,9 @@ def cmd_run(args) -> int:
         return _fail(checked)
     for w in caught:
         warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-    sc, prep, out, rrd, write_rrd = checked
+    sc, prep, out, rrd, writing_rrd = checked
     result = run(prep, progress=_tty_progress(sc.name, sc.sim.duration))
-    return _write_outputs(sc, result, out, rrd, write_rrd)
+    return _write_outputs(sc, result, out, rrd, writing_rrd)
 
 
 def _tty_progress(name: str, duration: float):
@@ -143,20 +143,20 @@ def _check_run(args):
         for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
             check_writable(out / name, "--out", src)
         rrd = Path(args.rrd) if args.rrd else None
-        write_rrd = None
+        writing_rrd = None
         if rrd is not None:
             check_writable(rrd, "--rrd", src)
             try:  # before the run: a missing recorder must not cost the run
-                from twin.recording import writing_rrd as write_rrd
+                from twin.recording import writing_rrd
             except ImportError as e:
                 raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
                                     src) from None
     except ScenarioError as e:
         return e
-    return sc, prep, out, rrd, write_rrd
+    return sc, prep, out, rrd, writing_rrd
 
 
-def _write_outputs(sc, result, out, rrd, write_rrd) -> int:
+def _write_outputs(sc, result, out, rrd, writing_rrd) -> int:
     from twin import metrics as metrics_mod
     from twin.io import write_run
 
@@ -164,7 +164,7 @@ def _write_outputs(sc, result, out, rrd, write_rrd) -> int:
     try:
         # the recording first: rerun encodes it in its own thread while the other outputs
         # are written (the block), then it is closed and renamed into place
-        with write_rrd(result, rrd) if write_rrd is not None else contextlib.nullcontext():
+        with writing_rrd(result, rrd) if writing_rrd is not None else contextlib.nullcontext():
             write_run(result, met, out)
     except OSError as e:
         print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",

@@ -67,12 +67,12 @@ def main(args) -> int:
         if sc.reference.kind == "sine":
             jobs.append(("ideal", idealised(sc)))
     preps = [(cond, prepare(sc)) for cond, sc in jobs]
-    write_rrd = None
+    writing_rrd = None
     if not getattr(args, "no_rrd", False):
         try:
-            from twin.recording import writing_rrd as write_rrd
+            from twin.recording import writing_rrd
         except ImportError:  # recording module not available
-            write_rrd = None
+            writing_rrd = None
     from twin.figures import comparison_figure, run_figure, save
 
     t0 = time.perf_counter()
@@ -83,7 +83,7 @@ def main(args) -> int:
         r = run(prep)
         met = metrics_mod.compute(r)
         # the recording is encoded in rerun's own thread while the other outputs are written
-        with (write_rrd(r, out / "rrd" / f"{sc.name}.rrd") if write_rrd is not None
+        with (writing_rrd(r, out / "rrd" / f"{sc.name}.rrd") if writing_rrd is not None
               else contextlib.nullcontext()):
             write_run(r, met, out / "runs" / sc.name)
             save(run_figure(r, f"{sc.name}: {sc.description[:90]}"),
