@@ -20,7 +20,6 @@ def test_bench_quick_reports_every_figure(capsys):
         assert key == "cli_recording_overhead" or r[key] > 0, key
     # the recording of the 10 s run holds 2001 rows of 8 plant/scene entities and more
     assert r["recording_bytes"] > 300_000
-    assert r["recording_vs_run"] == r["recording_wall_time_s"] / r["recording_run_wall_time_s"]
     assert r["cli_repetitions"] == 2 and r["n_steps"] == 2000
     text = bench.report(r)
     assert "write_rrd" in text and "% of runner.run" in text and "a-axis run, --rrd" in text

@@ -106,22 +106,20 @@ def recording(reps: int, cli_reps: int) -> dict:
         sim_wall = _best(lambda: simulate(sc), reps)
         out.update(recording_vs_run=rec / run_wall, recording_vs_simulate=rec / sim_wall,
                    recording_run_wall_time_s=run_wall, recording_simulate_wall_time_s=sim_wall)
-        if cli_reps:
-            cmd = [sys.executable, "-c", "import sys; from twin.cli import main; "
-                   "sys.exit(main(sys.argv[1:]))", "run", str(FSMC_SINE), "--out",
-                   str(Path(tmp, "out"))]
-            env = {**os.environ, "RERUN_ANALYTICS": "0"}
-            walls = {"plain": [], "rrd": []}
-            for _ in range(cli_reps):
-                for kind, extra in (("plain", []), ("rrd", ["--rrd", str(rrd)])):
-                    t = time.perf_counter()
-                    proc = subprocess.run(cmd + extra, capture_output=True, env=env)
-                    walls[kind].append(time.perf_counter() - t)
-                    if proc.returncode not in (0, 4):
-                        raise RuntimeError(f"a-axis run failed: {proc.stderr.decode()[-500:]}")
-            plain, with_rrd = (statistics.median(walls[k]) for k in ("plain", "rrd"))
-            out.update(cli_run_wall_time_s=plain, cli_run_rrd_wall_time_s=with_rrd,
-                       cli_recording_overhead=with_rrd / plain - 1, cli_repetitions=cli_reps)
+        # a-axis run from fresh processes, with and without --rrd, interleaved
+        cmd = [sys.executable, "-m", "twin.cli", "run", str(FSMC_SINE), "--out",
+               str(Path(tmp, "out"))]
+        walls = {"plain": [], "rrd": []}
+        for _ in range(cli_reps):
+            for kind, extra in (("plain", []), ("rrd", ["--rrd", str(rrd)])):
+                t = time.perf_counter()
+                proc = subprocess.run(cmd + extra, capture_output=True)
+                walls[kind].append(time.perf_counter() - t)
+                if proc.returncode not in (0, 4):
+                    raise RuntimeError(f"a-axis run failed: {proc.stderr.decode()[-500:]}")
+        plain, with_rrd = (statistics.median(walls[k]) for k in ("plain", "rrd"))
+        out.update(cli_run_wall_time_s=plain, cli_run_rrd_wall_time_s=with_rrd,
+                   cli_recording_overhead=with_rrd / plain - 1, cli_repetitions=cli_reps)
     return out
 
 
