@@ -44,7 +44,8 @@ into place.
 
 How it is written: each chunk is described (``Chunk``: entity, times, archetype fields),
 encoded to Arrow here (``encode``) and handed to rerun-sdk's native layer,
-``rerun_bindings`` (``send_arrow_chunk``, ``save``), the module under the public ``rerun``
+``rerun_bindings`` (``ChunkInternal.from_columns``, ``send_chunks``, ``save``), the module
+under the public ``rerun``
 package. The public package is not imported: ``import rerun`` alone takes ~0.55 s (it loads
 every archetype and the blueprint API) against ~0.05 s for ``rerun_bindings`` and pyarrow,
 so a single ``a-axis run --rrd`` would pay more for the import than for the run.
@@ -629,18 +630,29 @@ def controller_plots(result) -> list[tuple[str, str, tuple]]:
     return out
 
 
-def result_chunks(result) -> tuple[list[Chunk], list]:
+def _scene_of(result) -> tuple | None:
+    """(model as written, its ``_model_key``, its Kinematics with the run's ratios) of the
+    run's plant, or None if there is nothing to draw."""
+    model = getattr(result.plant, "full_model", None)
+    if model is None or not len(result.t):
+        return None
+    key = _model_key(model)
+    der = result.derived or {}
+    return model, key, kinematics(model, float(der.get("i_b", 2.0)),
+                                  float(der.get("i_wg", 90.0)), key)
+
+
+def result_chunks(result, scene: tuple | None = None) -> tuple[list[Chunk], list]:
     """The time-varying chunks of ``result`` (body transforms, plant and controller series),
-    and the keys of the static series styles they need (``_series_style`` arguments)."""
-    n = len(result.t)
+    and the keys of the static series styles they need (``_series_style`` arguments).
+    ``scene``: ``_scene_of(result)`` if already computed."""
     t_ns = _ns(result.t)
     chunks, styles = [], []
 
     # 3D scene: the moving groups, one transform row per physics step
-    model = getattr(result.plant, "full_model", None)
-    if model is not None and n:
-        der = result.derived or {}
-        kin = kinematics(model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)))
+    scene = _scene_of(result) if scene is None else scene
+    if scene is not None:
+        kin = scene[2]
         theta = np.asarray(result.theta, dtype=float)
         ok = np.isfinite(theta)   # a diverged run's last row may not be
         body_t = t_ns if ok.all() else t_ns[ok]
@@ -680,13 +692,10 @@ def result_chunks(result) -> tuple[list[Chunk], list]:
 def log_result(stream, result) -> None:
     """Send everything about ``result`` into the native recording stream ``stream``: the
     time-varying columns, then the static scene (cached per model) and series styles."""
-    chunks, styles = result_chunks(result)
-    model = getattr(result.plant, "full_model", None)
-    if model is not None and len(result.t):
-        key = _model_key(model)
-        der = result.derived or {}
-        chunks += static_scene(model, key, kinematics(
-            model, float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0)), key))
+    scene = _scene_of(result)
+    chunks, styles = result_chunks(result, scene)
+    if scene is not None:
+        chunks += static_scene(*scene)
     send(stream, chunks + [_series_style(*s) for s in styles])
 
 
