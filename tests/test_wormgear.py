@@ -129,7 +129,7 @@ def test_literal_paper_case_list_makes_mesh_create_energy_worked_example():
     tg = (J_G * tb - A * tl) / (A + g.C2 * J_G)
     assert p_literal == pytest.approx(tg * w * (g.C2 * I_WG - 1.0), rel=1e-12)
     assert p_literal < -100.0                       # the mesh would be a ~131 W source
-    ours = g.moving_mode(w, tb, tl)
+    ours = g.mode(w, tb, tl)[0]
     assert ours == FWD
     assert float(g.loss_power(ours, w, tb, tl)) > 0.0
 
@@ -154,7 +154,7 @@ def test_literal_case_list_creates_energy_whenever_worm_drives(tau_b, tau_lt, th
 @given(tau_b=torques, tau_lt=torques, theta_dot=speeds)
 def test_power_flow_rule_never_creates_energy_paper_mesh_mu015(tau_b, tau_lt, theta_dot):
     g = gear()
-    mode = g.moving_mode(theta_dot, tau_b, tau_lt)
+    mode = g.mode(theta_dot, tau_b, tau_lt)[0]
     assert float(g.loss_power(mode, theta_dot, tau_b, tau_lt)) >= 0.0
 
 
@@ -163,7 +163,7 @@ def test_power_flow_rule_never_creates_energy_paper_mesh_mu015(tau_b, tau_lt, th
 def test_power_flow_rule_never_creates_energy_consistent_mesh_any_mu(tau_b, tau_lt,
                                                                      theta_dot, mu):
     g = gear(mu, "consistent")
-    mode = g.moving_mode(theta_dot, tau_b, tau_lt)
+    mode = g.mode(theta_dot, tau_b, tau_lt)[0]
     p = float(g.loss_power(mode, theta_dot, tau_b, tau_lt))
     scale = abs(J_G * tau_b - A * tau_lt) * abs(theta_dot)
     assert p >= -1e-12 * scale               # exactly 0 (to rounding) at μ = 0
@@ -252,7 +252,7 @@ def test_can_create_energy_false_for_consistent_mesh_at_any_mu(mu):
 def test_paper_mesh_at_mu_001_really_creates_energy_when_back_driven():
     """The check is not a false alarm: back-driven by the load alone (τ_b = 0, θ̇ > 0)."""
     g = gear(0.01, "paper")
-    mode = g.moving_mode(1.0, 0.0, TAU_L0)
+    mode = g.mode(1.0, 0.0, TAU_L0)[0]
     assert mode == BACK
     assert float(g.loss_power(mode, 1.0, 0.0, TAU_L0)) < 0.0
 

@@ -482,3 +482,13 @@ def to_toml(d: dict) -> str:
             lines.append(f"\n[{_key(k)}]")
             lines.extend(f"{_key(kk)} = {_toml_value(vv)}" for kk, vv in v.items())
     return "\n".join(lines) + "\n"
+
+
+def as_scenario(scenario) -> Scenario:
+    if isinstance(scenario, Scenario):
+        return scenario
+    if isinstance(scenario, dict):
+        return from_dict(scenario)
+    if isinstance(scenario, (str, Path)):
+        return load_scenario(scenario)
+    raise TypeError(f"expected a Scenario, a dict or a path, not {type(scenario).__name__}")

@@ -93,10 +93,22 @@ class WormGear:
         """T_g = J_g θ̈ − τ_lt, the torque the mesh puts on the gear (Nm)."""
         return (self.J_g * tau_b - self.A * tau_lt) / (self.A + C * self.J_g)
 
-    def moving_mode(self, theta_dot: float, tau_b: float, tau_lt: float) -> int:
-        """Mode while moving: FWD when the worm drives the gear (T_g·θ̇ > 0)."""
-        phi = self.J_g * tau_b - self.A * tau_lt
-        return FWD if phi * theta_dot > 0.0 else BACK
+    def power_flow(self, tau_b, tau_lt):
+        """φ = J_g τ_b − A τ_lt (Nm·kg m²): its sign is the sign of the mesh torque T_g."""
+        return self.J_g * tau_b - self.A * tau_lt
+
+    def mode(self, theta_dot: float, tau_b: float, tau_lt: float) -> tuple[int, int]:
+        """The power-flow rule: (mode, direction ±1) for the next instant, or (STUCK, 0).
+
+        Moving, the worm drives the gear (FWD, C1) when T_g·θ̇ > 0, i.e. φ·θ̇ > 0, else the
+        gear drives the worm (BACK, C2). At rest, the band rule (``start_mode``). Every mode
+        decision of the twin (a physics step, the check after it, an event, the final row)
+        is this function.
+        """
+        if theta_dot == 0.0:
+            return self.start_mode(tau_b, tau_lt)
+        return ((FWD if (self.J_g * tau_b - self.A * tau_lt) * theta_dot > 0.0 else BACK),
+                (1 if theta_dot > 0.0 else -1))
 
     def start_mode(self, tau_b: float, tau_lt: float) -> tuple[int, int]:
         """At rest: (mode, direction ±1) the axis starts in, or (STUCK, 0) (the band rule).
