@@ -2,14 +2,15 @@
 
 The plant is the one of Zhao, Shi & Huang (2016), Control Engineering Practice 53, 1-13:
 an AC servo motor, a 2:1 timing belt and a self-locking 90:1 worm gear turning the spindle
-box. ``simulate`` runs one scenario and returns a :class:`Result`.
+box. ``Twin`` is the steppable plant (reset, step one control period, observe);
+``simulate`` runs one scenario's closed loop on it and returns a :class:`Result`.
 """
 
 from twin.errors import ModelError, ScenarioError, SimulationDiverged, TwinError
 
 __version__ = "0.1.0"
 
-__all__ = ["simulate", "Result", "load_scenario", "Scenario", "ScenarioError", "ModelError",
+__all__ = ["simulate", "Twin", "Observation", "Result", "load_scenario", "Scenario", "ScenarioError", "ModelError",
            "SimulationDiverged", "TwinError"]
 
 
@@ -17,6 +18,9 @@ def __getattr__(name):  # lazy: importing twin must not import mujoco
     if name == "simulate":
         from twin.runner import simulate
         return simulate
+    if name in ("Twin", "Observation"):
+        from twin import twin as _twin
+        return getattr(_twin, name)
     if name == "Result":
         from twin.result import Result
         return Result

@@ -1,0 +1,161 @@
+"""The steppable twin (twin.Twin): stepped by hand it is the plant of simulate(), and of the
+independent oracle; reset, saturation, divergence and the per-step rows."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import twin
+from twin.runner import simulate
+from twin.twin import Twin
+
+try:
+    from tests import oracle
+    from tests.test_closed_loop import DT, LIMIT, reference_loop, tsmc_sat_torque
+except ImportError:                    # pragma: no cover
+    import oracle
+    from test_closed_loop import DT, LIMIT, reference_loop, tsmc_sat_torque
+
+SINE = {"name": "twin-check", "sim": {"duration": 2.0, "x0": [0.5, 0.0]},
+        "reference": {"kind": "sine", "amplitude": 0.5, "omega": math.pi},
+        "controller": {"kind": "tsmc_sat"}}
+IDEAL = {"encoder_step_deg": 0.0, "velocity": "ideal"}
+
+
+class Recorder:
+    """A PD law that remembers what it was shown (a controller object for simulate)."""
+
+    def __init__(self, kp=400.0, kd=40.0):
+        self.kp, self.kd = kp, kd
+        self.seen = []
+
+    def reset(self):
+        self.seen = []
+
+    def __call__(self, t, m):
+        self.seen.append((t, m.theta, m.theta_dot, m.x_d))
+        return self.kp * (m.x_d - m.theta) + self.kd * (m.xd_dot - m.theta_dot)
+
+
+def test_a_hand_loop_over_step_gives_exactly_the_trajectory_of_simulate():
+    r = simulate(SINE, controller=Recorder())
+    tw = Twin(SINE)
+    ctrl = Recorder()
+    obs = tw.reset()
+    ctrl.reset()
+    theta = [obs.theta]
+    while not tw.done:
+        obs = tw.step(ctrl(obs.t, obs.measurement))
+        theta.append(obs.theta)
+    nsub = tw.n_sub
+    assert np.array_equal(np.asarray(theta), r.theta[::nsub])
+    assert len(ctrl.seen) == len(r.t_control) == 200
+
+
+def test_twin_stepped_by_hand_matches_the_oracle_closed_loop():
+    # the law and the plant of tests/test_closed_loop.py, both written without the twin
+    x0, duration = (0.5, 0.0), 2.0
+    ref = reference_loop(x0, duration)
+    tw = Twin({**SINE, "sim": {"duration": duration, "dt_control": DT, "x0": list(x0)},
+               "sensors": IDEAL})
+    obs = tw.reset()
+    got = [(obs.theta, obs.theta_dot)]
+    while not tw.done:
+        obs = tw.step(tsmc_sat_torque(obs.measurement.theta, obs.measurement.theta_dot, obs.t))
+        got.append((obs.theta, obs.theta_dot))
+    got = np.asarray(got)
+    assert got.shape == ref.shape
+    assert np.max(np.abs(got[:, 0] - ref[:, 0])) < 1e-9
+    assert np.max(np.abs(got[:, 1] - ref[:, 1])) < 1e-8
+
+
+def test_open_loop_steps_follow_the_oracle_through_fwd_back_and_stuck():
+    sched = [(0.0, 30.0), (0.4, -30.0), (0.8, 0.0), (1.2, 12.0)]
+    tw = Twin({"name": "ol", "sim": {"duration": 1.6, "x0": [0.2, 0.0]}, "sensors": IDEAL})
+    obs = tw.reset()
+    th = [obs.theta]
+    while not tw.done:
+        tau = [v for t0, v in sched if obs.t >= t0 - 1e-12][-1]
+        obs = tw.step(tau)
+        th.append(obs.theta)
+    t = np.arange(len(th)) * tw.dt_control
+    a, _, _ = oracle.exact_solution(sched, t, x0=(0.2, 0.0))
+    assert np.max(np.abs(np.asarray(th) - a)) < 1e-9
+    assert set(tw.history()["mode"].tolist()) == {0, 1, 2}   # stuck, fwd and back
+
+
+def test_the_observation_is_what_the_encoder_shows_and_the_true_state():
+    tw = Twin({**SINE, "sensors": {"encoder_step_deg": 0.01, "velocity": "estimate"}})
+    obs = tw.reset(x0=(0.123456, 0.0))
+    q = math.radians(0.01)
+    assert obs.theta == 0.123456 and obs.t == 0.0
+    assert obs.measurement.theta == pytest.approx(round(0.123456 / q) * q, abs=1e-15)
+    assert obs.measurement.theta_dot == 0.0      # no previous sample yet
+    prev = obs.measurement.theta
+    obs = tw.step(20.0)
+    assert obs.t == pytest.approx(tw.dt_control)
+    assert obs.measurement.theta_dot == pytest.approx((obs.measurement.theta - prev) / 0.01)
+    assert obs.measurement.x_d == pytest.approx(0.5 * math.sin(math.pi * 0.01))
+    assert (obs.theta, obs.theta_dot, obs.mode) == tw.state
+
+
+def test_reset_starts_again_identically_and_x0_overrides_the_scenario():
+    tw = Twin(SINE)
+    runs = []
+    for _ in range(2):
+        obs = tw.reset()
+        traj = []
+        while not tw.done:
+            obs = tw.step(10.0 * math.sin(obs.t * 7.0))
+            traj.append(obs.theta)
+        runs.append(traj)
+    assert runs[0] == runs[1]
+    assert tw.reset(x0=(-0.3, 0.1)).theta == -0.3
+    assert tw.time == 0.0 and not tw.done
+
+
+def test_the_torque_is_saturated_and_held_for_the_period():
+    tw = Twin({**SINE, "sim": {"duration": 0.1}})
+    tw.reset()
+    tw.step(1e6)
+    rows = tw.rows()
+    assert np.all(rows["tau_m"] == LIMIT) and len(rows["t"]) == tw.n_sub
+    tw.step(-1e6)
+    assert np.all(tw.rows()["tau_m"] == -LIMIT)
+    assert tw.history()["tau_cmd"].tolist() == [1e6, -1e6]
+
+
+def test_the_rows_of_each_step_make_up_the_run():
+    tw = Twin({**SINE, "sim": {"duration": 0.505}})   # a partial last control period
+    obs = tw.reset()
+    parts = []
+    while not tw.done:
+        obs = tw.step(25.0 - 100.0 * obs.theta)
+        parts.append(tw.rows())
+    h = tw.history()
+    for key in ("t", "theta", "theta_dot", "tau_m", "mode"):
+        assert np.array_equal(np.concatenate([p[key] for p in parts]), h[key][:-1]), key
+    assert len(parts[-1]["t"]) == 1 and len(h["t"]) == 102
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_command_ends_the_run_as_diverged(bad):
+    tw = Twin(SINE)
+    tw.reset()
+    tw.step(1.0)
+    tw.step(bad)
+    assert tw.done and tw.status == "diverged" and "t = 0.0100 s" in tw.message
+    with pytest.raises(RuntimeError, match="over"):
+        tw.step(0.0)
+
+
+def test_step_before_reset_is_an_error():
+    with pytest.raises(RuntimeError, match="reset"):
+        Twin(SINE).step(0.0)
+
+
+def test_twin_is_exported_from_the_package():
+    assert twin.Twin is Twin
