@@ -15,7 +15,8 @@ def test_bench_quick_reports_every_figure(capsys):
     for key in ("real_time_factor", "overhead_ratio", "steps_per_second",
                 "open_loop_steps_per_second", "recording_wall_time_s", "recording_vs_run",
                 "recording_vs_simulate", "cli_run_wall_time_s", "cli_run_rrd_wall_time_s",
-                "cli_recording_overhead"):
+                "cli_recording_overhead", "twin_step_us_per_period", "run_us_per_period",
+                "twin_step_vs_run", *(f"{n}_overhead_ratio" for n in bench.CONTROLLER_RUNS)):
         assert isinstance(r[key], float) and math.isfinite(r[key]), key
         assert key == "cli_recording_overhead" or r[key] > 0, key
     # the recording of the 10 s run holds 2001 rows of 8 plant/scene entities and more

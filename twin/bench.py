@@ -7,6 +7,11 @@
   on the same compiled model (same integrator, timestep and step count), best of as many.
 - ``steps_per_second``: physics steps of that run per wall second; ``open_loop_*`` the same
   for a 10 s open-loop run (no controller cost: the runner's own per-step cost).
+- per controller (the paper's sine scenarios, PID, TSMC sign/sat, FSMC literal and
+  ``worm_layer``): the run's wall time over bare MuJoCo stepping of the same model, and the
+  real-time factor; and the cost of one control period through ``Twin.step`` in a loop written
+  by hand (what a Gymnasium agent or an OPC UA client does) against the same period inside
+  ``runner.run`` (which also builds the Result).
 - recording (the Rerun .rrd of that run, ``twin.recording.write_rrd``): in this process, its
   best wall time against the run's (``runner.run``) and against ``runner.simulate`` (compile
   + run); and from the command line, the median wall time of ``a-axis run`` of that scenario
@@ -66,6 +71,63 @@ def closed_loop(reps: int) -> dict:
             "steps_per_second": n / wall, "run_wall_time_s": wall, "bare_wall_time_s": bare_wall,
             "bare_steps_per_second": n / bare_wall, "n_steps": n, "dt_physics": sim.dt_physics,
             "duration_s": sim.duration, "integrator": integ, "scenario": str(FSMC_SINE.name)}
+
+
+PAPER = ROOT / "scenarios" / "paper"
+CONTROLLER_RUNS = ("sine_pid", "sine_tsmc_sign", "sine_tsmc_sat", "sine_fsmc",
+                   "sine_fsmc_worm_layer")
+
+
+def _bare(prep, reps: int) -> float:
+    """Best wall time of mujoco.mj_step(model, data, n) on the run's compiled model."""
+    import mujoco
+    sim = prep.scenario.sim
+    model = prep.plant.model
+    data = mujoco.MjData(model)
+    model.opt.timestep = sim.dt_physics
+
+    def bare():
+        mujoco.mj_resetData(model, data)
+        data.qpos[prep.plant.qadr] = sim.x0[0]
+        mujoco.mj_step(model, data, sim.n_steps)
+    bare()
+    return _best(bare, reps)
+
+
+def per_controller(reps: int) -> dict:
+    from twin.runner import prepare, run
+    from twin.scenario import load_scenario
+    from twin.twin import Twin
+
+    out = {}
+    for name in CONTROLLER_RUNS:
+        prep = prepare(load_scenario(PAPER / f"{name}.toml"))
+        run(prep)
+        wall = bare = float("inf")
+        for _ in range(reps):      # interleaved with the bare stepping it is compared with
+            wall = min(wall, _best(lambda: run(prep), 1))
+            bare = min(bare, _bare(prep, 1))
+        out[f"{name}_overhead_ratio"] = wall / bare
+        out[f"{name}_real_time_factor"] = prep.scenario.sim.duration / wall
+    # one control period by hand over Twin.step, against the same period inside runner.run
+    prep = prepare(load_scenario(PAPER / "sine_tsmc_sat.toml"))
+    twin, ctrl = Twin(prep.scenario, prep.plant), prep.controller
+
+    def by_hand():
+        obs = twin.reset()
+        ctrl.reset()
+        while not twin.done:
+            obs = twin.step(ctrl(obs.t, obs.measurement))
+    by_hand()
+    run(prep)
+    periods = twin.n_control
+    hand = inside = float("inf")
+    for _ in range(3 * reps):      # interleaved, so that a busy machine affects both alike
+        hand = min(hand, _best(by_hand, 1))
+        inside = min(inside, _best(lambda: run(prep), 1))
+    out.update(twin_step_us_per_period=hand / periods * 1e6,
+               run_us_per_period=inside / periods * 1e6, twin_step_vs_run=hand / inside)
+    return out
 
 
 def open_loop(reps: int) -> dict:
@@ -162,6 +224,7 @@ def measure(quick: bool = False) -> dict:
     res = {"quick": quick, "repetitions": reps}
     res.update(closed_loop(reps))
     res.update(open_loop(reps))
+    res.update(per_controller(reps))
     res.update(recording(reps, 2 if quick else 7))
     if quick:
         res.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None)
@@ -186,6 +249,13 @@ def report(r: dict) -> str:
          "open loop (10 s, scheduled torque):",
          f"  steps_per_second       {r['open_loop_steps_per_second']:10.0f} steps/s",
          f"  real_time_factor       {r['open_loop_real_time_factor']:10.1f} simulated s / wall s"]
+    L.append("per controller (10 s paper sine runs, wall time over bare mj_step of the model):")
+    for name in CONTROLLER_RUNS:
+        L.append(f"  {name:22s} {r[f'{name}_overhead_ratio']:10.2f} × bare MuJoCo "
+                 f"(real-time factor {r[f'{name}_real_time_factor']:.0f})")
+    L += [f"  Twin.step by hand      {r['twin_step_us_per_period']:10.2f} µs a control period "
+          f"(inside runner.run {r['run_us_per_period']:.2f} µs: "
+          f"{r['twin_step_vs_run']:.1%})"]
     L += ["recording (Rerun .rrd of the closed-loop run):",
           f"  write_rrd              {r['recording_wall_time_s'] * 1e3:10.1f} ms "
           f"({r['recording_bytes'] / 1e6:.2f} MB)",
