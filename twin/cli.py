@@ -1,8 +1,10 @@
 """The ``a-axis`` command line (spec/contracts.md).
 
 Exit status: 0 done; 2 bad input (nothing run, one line ``error: <file>: <where>: <why>``);
-3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed; 1 the
-outputs could not be written after the run (one line ``error: <file>: <why>``).
+3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed; 6 the
+controller failed while running (raised, or returned something that is not a torque: one line
+``controller failed: controller <Class> failed at t = <s>: <error>``, outputs up to it
+written); 1 the outputs could not be written (one line ``error: <file>: <why>``).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 from twin.errors import ScenarioError
 
 EXIT_OK, EXIT_WRITE, EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_EXPECT = 0, 1, 2, 3, 4
+EXIT_CONTROLLER = 6   # the controller raised or returned a non-number (outputs up to it written)
 
 
 def _one_line(text: str) -> str:
@@ -54,7 +57,9 @@ def check_writable(path: Path, what: str, source: str) -> None:
     except OSError as e:
         raise ScenarioError(what, f"cannot write {path} ({probe}: {e.strerror})",
                             source) from None
-    if path.exists() and (path.is_dir() or not os.access(path, os.W_OK)):
+    if path.exists() and not path.is_file():   # a device node or a FIFO is never replaced
+        raise ScenarioError(what, f"cannot write {path} (not a regular file)", source)
+    if path.exists() and not os.access(path, os.W_OK):
         raise ScenarioError(what, f"cannot write {path}", source)
 
 
@@ -139,10 +144,13 @@ def _check_run(args):
             cls = load_user_controller(args.controller, src)
             controller = _user_controller(cls, args.controller, sc)
         prep = prepare(sc, controller)
-        out = Path(args.out) if args.out else Path("runs") / sc.name
+        for flag, value in (("--out", args.out), ("--rrd", args.rrd)):
+            if value is not None and not value.strip():
+                raise ScenarioError(flag, "empty path", src)
+        out = Path(args.out) if args.out is not None else Path("runs") / sc.name
         for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
             check_writable(out / name, "--out", src)
-        rrd = Path(args.rrd) if args.rrd else None
+        rrd = Path(args.rrd) if args.rrd is not None else None
         writing_rrd = None
         if rrd is not None:
             check_writable(rrd, "--rrd", src)
@@ -171,8 +179,11 @@ def _write_outputs(sc, result, out, rrd, writing_rrd) -> int:
               file=sys.stderr)
         return EXIT_WRITE
     _print_summary(result, met, out, rrd)
+    if result.status == "controller_failed":
+        print(f"controller failed: {_one_line(result.message)}", file=sys.stderr)
+        return EXIT_CONTROLLER
     if result.status != "ok":
-        print(f"diverged: {result.message}", file=sys.stderr)
+        print(f"diverged: {_one_line(result.message)}", file=sys.stderr)
         return EXIT_DIVERGED
     failed = metrics_mod.check_expect(met, sc.expect)
     for line in failed:

@@ -33,5 +33,16 @@ class ModelError(TwinError, ValueError):
     """The MJCF lacks something the twin needs, or its values are inconsistent."""
 
 
+class PlantError(TwinError, ValueError):
+    """Plant parameters that each pass their checks but together break eq. 1 (bad input).
+
+    ``key`` names the parameters to blame (``plant.mu``, or several, comma-separated)."""
+
+    def __init__(self, key: str, why: str):
+        self.key = key
+        self.why = why
+        super().__init__(why)
+
+
 class SimulationDiverged(TwinError, ArithmeticError):
     """The simulated state became non-finite or left any physical bound."""

@@ -61,6 +61,38 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
     return Path(path)
 
 
+def write_all_atomic(files: dict) -> dict[str, Path]:
+    """Write several files as one: every one goes to a temporary name beside it and is
+    fsynced; only when all are written are they renamed into place. A failure while writing
+    (a full disk, say) leaves every previous file as it was and no temporary file."""
+    done: list[tuple[str, Path]] = []
+    try:
+        for path, data in files.items():
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            done.append((tmp, path))
+            with os.fdopen(fd, "wb") as f:
+                f.write(data.encode("utf-8") if isinstance(data, str) else data)
+                f.flush()
+                os.fchmod(f.fileno(), FILE_MODE)
+                os.fsync(f.fileno())
+    except BaseException:
+        for tmp, _ in done:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
+    for j, (tmp, path) in enumerate(done):   # renames: metadata only, no space needed
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            for rest, _ in done[j:]:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(rest)
+            raise
+    return {path.name: path for _, path in done}
+
+
 def timeseries_csv(result) -> str:
     """timeseries.csv: the contract's columns, then tau_load, p_loss, then controller signals
     (at the last control instant, held, as the zero-order hold sees them)."""
@@ -68,7 +100,7 @@ def timeseries_csv(result) -> str:
             result.theta_meas, result.tau_m]
     extra = [result.tau_load, result.p_loss]
     names = list(COLUMNS) + list(EXTRA_COLUMNS)
-    if result.signals and len(result.t_control):
+    if result.signals and len(result.t_control) and all(len(v) for v in result.signals.values()):
         idx = np.minimum(np.searchsorted(result.t_control, result.t + 1e-12, side="right") - 1,
                          len(result.t_control) - 1)
         idx = np.maximum(idx, 0)
@@ -106,7 +138,7 @@ def write_json(path, obj) -> Path:
 
 
 def write_run(result, metrics: dict, out_dir: str | Path) -> dict[str, Path]:
-    """timeseries.csv, metrics.json, scenario.toml in out_dir."""
+    """timeseries.csv, metrics.json, scenario.toml in out_dir, replaced as a set."""
     from twin.scenario import to_toml
     out = Path(out_dir)
     sc = result.scenario
@@ -114,10 +146,11 @@ def write_run(result, metrics: dict, out_dir: str | Path) -> dict[str, Path]:
     if plant_values is not None:
         plant_values.update({k: getattr(sc.plant, k) for k in
                              ("viscous", "mesh", "load_inertia", "joint_limit")})
-    paths = {
-        "timeseries": write_atomic(out / "timeseries.csv", timeseries_csv(result)),
-        "metrics": write_json(out / "metrics.json", metrics),
-        "scenario": write_atomic(out / "scenario.toml",
-                                 to_toml(sc.to_dict(plant_values, result.controller_params))),
-    }
-    return paths
+    # the three files are one run: replaced together or not at all
+    paths = write_all_atomic({
+        out / "timeseries.csv": timeseries_csv(result),
+        out / "metrics.json": json.dumps(_json_safe(metrics), indent=2) + "\n",
+        out / "scenario.toml": to_toml(sc.to_dict(plant_values, result.controller_params)),
+    })
+    return {"timeseries": paths["timeseries.csv"], "metrics": paths["metrics.json"],
+            "scenario": paths["scenario.toml"]}

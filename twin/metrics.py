@@ -23,6 +23,11 @@ UNITS = {"max_abs_error": "rad", "rms_error": "rad", "max_abs_speed_error": "rad
 
 def compute(result) -> dict:
     """The metrics dict (JSON-ready) of a Result."""
+    with np.errstate(over="ignore", invalid="ignore"):   # a diverged run's huge values
+        return _compute(result)
+
+
+def _compute(result) -> dict:
     sc = result.scenario
     t, e, ev, tau = result.t, result.error, result.speed_error, result.tau_m
     w = t >= sc.metrics.settle_time - 1e-12

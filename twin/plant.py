@@ -18,13 +18,14 @@ the worm-gear friction. In ``stuck`` every gain is 0 and θ̇ = 0, so θ̈ = 0 e
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from twin import inertia
-from twin.errors import ModelError
+from twin.errors import ModelError, PlantError
 from twin.params import INERTIA_BODIES, MOTOR_SIDE, Derived, PlantParams
 from twin.wormgear import BACK, FWD, STUCK, WormGear, mesh_coefficients
 
@@ -67,6 +68,12 @@ def _id(m, kind, name) -> int:
     if i < 0:
         raise ModelError(f"the model has no {kind.name[6:].lower()} named {name!r}")
     return i
+
+
+def _check_finite(**values: float) -> None:
+    for name, v in values.items():
+        if not math.isfinite(v):
+            raise ValueError(f"{name} = {v}")
 
 
 class Plant:
@@ -128,12 +135,22 @@ class Plant:
         if m.nv != 1:
             raise ModelError(f"the A-axis model must have exactly one DOF, it has {m.nv}")
 
-        J_w = inertia.worm_side_inertia(self.full_model, p["i_b"])
-        J_g = self._joint_inertia() if keep else inertia.gear_side_inertia(self.full_model)
-        c1, c2, c0 = mesh_coefficients(p["alpha_deg"], p["lambda_deg"], p["r_w"], p["r_g"],
-                                       p["mu"], self.params.mesh, p["i_wg"])
-        A = J_w * p["i_wg"]
-        self.gear = WormGear(A=A, J_g=J_g, C1=c1, C2=c2, C0=c0, i_wg=p["i_wg"])
+        try:
+            J_w = inertia.worm_side_inertia(self.full_model, p["i_b"])
+            J_g = self._joint_inertia() if keep else inertia.gear_side_inertia(self.full_model)
+            c1, c2, c0 = mesh_coefficients(p["alpha_deg"], p["lambda_deg"], p["r_w"], p["r_g"],
+                                           p["mu"], self.params.mesh, p["i_wg"])
+            A = J_w * p["i_wg"]
+            _check_finite(J_w=J_w, J_g=J_g, A=A, C1=c1, C2=c2, C0=c0)
+            self.gear = WormGear(A=A, J_g=J_g, C1=c1, C2=c2, C0=c0, i_wg=p["i_wg"])
+            _check_finite(g1=self.gear.g1, g2=self.gear.g2, M=J_g + A / c0,
+                          m_g_d=p["load_mass"] * p["gravity"] * p["load_arm"])
+        except (ArithmeticError, ValueError) as e:
+            # values that pass their own range checks but break eq. 1 together (a friction
+            # that locks the worm both ways, a ratio whose square overflows, ...)
+            why = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+            raise PlantError(self._culprits(), f"the plant's derived values are not usable: "
+                             f"{why}") from None
         self.gear.warn_if_energy_creating(self.params.mesh, p["mu"])
         self.derived = Derived(J_w=J_w, J_g=J_g, A=A, C1=c1, C2=c2, C0=c0, g1=self.gear.g1,
                                g2=self.gear.g2, i_b=p["i_b"], i_wg=p["i_wg"], mu=p["mu"],
@@ -150,10 +167,21 @@ class Plant:
             int(off.mjDSBL_GRAVITY) | int(off.mjDSBL_CONSTRAINT)
         self.M = J_g + A / c0
         self._gains = self._mode_gains()
+        try:
+            _check_finite(**{f"{('stuck', 'fwd', 'back')[mode]} gain {j}": g
+                             for mode, gains in self._gains.items() for j, g in enumerate(gains)})
+        except ValueError as e:
+            raise PlantError(self._culprits(), f"the mesh's transmission gains are not "
+                             f"usable: {e}") from None
         self.mode = -1
         self.set_mode(STUCK)
 
     # -- construction helpers ----------------------------------------------------------------
+    def _culprits(self) -> str:
+        """The parameters this plant sets (those to blame when the model breaks)."""
+        names = sorted(k for k, v in self.params.overrides().items() if isinstance(v, float))
+        return ", ".join(f"plant.{k}" for k in names) or "plant"
+
     def _arm_shift(self, d_old: float, d_new: float) -> np.ndarray:
         """Offset of the block body (in its parent's frame) that moves it to arm d_new."""
         m = mujoco.MjModel.from_xml_path(self.path)

@@ -5,6 +5,7 @@ twin (:class:`twin.twin.Twin`) and return the :class:`Result`.
 from __future__ import annotations
 
 import functools
+import numbers
 import time
 from dataclasses import dataclass
 
@@ -62,6 +63,9 @@ def prepare(scenario, controller=None) -> Prepared:
     for name in ("reset", "__call__"):
         if not callable(getattr(controller, name, None)):
             raise ScenarioError("controller", f"{type(controller).__name__} has no {name}()", src)
+    if getattr(controller, "signals", ()) and not callable(getattr(controller, "internals", None)):
+        raise ScenarioError("controller", f"{type(controller).__name__} declares signals "
+                            "but has no internals() to give their values", src)
     return Prepared(sc, plant, controller, params or dict(sc.controller.params))
 
 
@@ -76,42 +80,91 @@ def simulate(scenario, controller=None, progress=None) -> Result:
     return run(prep, progress)
 
 
+CONTROLLER_FAILED = "controller_failed"   # Result.status when the controller broke
+
+
+class ControllerFailed(Exception):
+    """The controller raised, or returned something that is not a torque (at time ``t``)."""
+
+    def __init__(self, controller, t: float, why: str):
+        self.t = t
+        super().__init__(f"controller {type(controller).__name__} failed at t = {t:.4f} s: "
+                         f"{why}")
+
+
+def _why(e: BaseException) -> str:
+    return " ".join(f"{type(e).__name__}: {e}".split())
+
+
+def as_torque(u) -> float:
+    """A controller's output as a torque (Nm): a real number, nothing else."""
+    if isinstance(u, bool) or not isinstance(u, numbers.Real):
+        text = repr(u)
+        raise TypeError(f"returned {type(u).__name__} {text[:40]}"
+                        f"{'...' if len(text) > 40 else ''}, not a torque (a real number, Nm)")
+    return float(u)
+
+
 def run(prep: Prepared, progress=None) -> Result:
-    """The closed loop: the controller on the twin, one control period at a time."""
+    """The closed loop: the controller on the twin, one control period at a time.
+
+    A controller that raises (even SystemExit) or returns something that is not a number
+    ends the run with status ``controller_failed``; the Result holds every control period
+    finished before it.
+    """
     twin = Twin(prep.scenario, prep.plant)
     ctrl = prep.controller
     sig_names = tuple(getattr(ctrl, "signals", ()) or ())
     internals = getattr(ctrl, "internals", None) if sig_names else None
+    nsig = len(sig_names)
     SIGK = []
     K = twin.n_control
     every = max(K // 20, 1)
     step = twin.step
+    failed = None
     t_wall = time.perf_counter()
     obs = twin.reset()
-    ctrl.reset()
+    try:
+        ctrl.reset()
+    except (Exception, SystemExit) as e:
+        failed = ControllerFailed(ctrl, 0.0, "reset(): " + _why(e))
     k = 0
-    while not twin.done:
-        tau = float(ctrl(obs.t, obs.measurement))
-        if internals is not None:
-            SIGK.append(internals())
+    while failed is None and not twin.done:
+        try:   # zero-cost unless it raises (CPython 3.11)
+            u = ctrl(obs.t, obs.measurement)
+            tau = u if type(u) is float else as_torque(u)
+            if internals is not None:
+                row = internals()
+                if len(row) != nsig:
+                    raise ValueError(f"internals() returned {len(row)} values for the "
+                                     f"{nsig} signals {', '.join(sig_names)}")
+                SIGK.append(row)
+        except (Exception, SystemExit) as e:
+            failed = ControllerFailed(ctrl, obs.t, _why(e))
+            break
         obs = step(tau)
         k += 1
         if progress is not None and (k - 1) % every == 0:
             progress((k - 1) / K)
     wall = time.perf_counter() - t_wall
-    return result_of(twin, prep, SIGK, sig_names, wall, progress)
+    return result_of(twin, prep, SIGK, sig_names, wall, progress, failed)
 
 
 def result_of(twin: Twin, prep: Prepared, sig_rows: list, sig_names: tuple, wall: float,
-              progress=None) -> Result:
+              progress=None, failed: ControllerFailed | None = None) -> Result:
     """The Result of a finished (or stopped) twin run with the controller's logged signals."""
     status, message = twin.status, twin.message
-    if status == "ok":
-        warning = twin.mujoco_warning()
-        if warning:
-            status, message = "diverged", warning
     h = twin.history()
-    SIG = np.asarray(sig_rows, dtype=float).reshape(len(sig_rows), len(sig_names))
+    try:
+        SIG = np.asarray(sig_rows, dtype=float).reshape(len(sig_rows), len(sig_names))
+    except (TypeError, ValueError) as e:   # a signal that is not a number: keep what is
+        j = _first_bad_row(sig_rows)
+        failed = failed or ControllerFailed(prep.controller, float(twin.t_control[j]),
+                                            f"internals() returned a non-number: {_why(e)}")
+        sig_rows = sig_rows[:j]
+        SIG = np.asarray(sig_rows, dtype=float).reshape(len(sig_rows), len(sig_names))
+    if failed is not None:
+        status, message = CONTROLLER_FAILED, str(failed)
     sig_units = tuple(getattr(prep.controller, "units", ()) or ())
     signals = {name: SIG[:, j] for j, name in enumerate(sig_names)}
     k_done = len(twin._TAU)
@@ -121,7 +174,16 @@ def result_of(twin: Twin, prep: Prepared, sig_rows: list, sig_names: tuple, wall
         scenario=twin.scenario, t=h["t"], theta=h["theta"], theta_dot=h["theta_dot"],
         theta_ref=h["theta_ref"], theta_ref_dot=h["theta_ref_dot"], theta_meas=h["theta_meas"],
         tau_m=h["tau_m"], mode=h["mode"], tau_load=h["tau_load"], p_loss=h["p_loss"],
-        t_control=twin.t_control[:len(sig_rows) or k_done], signals=signals,
+        t_control=twin.t_control[:len(sig_rows) if sig_names else k_done], signals=signals,
         signal_units=dict(zip(sig_names, sig_units)), tau_cmd=h["tau_cmd"], status=status,
         message=message, wall_time_s=wall, derived=twin.plant.derived.as_dict(),
         plant=twin.plant, controller_params=prep.controller_params)
+
+
+def _first_bad_row(rows: list) -> int:
+    for j, row in enumerate(rows):
+        try:
+            [float(x) for x in row]
+        except (TypeError, ValueError):
+            return j
+    return len(rows)

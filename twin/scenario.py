@@ -339,6 +339,9 @@ def _from_dict(raw: dict, source) -> Scenario:
             dv[k] = _number(di[k], w, ge=0.0)
         elif k == "hold":
             dv[k] = _number(di[k], w, gt=0.0)
+            if duration / dv[k] > MAX_STEPS:   # one normal draw per hold interval
+                raise ScenarioError(w, f"too short: {duration:g} s / {dv[k]:g} s would be "
+                                    f"more than {MAX_STEPS:g} draws")
         else:
             dv[k] = _number(di[k], w)
     disturbance = DisturbanceConfig(**dv)
@@ -348,7 +351,7 @@ def _from_dict(raw: dict, source) -> Scenario:
     for k, v in ex.items():
         w = f"expect.{k}"
         if k == "status":
-            expect[k] = _string(v, w, ("ok", "diverged"))
+            expect[k] = _string(v, w, ("ok", "diverged", "controller_failed"))
             continue
         from twin.metrics import METRIC_NAMES  # late: metrics imports numpy only
         if k not in METRIC_NAMES:
@@ -386,6 +389,8 @@ def _check_value_finite(v, where):
 def read_toml(path: str | Path) -> dict:
     path = Path(path)
     try:
+        if path.exists() and not path.is_file():   # a FIFO or a device would block or stream
+            raise ScenarioError("file", "not a regular file", str(path))
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ScenarioError("file", "not found", str(path)) from None

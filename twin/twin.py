@@ -22,7 +22,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from twin.errors import ScenarioError
+from twin.errors import PlantError, ScenarioError
 from twin.plant import Plant
 from twin.scenario import Scenario, as_scenario
 from twin.sensors import Encoder
@@ -31,6 +31,18 @@ from twin.wormgear import BACK, FWD, STUCK
 
 THETA_MAX = 1e3     # rad: beyond this (or non-finite) the run has diverged
 OMEGA_MAX = 1e3     # rad/s
+
+_MUJOCO_SAID: list[str] = []   # MuJoCo's last warnings (its handler; see _hear_mujoco)
+
+
+def _hear_mujoco() -> None:
+    """Route MuJoCo's warnings here instead of its default handler, which writes
+    MUJOCO_LOG.TXT into the current directory, unless the host program set its own."""
+    if mujoco.get_mju_user_warning() is None:
+        def heard(message: str) -> None:
+            _MUJOCO_SAID.append(message)
+            del _MUJOCO_SAID[:-4]
+        mujoco.set_mju_user_warning(heard)
 
 
 class Observation(NamedTuple):
@@ -47,6 +59,8 @@ def build_plant(sc: Scenario) -> Plant:
     """The scenario's compiled plant; ScenarioError (bad input) if its values break the model."""
     try:
         return Plant(sc.plant)
+    except PlantError as e:
+        raise ScenarioError(e.key, e.why, sc.source) from None
     except ValueError as e:
         raise ScenarioError("plant", str(e), sc.source) from None
 
@@ -61,6 +75,7 @@ class Twin:
     """
 
     def __init__(self, scenario, plant=None):
+        _hear_mujoco()
         sc = as_scenario(scenario)
         self.scenario = sc
         self.plant = plant if plant is not None else build_plant(sc)
@@ -117,7 +132,8 @@ class Twin:
                       plant.i_motor, plant.i_cut, der.mgd, der.viscous, der.i_b,
                       self.torque_limit, plant.gear.mode, self._rest_mode, mujoco.mj_step,
                       plant.set_mode, *self.range, self._has_cut, self._cutl, self._TH, self._W,
-                      self._MODE, N, self.n_sub, self.dt, plant)
+                      self._MODE, N, self.n_sub, self.dt, plant, d.warning.number,
+                      bytes(d.warning.number.nbytes))
         self._th, self._w = d.qpos.item(plant.qadr), d.qvel.item(plant.dof)
         self._cth = cos(self._th)
         self._ready = True
@@ -142,7 +158,8 @@ class Twin:
             self.done = True
             return self._last_obs
         (m, d, qpos, qvel, ctrlv, qa, va, im, icut, mgd, visc, ib, lim, rule, rest, mj_step,
-         set_mode, lo, hi, has_cut, cutl, TH, W, MODE, N, nsub, dt, plant) = self._loop
+         set_mode, lo, hi, has_cut, cutl, TH, W, MODE, N, nsub, dt, plant, warned,
+         calm) = self._loop
         tau = lim if tau > lim else (-lim if tau < -lim else tau)
         self._TAU.append(tau)
         self._THM.append(self._thm)
@@ -190,10 +207,13 @@ class Twin:
             i += 1
         self._i, self._th, self._w, self._cth = i, th, w, cth
         self._k = k = k + 1
-        if not (abs(w) < OMEGA_MAX and abs(th) < THETA_MAX):
+        if warned.tobytes() != calm or not (abs(w) < OMEGA_MAX and abs(th) < THETA_MAX):
+            # MuJoCo discards a bad input or resets a bad state (and warns): what follows
+            # would not be the plant's
             self.status = "diverged"
-            self.message = (f"state left the bounds at t = {i * dt:.4f} s "
-                            f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
+            self.message = self._mujoco_complaint(warned, i * dt) if warned.tobytes() != calm else (
+                f"state left the bounds at t = {i * dt:.4f} s "
+                f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
             self.done = True
             self._last_obs = self._last_obs._replace(t=i * dt, theta=th, theta_dot=w)
             return self._last_obs
@@ -235,6 +255,12 @@ class Twin:
                           th, w, self.plant.mode)
         self._last_obs = obs
         return obs
+
+    @staticmethod
+    def _mujoco_complaint(warned, t: float) -> str:
+        names = [mujoco.mjtWarning(j).name for j in np.flatnonzero(warned)]
+        said = f": {_MUJOCO_SAID[-1]}" if _MUJOCO_SAID else ""
+        return f"MuJoCo warned ({', '.join(names)}) in the step ending at t = {t:.4f} s{said}"
 
     def _rest_mode(self, th: float, tb: float, tlt: float) -> tuple[int, int]:
         """The power-flow rule at rest, and the end stop: pushed against it, the axis stays."""
@@ -280,12 +306,6 @@ class Twin:
                 "theta_meas": THM, "tau_m": TAU, "mode": MODE, "tau_load": TLT,
                 "p_loss": gear.loss_power(MODE, W, der.i_b * TAU, TLT),
                 "tau_cmd": np.asarray(self._TCMD)}
-
-    def mujoco_warning(self) -> str:
-        """MuJoCo's complaint about this run, or "" (a bad acceleration resets the state)."""
-        if self.plant.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
-            return "MuJoCo reported a bad acceleration (state reset)"
-        return ""
 
 
 def _step_with_events(plant, th0, w0, t0, dt, tb, cut, rest, lo=-math.inf, hi=math.inf):

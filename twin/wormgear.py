@@ -47,6 +47,9 @@ def mesh_coefficients(alpha_deg: float, lambda_deg: float, r_w: float, r_g: floa
         raise ValueError(f"mesh must be one of {MESH_KINDS}, not {mesh!r}")
     a, lam = math.radians(alpha_deg), math.radians(lambda_deg)
     ca, sl, cl = math.cos(a), math.sin(lam), math.cos(lam)
+    if not ca * cl - mu * sl > 0.0:
+        raise ValueError(f"mu = {mu:g} reaches cos α cos λ / sin λ = {ca * cl / sl:.6g}: the "
+                         "worm could not drive the gear at all (C1 infinite)")
     c1 = r_w * (ca * sl + mu * cl) / (r_g * (ca * cl - mu * sl))
     c2 = r_w * (ca * sl - mu * cl) / (r_g * (ca * cl + mu * sl))
     c0 = r_w * math.tan(lam) / r_g
