@@ -30,8 +30,9 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-FSMC_SINE = ROOT / "scenarios" / "paper" / "sine_fsmc.toml"
+from twin.resources import scenario_dir
+
+FSMC_SINE = scenario_dir("paper") / "sine_fsmc.toml"
 SWEEP_RUNS = 20           # runs of the throughput sweep
 SWEEP_DURATION = 1.0      # s simulated per run
 

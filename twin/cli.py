@@ -212,6 +212,16 @@ def cmd_reproduce(args) -> int:
     return reproduce_main(args)
 
 
+def cmd_scenarios(args) -> int:
+    from twin.catalog import main as catalog_main
+    try:
+        return catalog_main(args)
+    except OSError as e:   # after the checks (a full disk, say): each file is whole or absent
+        print(f"error: {_one_line(e.filename or args.copy)}: cannot write "
+              f"({_one_line(e.strerror or e)})", file=sys.stderr)
+        return EXIT_WRITE
+
+
 def cmd_sweep(args) -> int:
     from twin.sweep import main as sweep_main
     return sweep_main(args)
@@ -250,6 +260,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="runs/reproduce", help="output directory")
     rp.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings")
     rp.set_defaults(func=cmd_reproduce)
+
+    sc = sub.add_parser("scenarios", help="list the shipped scenario files, or copy them out")
+    sc.add_argument("--copy", metavar="DIR", help="copy them into DIR (paper/, examples/, "
+                                                  "sweeps/) to edit and run")
+    sc.add_argument("--force", action="store_true", help="overwrite files already in DIR")
+    sc.set_defaults(func=cmd_scenarios)
 
     s = sub.add_parser("sweep", help="run many scenarios (Dask)")
     s.add_argument("sweep", help="sweep TOML file")

@@ -24,12 +24,12 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin import inertia
+from twin import inertia, resources
 from twin.errors import ModelError, PlantError
 from twin.params import INERTIA_BODIES, MOTOR_SIDE, Derived, PlantParams
 from twin.wormgear import BACK, FWD, STUCK, WormGear, mesh_coefficients
 
-MODEL_DIR = Path(__file__).resolve().parent.parent / "models" / "a_axis"
+MODEL_DIR = resources.model_dir()       # models/a_axis, shipped in the package (resources.py)
 MODEL_XML = MODEL_DIR / "a_axis.xml"
 
 JOINT, MOTOR, LOAD, CUTTING, BLOCK = "a_axis", "motor", "load", "cutting", "load_block"

@@ -24,13 +24,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from twin import metrics as metrics_mod
+from twin import resources
 from twin.errors import ScenarioError
 from twin.io import write_atomic, write_run
 from twin.runner import prepare, run
 from twin.scenario import SensorConfig, load_scenario
 
-ROOT = Path(__file__).resolve().parent.parent
-PAPER_DIR = ROOT / "scenarios" / "paper"
+PAPER_DIR = resources.scenario_dir("paper")   # scenarios/paper, shipped in the package
 
 # spec/paper-results.md: Table 5 (experiment, sine) and Section 4 (simulation, sine).
 PAPER = {
