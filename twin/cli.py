@@ -259,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")
     rp.add_argument("--out", default="runs/reproduce", help="output directory")
     rp.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings")
+    rp.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a value in every run, e.g. sim.duration=3 for a quick look")
     rp.set_defaults(func=cmd_reproduce)
 
     sc = sub.add_parser("scenarios", help="list the shipped scenario files, or copy them out")

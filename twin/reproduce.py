@@ -60,7 +60,11 @@ def main(args) -> int:
     files = sorted(PAPER_DIR.glob("*.toml"))
     if not files:
         raise ScenarioError("scenarios/paper", "no scenario files found", str(PAPER_DIR))
-    scenarios = [load_scenario(f) for f in files]          # all validated before any run
+    overrides = list(getattr(args, "set", None) or [])   # e.g. a shorter sim.duration
+    scenarios = [load_scenario(f, overrides) for f in files]   # all validated before any run
+    if overrides:
+        print(f"overrides on every run: {' '.join(overrides)} (the paper's runs are without)",
+              file=sys.stderr)
     jobs = []
     for sc in scenarios:
         jobs.append(("machine", sc))
