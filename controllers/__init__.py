@@ -2,7 +2,7 @@
 
 No MuJoCo here, so the same objects could drive the real machine. Build one with
 ``make(kind, params, nominal=NominalPlant(...), dt=0.01)``; see docs/architecture.md,
-"Controller protocol", and spec/controllers.md for the laws.
+"Controller protocol", and docs/controllers.md for the laws.
 """
 from __future__ import annotations
 

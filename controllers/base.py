@@ -35,14 +35,14 @@ class Measurement(NamedTuple):
 
 @dataclass(frozen=True)
 class NominalPlant:
-    """What a model-based controller may know: the nominal plant (symbols of spec/model.md).
+    """What a model-based controller may know: the nominal plant (symbols of docs/model.md).
 
     The runner builds it from the nominal (unperturbed) plant parameters, e.g.
     ``NominalPlant.from_derived(result.derived, load_mass=m, load_arm=d, gravity=g,
     torque_limit=50.0)``, or field by field. A controller never sees the true (perturbed) plant.
     """
 
-    A: float             # kg m², J_w·i_wg (model.md)
+    A: float             # kg m², J_w·i_wg (docs/model.md)
     J_g: float           # kg m², gear-side inertia
     C1: float            # -, mesh coefficient, worm drives
     C2: float            # -, mesh coefficient, gear drives (< 0: self-locking)
@@ -75,7 +75,7 @@ class NominalPlant:
         return self.load_mass * self.gravity * self.load_arm
 
     def load_torque(self, theta: float) -> float:
-        """τ̂_l = m g d cos θ, Nm (model.md, "The load")."""
+        """τ̂_l = m g d cos θ, Nm (docs/model.md, "The load")."""
         return self.load_mass * self.gravity * self.load_arm * math.cos(theta)
 
     @classmethod

@@ -1,4 +1,4 @@
-"""The paper's fuzzy sliding mode control with an adaptive PI term (controllers.md, "FSMC").
+"""The paper's fuzzy sliding mode control with an adaptive PI term (docs/controllers.md, "FSMC").
 
     u = ĝ⁻¹·[−c·ė − f̂ + ẍ_d − p̂]                          (eq. 17)
     f̂ = θ_fᵀξ(x),  ĝ = θ_gᵀξ(x),  x = (θ, θ̇)               (eq. 18)
@@ -6,7 +6,7 @@
     θ̇_f = r1·s·ξ,  θ̇_g = r2·s·ξ·u,  θ̇_p = r3·s·[s, ∫s]     (eq. 19)
     τ_m = (u + (A/J_g)·τ̂_l)/i_b,  τ̂_l = m g d cos θ
 
-Decisions the paper leaves open (controllers.md, "Known open questions"):
+Decisions the paper leaves open (docs/controllers.md, "Open readings"):
 
 - Discretization: forward Euler at the control period dt. The law at t_k uses the state
   (θ_f, θ_g, θ_p, ∫s) of t_k; then θ_{k+1} = P(θ_k + dt·θ̇_k) with θ̇_k from the samples of

@@ -1,4 +1,4 @@
-"""The paper's "traditional PID" on the gear angle, with anti-windup (controllers.md)."""
+"""The paper's "traditional PID" on the gear angle, with anti-windup (docs/controllers.md)."""
 from __future__ import annotations
 
 from typing import Any, Mapping

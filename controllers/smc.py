@@ -1,4 +1,4 @@
-"""Traditional sliding mode control with the model known (controllers.md, "TSMC")."""
+"""Traditional sliding mode control with the model known (docs/controllers.md, "TSMC")."""
 from __future__ import annotations
 
 import math

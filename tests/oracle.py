@@ -1,6 +1,6 @@
 """Independent test oracle for the A-axis plant (the paper's eq. 1 with the lossy worm gear).
 
-Written from ``shared/spec/model.md`` only. It deliberately imports nothing from ``twin/`` and
+Written from ``docs/model.md`` only. It deliberately imports nothing from ``twin/`` and
 was written without reading it: the fidelity tests compare the MuJoCo twin against this file,
 so the two must not share code, constants or mistakes.
 
@@ -21,7 +21,7 @@ A segment ends at
   of T_g·θ̇ is that of S·θ̇, and θ̇ keeps its sign within a moving segment). At S = 0 the
   acceleration τ_lt/J_g is the same in both modes, so the state is simply carried over.
 
-Mode rules (model.md "Equation of motion"):
+Mode rules (docs/model.md "Equation of motion"):
 
 * moving: T_g θ̇ > 0 -> C1 ("fwd"), otherwise C2 ("back");
 * at rest: "stuck" while τ_b lies between −C1 τ_l and −C2 τ_l (inclusive). Outside the band the
@@ -62,7 +62,7 @@ __all__ = [
 
 MODE_NAMES = ("stuck", "fwd", "back")  # same integer order as the twin's Result.mode
 
-# Table 4 of the paper as restated in model.md (SI units, angles in degrees).
+# Table 4 of the paper as restated in docs/model.md (SI units, angles in degrees).
 DEFAULTS: dict[str, object] = {
     "J_w": 0.108463,      # kg m², worm side: J_w0 + J_b2 + (J_m + J_e + J_b1) i_b²
     "J_g": 7.393448,      # kg m², gear side: J_g0 + J_s + J_c + J_f
@@ -108,7 +108,7 @@ def _params(params: dict) -> dict:
 
 
 def mesh_coefficients(**params) -> tuple[float, float, float]:
-    """(C1, C2, C0) of the mesh, from the worm-gear geometry (model.md "Derived").
+    """(C1, C2, C0) of the mesh, from the worm-gear geometry (docs/model.md "Derived values").
 
     C1 (worm drives) = r_w(cos α sin λ + μ cos λ) / (r_g(cos α cos λ − μ sin λ)),
     C2 (gear drives) = r_w(cos α sin λ − μ cos λ) / (r_g(cos α cos λ + μ sin λ)),
@@ -130,7 +130,7 @@ def mesh_coefficients(**params) -> tuple[float, float, float]:
 
 
 def derived(**params) -> dict[str, float]:
-    """A, J_g, J_w, C1, C2, C0, g1, g2, i_b, i_wg (model.md "Derived")."""
+    """A, J_g, J_w, C1, C2, C0, g1, g2, i_b, i_wg (docs/model.md "Derived values")."""
     p = _params(params)
     c1, c2, c0 = mesh_coefficients(**params)
     A = float(p["J_w"]) * float(p["i_wg"])

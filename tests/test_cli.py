@@ -1,4 +1,4 @@
-"""`a-axis run` (spec/contracts.md): exit statuses, the one-line errors, the outputs, --set,
+"""`a-axis run` (docs/formats.md): exit statuses, the one-line errors, the outputs, --set,
 --out, --controller, atomic writes. In-process through twin.cli.main where possible (each
 subprocess costs a second of imports)."""
 from __future__ import annotations

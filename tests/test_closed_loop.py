@@ -1,9 +1,9 @@
 """Closed loop against an independent simulation of eq. 1.
 
 The reference loop here shares no code with the twin: the plant is the oracle's exact
-event-driven integration of eq. 1 (tests/oracle.py, written from model.md), stepped one
+event-driven integration of eq. 1 (tests/oracle.py, written from docs/model.md), stepped one
 control period at a time with the torque held (zero-order hold), and the TSMC with saturation
-is written out again below from spec/controllers.md with the numbers of model.md typed in.
+is written out again below from docs/controllers.md with the numbers of docs/model.md typed in.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ try:                                   # tests/ as a package or as a plain direc
 except ImportError:                    # pragma: no cover
     import oracle
 
-# Table 4, and model.md's formulas for the derived values (exactly, not the rounded figures)
+# Table 4, and docs/model.md's formulas for the derived values (exactly, not the rounded figures)
 J_W = 97.29e-4 + 194.34e-4 + (178e-4 + 8.79e-4 + 11.46e-4) * 2.0 ** 2
 J_G = 790.80e-4 + 6.60 + 5253.68e-4 + 1890e-4
 A = J_W * 90.0
@@ -28,9 +28,9 @@ _al, _la, _mu = math.radians(20.0), math.radians(5.0), 0.15
 C1 = 0.04 * (math.cos(_al) * math.sin(_la) + _mu * math.cos(_la)) / (
     0.18 * (math.cos(_al) * math.cos(_la) - _mu * math.sin(_la)))
 G1 = 1.0 / (A + C1 * J_G)
-assert abs(G1 - 0.098295) < 5e-7 and abs(A - 9.76167) < 5e-6   # model.md's figures
+assert abs(G1 - 0.098295) < 5e-7 and abs(A - 9.76167) < 5e-6   # docs/model.md's figures
 I_B, MGD = 2.0, 20.0 * 9.80665 * 0.5
-C, K, DELTA = 15.0, 5.0, 0.05          # controllers.md, TSMC
+C, K, DELTA = 15.0, 5.0, 0.05          # docs/controllers.md, TSMC
 LIMIT = 50.0                           # Nm, the motor's static torque
 DT = 0.01                              # s, control period
 

@@ -1,4 +1,4 @@
-"""Unit tests of the controllers against hand computation (numbers of spec/model.md)."""
+"""Unit tests of the controllers against hand computation (numbers of docs/model.md)."""
 from __future__ import annotations
 
 import math
@@ -17,7 +17,7 @@ from controllers import (FSMC, KINDS, Controller, ControllerConfigError, Measure
 from controllers.fsmc import project_ball, project_ball_floor
 from controllers.fuzzy import FuzzyBasis
 
-# model.md, "Derived"
+# docs/model.md, "Derived values"
 A, J_G, C1, C2, G1, G2 = 9.76167, 7.393448, 0.055692, -0.015810, 0.098295, 0.103683
 I_B, M, D, G = 2.0, 20.0, 0.5, 9.80665
 DT = 0.01

@@ -23,7 +23,7 @@ except ImportError:                    # pragma: no cover
     import oracle
 
 MODE_NAMES = ("stuck", "fwd", "back")
-DT = 0.005                              # the twin's default dt_physics (model.md/architecture)
+DT = 0.005                              # the twin's default dt_physics (docs/model.md)
 TOL = 1e-6                              # rad, the open-loop fidelity bound
 OD = oracle.derived()
 C1, C2, I_B = OD["C1"], OD["C2"], OD["i_b"]

@@ -1,4 +1,4 @@
-"""Metrics (contracts.md, "Run outputs"): against hand-built signals and against an independent
+"""Metrics (docs/formats.md, "Run outputs"): against hand-built signals and against an independent
 numpy computation from a run's timeseries.csv; the [expect] checks."""
 from __future__ import annotations
 

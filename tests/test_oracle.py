@@ -1,7 +1,7 @@
-"""Tests of the oracle (tests/oracle.py) against closed forms and laws from spec/model.md.
+"""Tests of the oracle (tests/oracle.py) against closed forms and laws from docs/model.md.
 
 The oracle is the reference the twin is judged by, so it is checked here against things that
-do not depend on its own integration: the derived numbers printed in model.md, closed-form
+do not depend on its own integration: the derived numbers printed in docs/model.md, closed-form
 trajectories, Taylor expansions, the band rule worked out by hand, and energy laws.
 """
 
@@ -26,7 +26,7 @@ def rel(x, y):
     return abs(x - y) / abs(y)
 
 
-# --- (a) derived numbers of model.md ------------------------------------------------------
+# --- (a) derived numbers of docs/model.md ------------------------------------------------------
 
 def test_derived_numbers_match_model_md():
     assert rel(A, 9.76167) < 1e-6
@@ -109,7 +109,7 @@ def test_low_friction_load_back_drives_in_gear_driving_mode():
 
 
 def test_paper_mesh_at_low_friction_creates_energy_when_back_driven():
-    # model.md: "In paper mode with a small μ the back-driven mesh can create energy".
+    # docs/model.md, erratum 2: in paper mode with a small μ the back-driven mesh creates energy.
     mu = 0.01
     t = np.linspace(0.05, 0.5, 10)
     th, thd, modes = oracle.exact_solution([], t, mu=mu)

@@ -1,5 +1,5 @@
 """The MuJoCo plant (twin/plant.py): parameter overrides go through the MJCF and change what
-the model.md formulas say they change, the load block sits where MuJoCo's own gravity gives
+the docs/model.md formulas say they change, the load block sits where MuJoCo's own gravity gives
 τ_l = m g d cos θ, the per-mode gains reproduce eq. 1, and the mesh options behave."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ except ImportError:                    # pragma: no cover
 G = 9.80665
 M_BLOCK, D_ARM = 20.0, 0.5
 I_BLOCK = 0.0626                       # the block's own inertia about its COM (MJCF diaginertia)
-J_G0 = 790.80e-4 + 6.60 + 5253.68e-4 + 1890e-4      # 7.393448, model.md
+J_G0 = 790.80e-4 + 6.60 + 5253.68e-4 + 1890e-4      # 7.393448, docs/model.md
 J_W0 = 97.29e-4 + 194.34e-4 + (178e-4 + 8.79e-4 + 11.46e-4) * 2.0 ** 2
 TOL = 1e-6
 SCHEDULE = [(0.0, -6.0), (0.8, 0.0), (2.0, 4.0), (3.0, -3.5), (4.2, 0.5)]   # fwd, back, stuck

@@ -1,4 +1,4 @@
-"""a-axis reproduce writes what contracts.md lists, with the twin's numbers beside the paper's."""
+"""a-axis reproduce writes what docs/formats.md lists, the twin's numbers beside the paper's."""
 
 from __future__ import annotations
 

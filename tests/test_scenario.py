@@ -1,4 +1,4 @@
-"""Strict scenario loading (spec/contracts.md, "Scenario file"): every malformed input is a
+"""Strict scenario loading (docs/formats.md, "Scenario file"): every malformed input is a
 ScenarioError naming the key, overrides, and the TOML writer's round trip."""
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The worm-gear mesh on its own (twin/wormgear.py, no MuJoCo): the derived numbers of
-shared/spec/model.md, the erratum (the paper's literal case list would make the mesh a power
+docs/model.md, the erratum (the paper's literal case list would make the mesh a power
 source), the rest rule against the independent oracle, and the parameter checks."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ try:                                   # tests/ as a package or as a plain direc
 except ImportError:                    # pragma: no cover
     import oracle
 
-# Table 4 (model.md), typed in here: the twin's numbers are checked against these.
+# Table 4 (docs/model.md), typed in here: the twin's numbers are checked against these.
 ALPHA, LAMBDA, R_W, R_G, MU_S, I_WG = 20.0, 5.0, 0.04, 0.18, 0.15, 90.0
 J_W = 97.29e-4 + 194.34e-4 + (178e-4 + 8.79e-4 + 11.46e-4) * 2.0 ** 2
 J_G = 790.80e-4 + 6.60 + 5253.68e-4 + 1890e-4
@@ -48,7 +48,7 @@ torques = st.floats(-500.0, 500.0, **finite)
 speeds = st.floats(-50.0, 50.0, **finite).filter(lambda w: w != 0.0)
 
 
-# --- the derived numbers of model.md --------------------------------------------------------
+# --- the derived numbers of docs/model.md --------------------------------------------------------
 
 def test_table4_inertias_give_model_md_A_and_J_g():
     assert rel(J_W, 0.108463) < 1e-6

@@ -1,4 +1,4 @@
-"""``a-axis bench``: the performance figures of spec/contracts.md, measured in one invocation.
+"""``a-axis bench``: the performance figures of docs/formats.md, measured in one invocation.
 
 - ``real_time_factor``: simulated s per wall s of the 10 s FSMC sine run
   (scenarios/paper/sine_fsmc.toml, default settings, this process), best of a few repetitions;

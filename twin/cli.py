@@ -1,4 +1,4 @@
-"""The ``a-axis`` command line (spec/contracts.md).
+"""The ``a-axis`` command line (docs/formats.md).
 
 Exit status: 0 done; 2 bad input (nothing run, one line ``error: <file>: <where>: <why>``);
 3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed; 6 the

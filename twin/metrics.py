@@ -1,4 +1,4 @@
-"""Metrics of a run (contracts.md), measured on the true θ, θ̇ against the reference.
+"""Metrics of a run (docs/formats.md), measured on the true θ, θ̇ against the reference.
 
 Errors are taken on the window t >= settle_time. ``max_abs_error`` is the largest |θ − x_d|
 there: that is how this project reads the paper's undefined "tracking error" (the largest

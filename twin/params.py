@@ -4,7 +4,7 @@ Every field defaults to ``None`` = "the model's value": the MJCF in ``models/a_a
 source of the inertias (Table 4), the ratios, the mesh geometry and friction (its ``<custom>``
 numerics), the load block (its body mass and position) and the motor's torque limit (the
 actuator's ctrlrange). A number given here overrides the model's for that run, which is how
-sweeps perturb the plant. :class:`Derived` holds the values of model.md computed from them.
+sweeps perturb the plant. :class:`Derived` holds the values of docs/model.md computed from them.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class PlantParams:
     torque_limit: float | None = _f("Nm", "±50 Nm static torque, 1FT7105 (MJCF motor ctrlrange); "
                                     "0 = unlimited", min=0.0)
     viscous: float = _f("Nm·s/rad", "assumed 0: the paper has no bearing friction", 0.0, min=0.0)
-    mesh: str = _f("-", "model.md: 'paper' keeps eq. 1 as printed, 'consistent' scales C "
+    mesh: str = _f("-", "docs/model.md: 'paper' keeps eq. 1 as printed, 'consistent' scales C "
                    "by 1/(C0·i_wg)", "paper", choices=("paper", "consistent"))
     load_inertia: bool = _f("-", "add the block's own inertia m·d² (the paper leaves it out)", False)
     joint_limit: bool = _f("-", "A-axis range [-120°, +30°] (MJCF joint range) as a rigid end "
@@ -65,7 +65,7 @@ class PlantParams:
 
 @dataclass(frozen=True)
 class Derived:
-    """The values of model.md's 'Derived' list, for one plant (SI units)."""
+    """The values of docs/model.md's 'Derived values', for one plant (SI units)."""
 
     J_w: float      # kg m², worm side: J_w0 + J_b2 + (J_m + J_e + J_b1)·i_b²
     J_g: float      # kg m², gear side: J_g0 + J_s + J_c + J_f (+ m d² with load_inertia)

@@ -3,7 +3,7 @@
 Every scenario in ``scenarios/paper/`` runs as written (the machine: encoder 0.0001°,
 velocity from the encoder at the control rate, ±50 Nm); the sine scenarios run a second
 time under the paper's idealised simulation conditions (Section 4: ideal angle and velocity,
-no torque limit), labelled ``<name>-ideal``. Outputs (contracts.md): ``table5.md``,
+no torque limit), labelled ``<name>-ideal``. Outputs (docs/formats.md): ``table5.md``,
 ``table5.csv``, ``figures/*.png``, one ``.rrd`` per run, and each run's own files in
 ``runs/<label>/``.
 
@@ -32,7 +32,7 @@ from twin.scenario import SensorConfig, load_scenario
 
 PAPER_DIR = resources.scenario_dir("paper")   # scenarios/paper, shipped in the package
 
-# spec/paper-results.md: Table 5 (experiment, sine) and Section 4 (simulation, sine).
+# The paper's Table 5 (experiment, sine) and Section 4 (simulation, sine), docs/controllers.md.
 PAPER = {
     "pid": {"disp": 2.462e-4, "speed": 1.638e-3, "chat": "smaller", "sim": None},
     "tsmc_sign": {"disp": 1.705e-4, "speed": 1.138e-3, "chat": "larger", "sim": 8.9303e-5},

@@ -1,6 +1,6 @@
 """Scenario files (TOML): strict loading into typed dataclasses, overrides, and writing back.
 
-The format is spec/contracts.md's. Loading is strict: an unknown section or key, a wrong type,
+The format is docs/formats.md's. Loading is strict: an unknown section or key, a wrong type,
 a non-finite number or a value out of its range raises :class:`ScenarioError` naming the file,
 the key and why, before anything runs or is written.
 """
@@ -20,7 +20,7 @@ from twin.references import Reference
 
 NAME_RE = re.compile(r"\A[A-Za-z0-9_-]+\Z")  # \Z, not $: "$" lets "a\n" through
 EXPECT_OPS = ("lt", "le", "gt", "ge")
-# The A-axis range (contracts.md, the MJCF joint range): an initial angle outside it is bad input
+# The A-axis range (docs/formats.md, the MJCF joint range): an initial angle outside it is bad input
 # whether or not the plant enforces the limit.
 
 

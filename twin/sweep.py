@@ -1,6 +1,6 @@
 """Sweeps: many runs of one base scenario, on local processes or a Dask cluster.
 
-A sweep file (spec/contracts.md) names a base scenario and a ``[vary]`` table. List-valued keys
+A sweep file (docs/sweeps.md) names a base scenario and a ``[vary]`` table. List-valued keys
 span a grid (their cartesian product, in file order, the first key varying slowest); each grid
 point is run ``runs`` times, and run ``r`` is point ``r // runs`` with draw ``i = r % runs`` of
 the random keys (``{dist = "uniform", low, high}`` or ``{dist = "normal", mean, std}``). Draw i

@@ -1,4 +1,4 @@
-"""The lossy, self-locking worm-gear mesh (spec/model.md), with no MuJoCo in it.
+"""The lossy, self-locking worm-gear mesh (docs/model.md), with no MuJoCo in it.
 
 Eq. 1 of the paper, with θ the gear (A-axis) angle, τ_b = i_b·τ_m the torque at the worm and
 τ_lt the load torque on the gear (positive when it pushes θ positive):
@@ -11,8 +11,8 @@ T_g = J_g θ̈ − τ_lt = (J_g τ_b − A τ_lt)/(A + C J_g); its sign is that 
 
 * moving: T_g·θ̇ > 0 means the worm drives the gear (C1, ``FWD``); otherwise the gear drives
   the worm (C2, ``BACK``). The paper's case list after eq. 1 has C1 and C2 the other way round
-  (erratum, model.md): taken literally the mesh would create energy, so the power-flow rule is
-  used here.
+  (docs/model.md, erratum 1): taken literally the mesh would create energy, so the power-flow
+  rule is used here.
 * at rest: stuck while τ_b lies between −C1·τ_l and −C2·τ_l (inclusive); outside the band the
   axis starts in the one direction and mode that are consistent.
 """
