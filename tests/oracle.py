@@ -266,7 +266,7 @@ def solve(schedule, t_end: float, x0=(0.0, 0.0), *, t0: float = 0.0, rtol: float
     A, J_g, c1, c2, i_b = d["A"], d["J_g"], d["C1"], d["C2"], d["i_b"]
     for c in (c1, c2):
         if not A + c * J_g > 0:
-            raise ValueError("oracle: A + C J_g must be > 0 (the spec assumes it)")
+            raise ValueError("oracle: A + C J_g must be > 0 (docs/model.md assumes it)")
     mgd = float(p["m"]) * float(p["g"]) * float(p["d"])
     b, tau_cut = float(p["b"]), float(p["tau_cut"])
     C = {"fwd": c1, "back": c2}
