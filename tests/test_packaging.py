@@ -12,6 +12,7 @@ import csv
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -223,3 +224,35 @@ def test_scenarios_copy_into_an_unwritable_directory_is_one_error_line(tmp_path,
         assert err.startswith("error: ") and err.count("\n") == 1 and "cannot write" in err
     finally:
         ro.chmod(0o700)
+
+
+# --- the repository points only inside itself ----------------------------------------------
+
+TEXT_SUFFIXES = (".py", ".md", ".toml", ".xml", ".cfg", ".txt")
+SKIP_DIRS = {".git", "runs", "build", "__pycache__", ".hypothesis", ".pytest_cache"}
+# pointers out of the repository: a sibling 'shared' folder, absolute paths of the machine's
+# work folder, a 'spec' folder (spelled in pieces so that this file does not match itself)
+OUTSIDE = re.compile("|".join([r"\.\./" + "shared", "/" + "work/", r"\bspec" + "/"]))
+# a path of this tree named in a file: a top folder, sub-folders, a file name with a suffix
+IN_TREE = re.compile(r"(?<![\w/.])((?:docs|twin|controllers|tests|scenarios|models)/[\w/.-]*\w"
+                     r"\.(?:md|py|toml|xml|png))\b")
+
+
+def _text_files():
+    for p in sorted(ROOT.rglob("*")):
+        rel = p.relative_to(ROOT)
+        if p.is_file() and p.suffix in TEXT_SUFFIXES and not (
+                set(rel.parts) & SKIP_DIRS or rel.parts[0].startswith(".venv")):
+            yield rel, p.read_text(encoding="utf-8")
+
+
+def test_no_file_points_outside_the_repository():
+    hits = [f"{rel}:{n}: {line.strip()}" for rel, text in _text_files()
+            for n, line in enumerate(text.splitlines(), 1) if OUTSIDE.search(line)]
+    assert not hits, "\n".join(hits)
+
+
+def test_every_path_of_the_tree_named_in_a_file_exists():
+    missing = sorted({f"{rel}: {m}" for rel, text in _text_files()
+                      for m in IN_TREE.findall(text) if not (ROOT / m).exists()})
+    assert not missing, "\n".join(missing)
