@@ -74,7 +74,7 @@ def closed_loop(reps: int) -> dict:
             "duration_s": sim.duration, "integrator": integ, "scenario": str(FSMC_SINE.name)}
 
 
-PAPER = ROOT / "scenarios" / "paper"
+PAPER = scenario_dir("paper")
 CONTROLLER_RUNS = ("sine_pid", "sine_tsmc_sign", "sine_tsmc_sat", "sine_fsmc",
                    "sine_fsmc_worm_layer")
 
