@@ -239,11 +239,13 @@ IN_TREE = re.compile(r"(?<![\w/.])((?:docs|twin|controllers|tests|scenarios|mode
 
 
 def _text_files():
-    for p in sorted(ROOT.rglob("*")):
-        rel = p.relative_to(ROOT)
-        if p.is_file() and p.suffix in TEXT_SUFFIXES and not (
-                set(rel.parts) & SKIP_DIRS or rel.parts[0].startswith(".venv")):
-            yield rel, p.read_text(encoding="utf-8")
+    for here, dirs, files in os.walk(ROOT):
+        # not into outputs, caches or virtual environments (.ci/run makes one in the tree)
+        dirs[:] = sorted(d for d in dirs if d not in SKIP_DIRS and not d.startswith(".venv"))
+        for name in sorted(files):
+            p = Path(here, name)
+            if p.suffix in TEXT_SUFFIXES:
+                yield p.relative_to(ROOT), p.read_text(encoding="utf-8")
 
 
 def test_no_file_points_outside_the_repository():
