@@ -44,6 +44,7 @@ from twin.wormgear import MODE_NAMES
 
 ENV_ID = "AAxis-v0"
 UNLIMITED_TORQUE_BOUND = 500.0   # Nm: the action Box when the plant has no torque limit
+REF_BOUND_MIN = 1.0              # rad, rad/s, rad/s²: the least observation bound of x_d, ẋ_d, ẍ_d
 PLANT_CACHE = 8                  # compiled plants (twins) kept per env, by their parameters
 OPTION_KEYS = ("plant",)
 
@@ -106,13 +107,15 @@ class AAxisEnv(gym.Env):
 
     def _obs_bound(self) -> np.ndarray:
         """|θ_enc| < 1e3 rad (+ one encoder step) until the run diverges; the velocity estimate
-        is a difference of two such angles over dt_control (or |θ̇| < 1e3 rad/s if ideal); the
-        reference components within their extremes over the episode."""
+        is a difference of two such angles over dt_control (or |θ̇| < 1e3 rad/s if ideal); each
+        reference component within the larger of its extreme over the episode and 1 (rad,
+        rad/s, rad/s²: a constant reference would otherwise give a degenerate Box)."""
         tw, sens = self._base, self.scenario.sensors
         th = THETA_MAX + math.radians(sens.encoder_step_deg)
         w = OMEGA_MAX if sens.velocity == "ideal" else 2.0 * th / tw.dt_control
         ref = tw.task.setpoint(np.arange(tw.n_control + 1) * tw.dt_control)
-        return np.array([th, w] + [float(np.max(np.abs(r))) for r in ref], dtype=np.float32)
+        refb = [max(float(np.max(np.abs(r))), REF_BOUND_MIN) for r in ref]
+        return np.array([th, w, *refb], dtype=np.float32)
 
     # -- the Gymnasium interface ---------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
