@@ -135,10 +135,14 @@ class AAxisEnv(gym.Env):
         return np.array(obs.measurement, dtype=np.float32), info
 
     def step(self, action):
-        a = np.asarray(action, dtype=float).reshape(-1)
-        if a.size != 1:
-            raise ValueError(f"the action is one motor torque (Nm), got shape {np.shape(action)}")
-        tau = float(a[0])
+        try:
+            (tau,) = action           # the Box's shape (1,) (unpacking: a quarter of asarray)
+        except TypeError:
+            tau = action              # a plain number
+        except ValueError:
+            raise ValueError(f"the action is one motor torque (Nm), got shape "
+                             f"{np.shape(action)}") from None
+        tau = float(tau)
         tw = self.twin
         obs = tw.step(tau)
         self._obs = obs
@@ -151,7 +155,9 @@ class AAxisEnv(gym.Env):
         if self.chattering_weight and self._tau_prev is not None and tau == tau:
             reward -= self.chattering_weight * abs(tau - self._tau_prev)
         self._tau_prev = self._tau = tau
-        terminated = tw.status == "diverged" or bool(tw.mujoco_warning())
+        terminated = tw.status == "diverged"
+        if tw.done and not terminated and tw.mujoco_warning():
+            terminated = True         # as simulate(): a bad acceleration reset the state
         truncated = tw.done and not terminated
         return (np.array(m, dtype=np.float32), float(reward), terminated, truncated,
                 self._info(obs))
