@@ -185,6 +185,18 @@ def test_the_chattering_weight_subtracts_the_applied_torque_change():
         assert info["tau_m"] == applied[k]
 
 
+def test_the_chattering_penalty_sums_to_the_chattering_metric_times_the_duration():
+    from twin.metrics import compute
+    ep0 = run_episode(tg.AAxisEnv(SHORT), pd)
+    env = tg.AAxisEnv(SHORT, chattering_weight=1.0)
+    env.reset()
+    r1 = [env.step(a)[1] for a in ep0["action"]]
+    # SHORT has metrics.settle_time = 0: the metric is the total variation of τ_m per second
+    metric = compute(simulate(SHORT, controller=Replay(ep0["action"])))["chattering"]
+    assert sum(ep0["reward"]) - sum(r1) == pytest.approx(metric * 0.5, rel=1e-9)
+    assert metric > 100.0      # Nm/s: the PD's start from rest is not smooth
+
+
 # -- determinism and domain randomisation -----------------------------------------------------
 def test_a_seeded_reset_is_deterministic():
     def episode(seed):
