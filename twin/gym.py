@@ -65,7 +65,8 @@ def _sweep_api():
 class AAxisEnv(gym.Env):
     """The A-axis twin of ``scenario`` (a Scenario, dict or path; default the paper's sine).
 
-    ``chattering_weight`` (1/Nm·rad: reward per Nm of torque change between control periods),
+    ``chattering_weight`` (rad/Nm: the reward lost per Nm of torque change between control
+    periods),
     ``plant_sampler`` (a sweep file or dict for :func:`plant_sampler`, or a callable
     ``rng -> {"plant": {...}}``: every reset without ``options["plant"]`` draws the true plant
     from it with the env's seeded ``np_random``), ``torque_bound`` (Nm, the action Box; default
@@ -99,8 +100,8 @@ class AAxisEnv(gym.Env):
             raise ValueError(f"torque_bound must be a finite number > 0 (Nm), got {torque_bound!r}")
         b = np.float32(torque_bound)
         self.action_space = spaces.Box(-b, b, shape=(1,), dtype=np.float32)
-        self.observation_space = spaces.Box(-self._obs_bound(), self._obs_bound(),
-                                            dtype=np.float32)
+        hi = self._obs_bound()
+        self.observation_space = spaces.Box(-hi, hi, dtype=np.float32)
         self._obs = None
         self._tau_prev = None
         self._tau = 0.0
