@@ -164,6 +164,15 @@ def test_a_state_leaving_the_bounds_terminates_the_episode():
     assert len(ep["reward"]) < 500 and all(math.isfinite(r) for r in ep["reward"])
 
 
+def test_a_mujoco_warning_terminates_the_episode():
+    # no torque limit: MuJoCo discards a control beyond 1e10 (and warns)
+    env = tg.AAxisEnv({**SHORT, "plant": {"torque_limit": 0.0}})
+    env.reset()
+    obs, r, term, trunc, info = env.step(np.array([1e30], dtype=np.float32))
+    assert (term, trunc) == (True, False) and info["status"] == "diverged"
+    assert "MuJoCo warned" in info["message"] and math.isfinite(r)
+
+
 # -- the reward -----------------------------------------------------------------------------------
 def test_the_reward_is_minus_the_true_tracking_error():
     ep = run_episode(tg.AAxisEnv(SHORT), pd)

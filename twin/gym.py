@@ -13,7 +13,8 @@ control instant. Details, bounds and domain randomisation: ``docs/gym.md``.
   ``chattering_weight · |τ_k − τ_{k−1}|`` (per Nm of change of the applied torque between two
   consecutive control periods; none on the first).
 - ``truncated`` at the scenario's duration (``duration / dt_control`` steps), ``terminated``
-  when the run diverges (a non-finite torque or |θ| ≥ 1e3 rad, |θ̇| ≥ 1e3 rad/s).
+  when the run diverges (a non-finite torque, |θ| ≥ 1e3 rad, |θ̇| ≥ 1e3 rad/s, or a MuJoCo
+  warning: ``Twin.status``).
 - ``reset(seed, options={"plant": {...}})`` rebuilds the *true* plant with those ``[plant]``
   overrides (the scenario's reference, sim and sensors are kept); :func:`plant_sampler` draws
   such options from a sweep file's random ``[vary]`` keys.
@@ -157,8 +158,6 @@ class AAxisEnv(gym.Env):
             reward -= self.chattering_weight * abs(tau - self._tau_prev)
         self._tau_prev = self._tau = tau
         terminated = tw.status == "diverged"
-        if tw.done and not terminated and tw.mujoco_warning():
-            terminated = True         # as simulate(): a bad acceleration reset the state
         truncated = tw.done and not terminated
         return (np.array(m, dtype=np.float32), float(reward), terminated, truncated,
                 self._info(obs))
