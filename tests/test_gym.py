@@ -11,6 +11,7 @@ import zlib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
@@ -68,6 +69,9 @@ class Replay:
         return tau
 
 
+_ENV = tg.AAxisEnv(SHORT)   # one env for the property test (a reset per example)
+
+
 def checked(fn):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -84,6 +88,23 @@ def test_check_env_passes_on_the_env_and_through_make():
     checked(lambda: check_env(gym.make("AAxis-v0", scenario=SHORT)))
     checked(lambda: check_env(gym.make("AAxis-v0", scenario=SHORT, render_mode="ansi",
                                        chattering_weight=0.01).unwrapped))
+    checked(lambda: check_env(gym.make("AAxis-v0", scenario=SHORT,
+                                       plant_sampler=ROBUSTNESS).unwrapped))
+
+
+TORQUES = st.lists(st.floats(-LIMIT, LIMIT, width=32), min_size=1, max_size=40)
+
+
+@settings(max_examples=30, deadline=None)
+@given(TORQUES)
+def test_any_torque_sequence_within_the_box_keeps_the_observation_in_its_space(taus):
+    env = _ENV
+    obs, _ = env.reset()
+    assert obs in env.observation_space
+    for tau in taus:
+        obs, r, term, trunc, info = env.step(np.array([tau], dtype=np.float32))
+        assert obs in env.observation_space and r <= 0.0 and not term
+        assert info["mode"] in ("stuck", "fwd", "back") and abs(info["tau_m"]) <= LIMIT
 
 
 def test_the_default_is_the_papers_sine_with_a_torque_box_of_the_motor_limit():
