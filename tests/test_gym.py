@@ -17,13 +17,14 @@ gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import twin.gym as tg  # noqa: E402
+from twin.resources import scenario_dir  # noqa: E402
 from twin.runner import simulate  # noqa: E402
 from twin.scenario import load_scenario  # noqa: E402
 
 SHORT = {"name": "gym-check", "sim": {"duration": 0.5, "x0": [0.5, 0.0]},
          "reference": {"kind": "sine", "amplitude": 0.5, "omega": math.pi}}
 LIMIT = 50.0          # Nm, the motor's torque limit (MJCF ctrlrange)
-ROBUSTNESS = "scenarios/sweeps/robustness.toml"
+ROBUSTNESS = str(scenario_dir("sweeps") / "robustness.toml")
 # check_env's advice for any action Box other than [-1, 1] (ours is the torque in Nm), its note
 # that make() wraps the env, and that without make() it cannot try the "ansi" render mode: the
 # only warnings allowed

@@ -53,8 +53,9 @@ OPTION_KEYS = ("plant",)
 def default_scenario():
     """The scenario of ``AAxis-v0`` when none is given: the paper's sine test (x_d = 0.5 sin(πt)
     rad, 10 s, x0 = [0.5 rad, 0]); its plant, reference, sim and sensors (its [controller] is
-    not used: the agent is the controller). The one place that knows where it lives."""
-    return Path(__file__).resolve().parent.parent / "scenarios" / "paper" / "sine_tsmc_sat.toml"
+    not used: the agent is the controller), as shipped in the package (twin.resources)."""
+    from twin.resources import scenario_dir
+    return scenario_dir("paper") / "sine_tsmc_sat.toml"
 
 
 def _sweep_api():
