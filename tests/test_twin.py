@@ -139,6 +139,9 @@ def test_the_rows_of_each_step_make_up_the_run():
     for key in ("t", "theta", "theta_dot", "tau_m", "mode"):
         assert np.array_equal(np.concatenate([p[key] for p in parts]), h[key][:-1]), key
     assert len(parts[-1]["t"]) == 1 and len(h["t"]) == 102
+    # the last observation is at the end of the run (0.505 s), not at the next instant (0.51 s)
+    assert obs.t == pytest.approx(0.505) and tw.time == pytest.approx(0.505)
+    assert obs.measurement.x_d == pytest.approx(0.5 * math.sin(math.pi * 0.505))
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])

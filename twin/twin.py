@@ -218,6 +218,8 @@ class Twin:
             self._last_obs = self._last_obs._replace(t=i * dt, theta=th, theta_dot=w)
             return self._last_obs
         self.done = i >= N
+        if self.done and k * nsub != N:
+            return self._observe_at_end()
         # the observation at the new control instant (_observe, inlined: it runs every step)
         thm, wm = self.encoder(th, w)
         self._thm = thm
@@ -261,6 +263,18 @@ class Twin:
         names = [mujoco.mjtWarning(j).name for j in np.flatnonzero(warned)]
         said = f": {_MUJOCO_SAID[-1]}" if _MUJOCO_SAID else ""
         return f"MuJoCo warned ({', '.join(names)}) in the step ending at t = {t:.4f} s{said}"
+
+    def _observe_at_end(self) -> Observation:
+        """The last observation of a run whose duration ends inside a control period: at the
+        end time, not at the control instant after it."""
+        t = self._i * self.dt
+        th, w = self._th, self._w
+        thm, wm = self.encoder(th, w)
+        self._thm = thm
+        xd, xdd, xddd = (float(a[0]) for a in self.task.setpoint(np.array([t])))
+        self._last_obs = Observation(t, self._Measurement(thm, wm, xd, xdd, xddd), th, w,
+                                     self.plant.mode)
+        return self._last_obs
 
     def _rest_mode(self, th: float, tb: float, tlt: float) -> tuple[int, int]:
         """The power-flow rule at rest, and the end stop: pushed against it, the axis stays."""
