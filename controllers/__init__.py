@@ -6,10 +6,11 @@ No MuJoCo here, so the same objects could drive the real machine. Build one with
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, Callable, Mapping
 
 from .base import ControllerConfigError, Controller, Measurement, NominalPlant, check_dt
-from .fsmc import FSMC
+from .fsmc import FSMC, VARIANTS
 from .fuzzy import FuzzyBasis
 from .open_loop import OpenLoop
 from .pid import PID
@@ -25,13 +26,11 @@ _FACTORIES: dict[str, Callable[..., Controller]] = {
     "fsmc": FSMC,
     "open_loop": OpenLoop,
 }
-# Named variants: a kind with preset parameters; the scenario's parameters override them.
-VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    # docs/fsmc.md: the smallest change found that gives the paper's ranking on the twin
-    "fsmc_worm_layer": ("fsmc", {"u_is_worm_torque": True, "fuzzy_inside_layer_only": True,
-                                 "integral_inside_layer_only": True}),
-}
-KINDS: tuple[str, ...] = tuple(_FACTORIES) + tuple(VARIANTS)
+# Named variants (controllers.fsmc.VARIANTS, docs/fsmc.md): a base kind with a structural
+# reading and preset parameters; the scenario's parameters override the presets.
+for _name in VARIANTS:
+    _FACTORIES[_name] = partial(FSMC.variant, _name)
+KINDS: tuple[str, ...] = tuple(_FACTORIES)
 
 
 def make(kind: str, params: Mapping[str, Any] | None, *, nominal: NominalPlant,
@@ -41,10 +40,6 @@ def make(kind: str, params: Mapping[str, Any] | None, *, nominal: NominalPlant,
     Raises ControllerConfigError with `.key` = "kind" for an unknown kind, "dt" for a bad
     control period, or the name of the bad parameter.
     """
-    if isinstance(kind, str) and kind in VARIANTS:
-        kind, preset = VARIANTS[kind]
-        params = {**preset, **dict(params or {})} if isinstance(params, Mapping) or params is None \
-            else params
     if not isinstance(kind, str) or kind not in _FACTORIES:
         raise ControllerConfigError("kind", f"unknown controller {kind!r} (known: {', '.join(KINDS)})")
     if params is not None and not isinstance(params, Mapping):

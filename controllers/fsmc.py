@@ -16,28 +16,28 @@ Decisions the paper leaves open (docs/controllers.md, "Open readings"):
   the sign convention: |θ_f|₂ ≤ M_f, |θ_p|₂ ≤ M_p (the Euclidean norm of the whole vector,
   as in Wang 1997), and θ_g in {|θ_g|₂ ≤ M_g, every θ_g,i ≥ ε} (exact projection onto that
   intersection, `project_ball_floor`). Then ĝ = θ_gᵀξ ≥ ε > 0 since ξ sums to 1.
-- ε = 0.01 and D = 0 are assumed (the paper gives neither).
-- compensate_load = false (the default) is the literal law: f̂ learns everything, including
-  the known load τ̂_l/J_g. With true, f̂ = τ̂_l/J_g + θ_fᵀξ and the fuzzy part learns only the
-  remainder (|θ_f| ≤ 20 bounds how large an f̂ the 49 rules can give).
-- pi_inside_layer_only = false (the default) is literal: ∫s and θ_p evolve at every step.
-  With true they evolve only inside the boundary layer, where p̂ uses them (an anti-windup
-  for the PI part).
+- ε = 0.01 and D = 0 are assumed (the paper gives neither); f̂ learns everything, including
+  the known load τ̂_l/J_g (no explicit compensation).
 
-Options for the variants of docs/fsmc.md (each false by default = the literal reading above):
+Kinds (docs/fsmc.md): ``fsmc`` is the law above read literally; the named variants are
+`VARIANTS` below, each a `Reading` of the law's structure plus preset parameters:
 
-- u_is_worm_torque: the control input u is the worm torque τ_b itself, as the paper's eq. 5
-  reads (θ̈ = g_i·u + d_i·τ̂_l + e_i with mode-dependent d_i: d_i = g_i·C_i). Then the known
-  part of f is d1·τ̂_l = g1·C1·τ̂_l (≈ 0.54 rad/s², not τ̂_l/J_g ≈ 13), it is what
-  compensate_load adds, and τ_m = u/i_b (no A/J_g·τ̂_l feed-forward outside the law).
-- integral_inside_layer_only: ∫s evolves only inside the boundary layer (conditional
-  integration: no wind-up in the reaching phase); θ_p still adapts at every step as printed.
-- fuzzy_inside_layer_only: θ_f and θ_g adapt only inside the boundary layer; outside it the
-  law is the saturated switching law p̂ = (D + k)·sgn(s) with the weights held.
+- ``fsmc_worm_layer``: u is the worm torque τ_b, θ_f and θ_g adapt only inside the
+  boundary layer, ∫s integrates only inside it (every printed number unchanged);
+- ``fsmc_robust``: ``fsmc_worm_layer`` with θ_p(0) = [80, 0], i.e. θ_p1 starting on the
+  printed bound M_p instead of at 4, so that p̂ is nearly continuous at |s| = Δ
+  (θ_p1·Δ = 4 against D + k = 5 rad/s²) from the first step, whatever the start.
+
+The structural readings (`Reading`) are not scenario parameters: the study that compares
+them (tools/fsmc_study.py) builds ``FSMC(params, reading=Reading(...), ...)`` directly.
+
+Speed: the per-call path works on Python floats and preallocated arrays (no array is
+allocated per call); its results are bit for bit those of the plain numpy formulation.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
@@ -103,9 +103,66 @@ def project_ball_floor(v: np.ndarray, radius: float, floor: float) -> np.ndarray
     return v
 
 
+@dataclass(frozen=True)
+class Reading:
+    """How the structure of the printed law is read where the paper is ambiguous
+    (docs/fsmc.md, "The open readings"). Every field False is the literal reading.
+
+    - u_is_worm_torque: u is the worm torque τ_b itself, as the paper's eq. 5 reads
+      (θ̈ = g_i·u + d_i·τ̂_l + e_i with d_i = g_i·C_i): the known part of f is g1·C1·τ̂_l
+      (≈ 0.54 rad/s², not τ̂_l/J_g ≈ 13) and τ_m = u/i_b (no (A/J_g)·τ̂_l feed-forward).
+    - compensate_load: the known part is added to f̂ explicitly (f̂ = known + θ_fᵀξ), so the
+      fuzzy part learns only the remainder.
+    - fuzzy_inside_layer_only: θ_f and θ_g adapt only inside the boundary layer |s| < Δ.
+    - integral_inside_layer_only: ∫s integrates only inside the layer (θ_p adapts
+      everywhere, as printed).
+    - pi_inside_layer_only: ∫s and θ_p both evolve only inside the layer.
+    """
+
+    u_is_worm_torque: bool = False
+    compensate_load: bool = False
+    fuzzy_inside_layer_only: bool = False
+    integral_inside_layer_only: bool = False
+    pi_inside_layer_only: bool = False
+
+    def __post_init__(self) -> None:
+        for k, v in self.__dict__.items():
+            if not isinstance(v, bool):
+                raise TypeError(f"Reading.{k} must be a bool, got {v!r}")
+
+
+LITERAL = Reading()
+WORM_LAYER = Reading(u_is_worm_torque=True, fuzzy_inside_layer_only=True,
+                     integral_inside_layer_only=True)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A named FSMC variant: a structural reading and preset parameters (which a scenario's
+    own parameters override)."""
+
+    reading: Reading
+    params: Mapping[str, Any] = field(default_factory=dict)
+    doc: str = ""
+    base: str = "fsmc"
+
+
+# The named variants, each defined here once (controllers.make builds them by name).
+VARIANTS: dict[str, Variant] = {
+    "fsmc_worm_layer": Variant(
+        WORM_LAYER, {},
+        "u = τ_b, fuzzy weights and ∫s evolve only inside the layer; printed numbers"),
+    "fsmc_robust": Variant(
+        WORM_LAYER, {"theta_p0": (80.0, 0.0)},
+        "fsmc_worm_layer with θ_p(0) = [80, 0]: θ_p1 starts on the printed bound M_p, p̂ "
+        "nearly continuous at |s| = Δ from the first step"),
+}
+
+
 class FSMC:
     """FSMC with PI control ("fsmc"). Adaptive state: theta_f, theta_g (49 each), theta_p
-    (θ_p1, θ_p2) and integral_s (∫s dt); the rule base is `basis` (a FuzzyBasis)."""
+    (θ_p1, θ_p2) and integral_s (∫s dt); the rule base is `basis` (a FuzzyBasis), the
+    structural reading `reading` (LITERAL unless a variant's)."""
 
     kind = "fsmc"
     PARAMS = (
@@ -123,23 +180,17 @@ class FSMC:
         Param("theta_f0", 0.1, doc="initial value of every θ_f,i (paper)"),
         Param("theta_g0", 0.1, check=positive, doc="initial value of every θ_g,i (paper)"),
         Param("theta_p0", (4.0, 10.0), kind="vector", length=2, doc="initial θ_p (paper)"),
-        Param("compensate_load", False, kind="bool", doc="add τ̂_l/J_g to f̂ explicitly"),
-        Param("pi_inside_layer_only", False, kind="bool",
-              doc="evolve ∫s and θ_p only inside the boundary layer"),
-        Param("u_is_worm_torque", False, kind="bool",
-              doc="u = τ_b (eq. 5 reading): known part g1·C1·τ̂_l, τ_m = u/i_b"),
-        Param("integral_inside_layer_only", False, kind="bool",
-              doc="evolve ∫s only inside the boundary layer (θ_p adapts everywhere)"),
-        Param("fuzzy_inside_layer_only", False, kind="bool",
-              doc="adapt θ_f and θ_g only inside the boundary layer"),
     )
     signals = ("s", "f_hat", "g_hat", "theta_p1", "theta_p2", "u")
     units = ("rad/s", "rad/s²", "1/(kg m²)", "1/s", "1/s²", "Nm")
 
     def __init__(self, params: Mapping[str, Any] | None = None, *, nominal: NominalPlant,
-                 dt: float, basis: FuzzyBasis | None = None):
+                 dt: float, basis: FuzzyBasis | None = None, reading: Reading = LITERAL):
+        if not isinstance(reading, Reading):
+            raise TypeError(f"reading must be a Reading, got {type(reading).__name__}")
         p = parse_params(params, self.PARAMS, kind=self.kind)
         self.params = p
+        self.reading = reading
         self.dt = check_dt(dt)
         self.basis = basis if basis is not None else FuzzyBasis.paper()
         n = self.basis.size
@@ -147,11 +198,6 @@ class FSMC:
         self.r1, self.r2, self.r3 = p["r1"], p["r2"], p["r3"]
         self.M_f, self.M_g, self.M_p, self.eps, self.D = (p["M_f"], p["M_g"], p["M_p"], p["eps"],
                                                           p["D"])
-        self.compensate_load: bool = p["compensate_load"]
-        self.pi_inside_layer_only: bool = p["pi_inside_layer_only"]
-        self.u_is_worm_torque: bool = p["u_is_worm_torque"]
-        self.integral_inside_layer_only: bool = p["integral_inside_layer_only"]
-        self.fuzzy_inside_layer_only: bool = p["fuzzy_inside_layer_only"]
         root_n = math.sqrt(n)
         if self.eps * root_n > self.M_g:
             raise ControllerConfigError("eps", f"eps·√{n} must be <= M_g = {self.M_g} "
@@ -168,16 +214,21 @@ class FSMC:
         if math.hypot(*p["theta_p0"]) > self.M_p:
             raise ControllerConfigError("theta_p0", f"|θ_p(0)|₂ exceeds M_p = {self.M_p}")
 
-        self._mgd = nominal.mgd
-        if self.u_is_worm_torque:
+        if reading.u_is_worm_torque:
             # u = τ_b: θ̈ = g·u + g·C·τ_l; the known part (worm drives) is g1·C1·τ̂_l and no
             # load feed-forward is added to u on the way to τ_m
-            self._known_f = nominal.g1 * nominal.C1   # coefficient of τ̂_l in the known f
-            self._A_over_Jg = 0.0
+            known_f, a_over_jg = nominal.g1 * nominal.C1, 0.0
         else:
-            self._known_f = 1.0 / nominal.J_g
-            self._A_over_Jg = nominal.A / nominal.J_g
-        self._inv_ib = 1.0 / nominal.i_b
+            known_f, a_over_jg = 1.0 / nominal.J_g, nominal.A / nominal.J_g
+        inv_ib = 1.0 / nominal.i_b
+        # per-call constants in one tuple (one attribute load per call); the products
+        # dt·r_i are what `dt * r_i * s` computes first, so the results are unchanged
+        dt_ = self.dt
+        self._const = (self.c, self.delta, self.D + self.k, dt_, dt_ * self.r1, dt_ * self.r2,
+                       dt_ * self.r3, self.M_p, nominal.mgd, known_f, a_over_jg, inv_ib,
+                       reading.compensate_load, not reading.u_is_worm_torque,
+                       not reading.fuzzy_inside_layer_only, not reading.pi_inside_layer_only,
+                       not reading.integral_inside_layer_only)
 
         # θ_f and θ_g are the rows of one (2, n) array so that one product gives f̂ and ĝ and
         # one rank-1 update adapts both; self.theta_f / self.theta_g are views of the rows.
@@ -195,7 +246,23 @@ class FSMC:
         self._xi_scale = 0.0
         self._rates = np.empty((2, 1))                # dt·[r1·s, r2·s·u]
         self._step = np.empty((2, n))                 # dt·θ̇ of both weight vectors
+        self._memberships = self.basis.memberships
         self.reset()
+
+    @classmethod
+    def variant(cls, name: str, params: Mapping[str, Any] | None = None, *,
+                nominal: NominalPlant, dt: float, basis: FuzzyBasis | None = None) -> "FSMC":
+        """The named variant `name` of VARIANTS; `params` override its presets."""
+        if name not in VARIANTS:
+            raise ControllerConfigError("kind", f"unknown FSMC variant {name!r} "
+                                                f"(known: {', '.join(VARIANTS)})")
+        v = VARIANTS[name]
+        given = dict(params or {})
+        if given.get("kind") == name:
+            given.pop("kind")
+        ctl = cls({**v.params, **given}, nominal=nominal, dt=dt, basis=basis, reading=v.reading)
+        ctl.kind = name
+        return ctl
 
     def reset(self) -> None:
         p = self.params
@@ -215,11 +282,12 @@ class FSMC:
 
     def __call__(self, t: float, m: Measurement) -> float:
         theta, theta_dot, x_d, xd_dot, xd_ddot = m
-        c = self.c
+        (c, delta, dk, dt, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
+         compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
         e_dot = theta_dot - xd_dot
         s = c * (theta - x_d) + e_dot
 
-        mu, scale = self.basis.memberships(theta, theta_dot)
+        mu, scale = self._memberships(theta, theta_dot)
         self._mu[:] = mu
         self._xi_scale = scale
         np.dot(self._mu1, self._mu2, out=self._xi_raw2d)     # ξ/scale = outer(μ1, μ2)
@@ -227,40 +295,47 @@ class FSMC:
         f_fuzzy *= scale                                      # θ_fᵀξ (eq. 18)
         g_hat *= scale                                        # θ_gᵀξ
 
-        tau_l = self._mgd * math.cos(theta)
-        f_hat = f_fuzzy + tau_l * self._known_f if self.compensate_load else f_fuzzy
+        if compensate or feed_forward:
+            tau_l = mgd * math.cos(theta)
+            f_hat = f_fuzzy + tau_l * known_f if compensate else f_fuzzy
+        else:
+            tau_l = 0.0
+            f_hat = f_fuzzy
         th1, th2, I = self.theta_p1, self.theta_p2, self.integral_s
-        inside = -self.delta < s < self.delta
+        inside = -delta < s < delta
         if inside:
             p_hat = th1 * s + th2 * I
         else:
-            p_hat = (self.D + self.k) * (1.0 if s > 0.0 else -1.0)
+            p_hat = dk if s > 0.0 else -dk
         u = (-c * e_dot - f_hat + xd_ddot - p_hat) / g_hat   # eq. 17
         self._last = (s, f_hat, g_hat, th1, th2, u)
 
         # adaptive laws (eq. 19), forward Euler, then projection (eqs. 20-24)
-        dt = self.dt
-        a_f = dt * self.r1 * s
-        a_g = dt * self.r2 * s * u
-        self._rates[0, 0] = a_f * scale
-        self._rates[1, 0] = a_g * scale
-        np.dot(self._rates, self._xi_raw_row, out=self._step)  # [a_f, a_g] ⊗ ξ
-        if inside or not self.fuzzy_inside_layer_only:
+        if inside or fuzzy_always:
+            a_f = dt_r1 * s
+            a_g = dt_r2 * s * u
+            rates = self._rates
+            rates[0, 0] = a_f * scale
+            rates[1, 0] = a_g * scale
+            np.dot(rates, self._xi_raw_row, out=self._step)  # [a_f, a_g] ⊗ ξ
             self._theta += self._step
             self._bound_weights(abs(a_f), a_g)
-        if inside or not self.pi_inside_layer_only:
-            a_p = dt * self.r3 * s
+        if inside or pi_always:
+            a_p = dt_r3 * s
             th1 += a_p * s
             th2 += a_p * I
             n_p = math.hypot(th1, th2)
-            if n_p > self.M_p:
-                th1 *= self.M_p / n_p
-                th2 *= self.M_p / n_p
-            self.theta_p1, self.theta_p2 = th1, th2
-            if inside or not self.integral_inside_layer_only:
+            if n_p > M_p:
+                th1 *= M_p / n_p
+                th2 *= M_p / n_p
+            self.theta_p1 = th1
+            self.theta_p2 = th2
+            if inside or integral_always:
                 self.integral_s = I + dt * s
 
-        return (u + self._A_over_Jg * tau_l) * self._inv_ib
+        if feed_forward:
+            return (u + a_over_jg * tau_l) * inv_ib
+        return u * inv_ib
 
     def _bound_weights(self, step_f: float, a_g: float) -> None:
         """Project θ_f and θ_g after a step of size step_f·ξ and a_g·ξ, using the cheap
