@@ -159,6 +159,10 @@ VARIANTS: dict[str, Variant] = {
 }
 
 
+_cos, _hypot = math.cos, math.hypot
+_ROUNDING = 1.0 + 1e-13   # bound on the relative rounding of a projected norm (49 terms)
+
+
 class FSMC:
     """FSMC with PI control ("fsmc"). Adaptive state: theta_f, theta_g (49 each), theta_p
     (θ_p1, θ_p2) and integral_s (∫s dt); the rule base is `basis` (a FuzzyBasis), the
@@ -246,7 +250,10 @@ class FSMC:
         self._xi_scale = 0.0
         self._rates = np.empty((2, 1))                # dt·[r1·s, r2·s·u]
         self._step = np.empty((2, n))                 # dt·θ̇ of both weight vectors
-        self._memberships = self.basis.memberships
+        # what a call touches, in one tuple (one attribute load per call)
+        self._buffers = (self.basis.memberships, self._mu, self._mu1, self._mu2, self._xi_raw2d,
+                         self._xi_raw, self._xi_raw_row, self._theta, self._rates, self._step,
+                         np.dot)
         self.reset()
 
     @classmethod
@@ -284,19 +291,19 @@ class FSMC:
         theta, theta_dot, x_d, xd_dot, xd_ddot = m
         (c, delta, dk, dt, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
          compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
+        memberships, mu, mu1, mu2, xi2d, xi, xi_row, weights, rates, step, dot = self._buffers
         e_dot = theta_dot - xd_dot
         s = c * (theta - x_d) + e_dot
 
-        mu, scale = self._memberships(theta, theta_dot)
-        self._mu[:] = mu
+        mu[:], scale = memberships(theta, theta_dot)
         self._xi_scale = scale
-        np.dot(self._mu1, self._mu2, out=self._xi_raw2d)     # ξ/scale = outer(μ1, μ2)
-        f_fuzzy, g_hat = self._theta.dot(self._xi_raw).tolist()
-        f_fuzzy *= scale                                      # θ_fᵀξ (eq. 18)
-        g_hat *= scale                                        # θ_gᵀξ
+        dot(mu1, mu2, out=xi2d)                           # ξ/scale = outer(μ1, μ2)
+        f_fuzzy, g_hat = weights.dot(xi).tolist()
+        f_fuzzy *= scale                                  # θ_fᵀξ (eq. 18)
+        g_hat *= scale                                    # θ_gᵀξ
 
         if compensate or feed_forward:
-            tau_l = mgd * math.cos(theta)
+            tau_l = mgd * _cos(theta)
             f_hat = f_fuzzy + tau_l * known_f if compensate else f_fuzzy
         else:
             tau_l = 0.0
@@ -314,17 +321,16 @@ class FSMC:
         if inside or fuzzy_always:
             a_f = dt_r1 * s
             a_g = dt_r2 * s * u
-            rates = self._rates
             rates[0, 0] = a_f * scale
             rates[1, 0] = a_g * scale
-            np.dot(rates, self._xi_raw_row, out=self._step)  # [a_f, a_g] ⊗ ξ
-            self._theta += self._step
+            dot(rates, xi_row, out=step)                  # [a_f, a_g] ⊗ ξ
+            weights += step
             self._bound_weights(abs(a_f), a_g)
         if inside or pi_always:
             a_p = dt_r3 * s
             th1 += a_p * s
             th2 += a_p * I
-            n_p = math.hypot(th1, th2)
+            n_p = _hypot(th1, th2)
             if n_p > M_p:
                 th1 *= M_p / n_p
                 th2 *= M_p / n_p
@@ -339,18 +345,32 @@ class FSMC:
 
     def _bound_weights(self, step_f: float, a_g: float) -> None:
         """Project θ_f and θ_g after a step of size step_f·ξ and a_g·ξ, using the cheap
-        certificates to skip the exact checks while they prove the bounds still hold."""
+        certificates to skip the exact checks while they prove the bounds still hold.
+
+        The certificates decide only whether the exact projection runs, and the projection
+        leaves weights inside their set unchanged: any valid bound gives the same weights."""
         nf = self._nf_ub + step_f
         if nf > self.M_f:
-            project_ball(self.theta_f, self.M_f)
-            nf = math.sqrt(float(np.dot(self.theta_f, self.theta_f)))
+            theta_f = self.theta_f
+            nf = math.sqrt(float(np.dot(theta_f, theta_f)))
+            if nf > self.M_f:                 # project_ball, with the norm already known
+                theta_f *= self.M_f / nf
+                nf = self.M_f * _ROUNDING     # |fl(v·(M/n))|₂ ≤ M·(1 + a few ulp)
         self._nf_ub = nf * (1.0 + 1e-15)  # absorb rounding of the bound itself
         ng = self._ng_ub + abs(a_g)
         lb = self._g_lb + (a_g if a_g < 0.0 else 0.0)
         if ng > self.M_g or lb < self.eps:
-            project_ball_floor(self.theta_g, self.M_g, self.eps)
-            ng = math.sqrt(float(np.dot(self.theta_g, self.theta_g)))
-            lb = float(self.theta_g.min())
+            # the floor first, in place; if that is outside the ball, the exact projection
+            # of the floored vector is that of the original one: max(α·max(v, ε), ε) =
+            # max(α·v, ε) for 0 < α <= 1 (project_ball_floor)
+            theta_g = self.theta_g
+            np.maximum(theta_g, self.eps, out=theta_g)
+            ng2 = float(np.dot(theta_g, theta_g))
+            if ng2 > self.M_g * self.M_g:
+                project_ball_floor(theta_g, self.M_g, self.eps)
+                ng2 = float(np.dot(theta_g, theta_g))
+            ng = math.sqrt(ng2)
+            lb = self.eps                     # every θ_g,i ≥ ε after either projection
         self._ng_ub = ng * (1.0 + 1e-15)
         self._g_lb = lb
 

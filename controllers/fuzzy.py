@@ -53,6 +53,8 @@ class FuzzyBasis:
         self._inv_sigma = 1.0 / self.sigma
         self._cs1 = tuple(c / self.sigma for c in self.centres[0])
         self._cs2 = tuple(c / self.sigma for c in self.centres[1])
+        if self.shape == (7, 7):   # the paper's grid: the same arithmetic, unrolled
+            self.memberships = _unrolled_7x7(self._inv_sigma, self._cs1, self._cs2)
 
     @classmethod
     def paper(cls) -> "FuzzyBasis":
@@ -69,7 +71,7 @@ class FuzzyBasis:
 
     def memberships(self, x1: float, x2: float) -> tuple[list[float], float]:
         """The hot path: (mu, scale) with mu = [μ_1 of x1 …, μ_2 of x2 …] (n1 + n2 plain
-        floats), each input's memberships divided by its largest one (so its largest is
+        floats, a list or a tuple), each input's memberships divided by its largest one (so its largest is
         exactly 1), and ξ = scale·outer(mu[:n1], mu[n1:]).ravel(), 0 < scale <= 1."""
         # plain floats: for 7 sets this is several times faster than numpy calls
         exp = math.exp
@@ -100,3 +102,30 @@ class FuzzyBasis:
         total = prod.sum()
         with np.errstate(invalid="ignore", divide="ignore"):
             return prod / total
+
+
+def _unrolled_7x7(inv_sigma: float, cs1: Sequence[float], cs2: Sequence[float]):
+    """FuzzyBasis.memberships for 7 × 7 sets with the loops unrolled: the same operations in
+    the same order (so the same bits) without building intermediate lists; about 2× faster."""
+    a0, a1, a2, a3, a4, a5, a6 = cs1
+    b0, b1, b2, b3, b4, b5, b6 = cs2
+    exp = math.exp
+
+    def memberships(x1: float, x2: float) -> tuple[tuple[float, ...], float]:
+        z = x1 * inv_sigma
+        d0 = z - a0; d1 = z - a1; d2 = z - a2; d3 = z - a3; d4 = z - a4; d5 = z - a5; d6 = z - a6  # noqa: E702
+        d0 *= d0; d1 *= d1; d2 *= d2; d3 *= d3; d4 *= d4; d5 *= d5; d6 *= d6  # noqa: E702
+        m = min(d0, d1, d2, d3, d4, d5, d6)
+        m0 = exp(m - d0); m1 = exp(m - d1); m2 = exp(m - d2); m3 = exp(m - d3)  # noqa: E702
+        m4 = exp(m - d4); m5 = exp(m - d5); m6 = exp(m - d6)  # noqa: E702
+        z = x2 * inv_sigma
+        e0 = z - b0; e1 = z - b1; e2 = z - b2; e3 = z - b3; e4 = z - b4; e5 = z - b5; e6 = z - b6  # noqa: E702
+        e0 *= e0; e1 *= e1; e2 *= e2; e3 *= e3; e4 *= e4; e5 *= e5; e6 *= e6  # noqa: E702
+        m = min(e0, e1, e2, e3, e4, e5, e6)
+        n0 = exp(m - e0); n1 = exp(m - e1); n2 = exp(m - e2); n3 = exp(m - e3)  # noqa: E702
+        n4 = exp(m - e4); n5 = exp(m - e5); n6 = exp(m - e6)  # noqa: E702
+        # Σ left to right, as sum() of a list of floats adds them (Python 3.11)
+        scale = 1.0 / ((m0 + m1 + m2 + m3 + m4 + m5 + m6) * (n0 + n1 + n2 + n3 + n4 + n5 + n6))
+        return (m0, m1, m2, m3, m4, m5, m6, n0, n1, n2, n3, n4, n5, n6), scale
+
+    return memberships

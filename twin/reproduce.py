@@ -122,6 +122,8 @@ def table_rows(results) -> list[dict]:
         if cond != "machine":
             continue
         kind = sc.controller.kind
+        if kind.startswith("fsmc_"):          # a named FSMC variant (controllers.VARIANTS)
+            kind = "fsmc"
         paper = PAPER.get(kind, {})
         label = LABELS.get(kind, kind)
         variant = name.split("_", 2)[-1] if name.startswith("sine_fsmc_") else ""
