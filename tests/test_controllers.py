@@ -14,7 +14,7 @@ from hypothesis import given, settings, strategies as st
 import controllers
 from controllers import (FSMC, KINDS, Controller, ControllerConfigError, Measurement, NominalPlant,
                          make)
-from controllers.fsmc import project_ball, project_ball_floor
+from controllers.fsmc import Reading, project_ball, project_ball_floor
 from controllers.fuzzy import FuzzyBasis
 
 # docs/model.md, "Derived values"
@@ -68,18 +68,26 @@ def test_nominal_rejects_nonpositive_inertia():
 # ---- make / protocol ---------------------------------------------------------------------
 
 def test_kinds_are_the_documented_five_and_the_named_variants():
-    assert KINDS == ("pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop", "fsmc_worm_layer")
+    assert KINDS == ("pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop", "fsmc_worm_layer",
+                     "fsmc_robust")
 
 
 def test_a_named_variant_is_its_base_kind_with_presets_that_parameters_override():
     v = make("fsmc_worm_layer", {}, nominal=NOM, dt=DT)
-    assert isinstance(v, FSMC)
-    assert v.params["u_is_worm_torque"] and v.params["fuzzy_inside_layer_only"]
-    assert v.params["integral_inside_layer_only"]
-    w = make("fsmc_worm_layer", {"integral_inside_layer_only": False}, nominal=NOM, dt=DT)
-    assert w.params["integral_inside_layer_only"] is False and w.params["u_is_worm_torque"]
-    literal = make("fsmc", {}, nominal=NOM, dt=DT)
-    assert not literal.params["u_is_worm_torque"]
+    assert isinstance(v, FSMC) and v.kind == "fsmc_worm_layer"
+    assert v.reading == Reading(u_is_worm_torque=True, fuzzy_inside_layer_only=True,
+                                integral_inside_layer_only=True)
+    assert v.params["theta_p0"] == (4.0, 10.0)           # every printed number unchanged
+    r = make("fsmc_robust", {}, nominal=NOM, dt=DT)
+    assert r.reading == v.reading and r.params["theta_p0"] == (80.0, 0.0)
+    assert (r.theta_p1, r.theta_p2) == (80.0, 0.0)
+    w = make("fsmc_robust", {"theta_p0": [4.0, 10.0], "kind": "fsmc_robust"}, nominal=NOM, dt=DT)
+    assert w.params["theta_p0"] == (4.0, 10.0) and w.reading == v.reading
+    assert make("fsmc", {}, nominal=NOM, dt=DT).reading == Reading()
+    # the structural readings are not scenario parameters
+    with pytest.raises(ControllerConfigError) as err:
+        make("fsmc_worm_layer", {"u_is_worm_torque": False}, nominal=NOM, dt=DT)
+    assert err.value.key == "u_is_worm_torque"
 
 
 @pytest.mark.parametrize("kind", ["pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop"])
@@ -156,7 +164,7 @@ BAD = [
     ("fsmc", {"theta_p0": [4.0]}, "theta_p0"),
     ("fsmc", {"theta_p0": [4.0, "10"]}, "theta_p0"),
     ("fsmc", {"theta_p0": [80.0, 10.0]}, "theta_p0"),
-    ("fsmc", {"compensate_load": 1}, "compensate_load"),
+    ("fsmc", {"compensate_load": True}, "compensate_load"),   # a reading, not a parameter
     ("fsmc", {"D": -1.0}, "D"),
     ("fsmc", {"k": math.nan}, "k"),
     ("fsmc", {"thetaf": 0.1}, "thetaf"),
@@ -382,25 +390,6 @@ def test_fsmc_outside_the_layer_uses_D_plus_k():
     assert ctl(0.0, m) == pytest.approx((u + 9.76167 / 7.393448 * 98.0665) / 2, rel=1e-12)
 
 
-def test_fsmc_compensate_load_adds_the_known_part():
-    ctl = build("fsmc", {"compensate_load": True})
-    m = Measurement(theta=0.3, theta_dot=0.0, x_d=0.3, xd_dot=0.0, xd_ddot=0.0)  # s = 0
-    f_hat = 0.1 + tau_hat(0.3) / 7.393448
-    u = (0.0 - f_hat + 0.0 - 0.0) / 0.1
-    assert ctl(0.0, m) == pytest.approx((u + 9.76167 / 7.393448 * tau_hat(0.3)) / 2, rel=1e-12)
-    assert ctl.internals()[1] == pytest.approx(f_hat, rel=1e-12)
-
-
-def test_fsmc_pi_inside_layer_only_freezes_pi_state_outside():
-    ctl = build("fsmc", {"pi_inside_layer_only": True})
-    ctl(0.0, Measurement(0.0, 0.0, 0.1, 0.0, 0.0))         # s = −1.5: outside
-    assert ctl.integral_s == 0.0 and (ctl.theta_p1, ctl.theta_p2) == (4.0, 10.0)
-    lit = build("fsmc")
-    lit(0.0, Measurement(0.0, 0.0, 0.1, 0.0, 0.0))
-    assert lit.integral_s == pytest.approx(-0.015)
-    assert lit.theta_p1 == pytest.approx(4 + 0.01 * 10 * 1.5 ** 2)
-
-
 def bounds_hold(ctl, tol=1e-12):
     return (np.linalg.norm(ctl.theta_f) <= ctl.M_f * (1 + tol)
             and np.linalg.norm(ctl.theta_g) <= ctl.M_g * (1 + tol)
@@ -414,11 +403,14 @@ measurements = st.builds(Measurement, big, big, big, big, big)
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(measurements, min_size=1, max_size=60),
-       st.sampled_from([{}, {"compensate_load": True}, {"r1": 1e4, "r2": 1e4, "r3": 1e4},
-                        {"M_f": 1.0, "M_g": 0.5, "M_p": 5.0, "eps": 0.05, "theta_g0": 0.06,
-                         "theta_p0": [2.0, 4.0]}]))
-def test_fsmc_projection_keeps_every_bound(ms, params):
-    ctl = build("fsmc", params)
+       st.sampled_from([({}, Reading()), ({}, Reading(compensate_load=True)),
+                        ({"r1": 1e4, "r2": 1e4, "r3": 1e4}, Reading()),
+                        ({"r1": 1e4, "r2": 1e4, "r3": 1e4}, Reading(u_is_worm_torque=True)),
+                        ({"M_f": 1.0, "M_g": 0.5, "M_p": 5.0, "eps": 0.05, "theta_g0": 0.06,
+                          "theta_p0": [2.0, 4.0]}, Reading())]))
+def test_fsmc_projection_keeps_every_bound(ms, case):
+    params, reading = case
+    ctl = FSMC(params, nominal=NOM, dt=DT, reading=reading)
     for k, m in enumerate(ms):
         ctl(0.01 * k, m)
         assert bounds_hold(ctl), (k, m)
