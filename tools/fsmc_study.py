@@ -61,6 +61,10 @@ READINGS: list[tuple[str, Reading, dict]] = [
      R(u_is_worm_torque=True, fuzzy_inside_layer_only=True, integral_inside_layer_only=True,
        compensate_load=True), {}),
     ("worm_layer, r1 = r2 = 0 (no fuzzy learning)", WORM_LAYER, {"r1": 0.0, "r2": 0.0}),
+    ("robust = worm_layer + theta_p0 = [80, 0]", VARIANTS["fsmc_robust"].reading,
+     dict(VARIANTS["fsmc_robust"].params)),
+    ("robust, r1 = r2 = 0 (no fuzzy learning)", WORM_LAYER,
+     {"theta_p0": [80.0, 0.0], "r1": 0.0, "r2": 0.0}),
 ]
 
 # §5: candidates for a law (nearly) continuous at |s| = Δ; the TSMCs by kind
