@@ -250,10 +250,10 @@ class FSMC:
         self._xi_scale = 0.0
         self._rates = np.empty((2, 1))                # dt·[r1·s, r2·s·u]
         self._step = np.empty((2, n))                 # dt·θ̇ of both weight vectors
-        # what a call touches, in one tuple (one attribute load per call)
+        # what a call touches, in one tuple (one attribute load per call); the products
+        # use ndarray.dot, the same routine as np.dot without its dispatch layer
         self._buffers = (self.basis.memberships, self._mu, self._mu1, self._mu2, self._xi_raw2d,
-                         self._xi_raw, self._xi_raw_row, self._theta, self._rates, self._step,
-                         np.dot)
+                         self._xi_raw, self._xi_raw_row, self._theta, self._rates, self._step)
         self.reset()
 
     @classmethod
@@ -291,13 +291,13 @@ class FSMC:
         theta, theta_dot, x_d, xd_dot, xd_ddot = m
         (c, delta, dk, dt, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
          compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
-        memberships, mu, mu1, mu2, xi2d, xi, xi_row, weights, rates, step, dot = self._buffers
+        memberships, mu, mu1, mu2, xi2d, xi, xi_row, weights, rates, step = self._buffers
         e_dot = theta_dot - xd_dot
         s = c * (theta - x_d) + e_dot
 
         mu[:], scale = memberships(theta, theta_dot)
         self._xi_scale = scale
-        dot(mu1, mu2, out=xi2d)                           # ξ/scale = outer(μ1, μ2)
+        mu1.dot(mu2, out=xi2d)                            # ξ/scale = outer(μ1, μ2)
         f_fuzzy, g_hat = weights.dot(xi).tolist()
         f_fuzzy *= scale                                  # θ_fᵀξ (eq. 18)
         g_hat *= scale                                    # θ_gᵀξ
@@ -323,7 +323,7 @@ class FSMC:
             a_g = dt_r2 * s * u
             rates[0, 0] = a_f * scale
             rates[1, 0] = a_g * scale
-            dot(rates, xi_row, out=step)                  # [a_f, a_g] ⊗ ξ
+            rates.dot(xi_row, out=step)                   # [a_f, a_g] ⊗ ξ
             weights += step
             self._bound_weights(abs(a_f), a_g)
         if inside or pi_always:
@@ -352,7 +352,7 @@ class FSMC:
         nf = self._nf_ub + step_f
         if nf > self.M_f:
             theta_f = self.theta_f
-            nf = math.sqrt(float(np.dot(theta_f, theta_f)))
+            nf = math.sqrt(theta_f.dot(theta_f))
             if nf > self.M_f:                 # project_ball, with the norm already known
                 theta_f *= self.M_f / nf
                 nf = self.M_f * _ROUNDING     # |fl(v·(M/n))|₂ ≤ M·(1 + a few ulp)
@@ -365,10 +365,10 @@ class FSMC:
             # max(α·v, ε) for 0 < α <= 1 (project_ball_floor)
             theta_g = self.theta_g
             np.maximum(theta_g, self.eps, out=theta_g)
-            ng2 = float(np.dot(theta_g, theta_g))
+            ng2 = theta_g.dot(theta_g)
             if ng2 > self.M_g * self.M_g:
                 project_ball_floor(theta_g, self.M_g, self.eps)
-                ng2 = float(np.dot(theta_g, theta_g))
+                ng2 = theta_g.dot(theta_g)
             ng = math.sqrt(ng2)
             lb = self.eps                     # every θ_g,i ≥ ε after either projection
         self._ng_ub = ng * (1.0 + 1e-15)
