@@ -174,13 +174,19 @@ def test_variant_bounds_still_hold():
             assert math.hypot(ctl.theta_p1, ctl.theta_p2) <= ctl.M_p * (1 + 1e-12)
 
 
-def test_fast_basis_matches_the_textbook_formula():
+def test_fast_basis_matches_the_textbook_formula_and_the_generic_loop():
     basis = FuzzyBasis.paper()
     rng = np.random.default_rng(3)
     for x1, x2 in rng.normal(0, 1.0, (200, 2)):
         mu, scale = basis.memberships(x1, x2)
         np.testing.assert_allclose(scale * np.outer(mu[:7], mu[7:]).ravel(), xi(x1, x2),
                                    rtol=1e-12, atol=1e-100)  # textbook underflows far out
+    # the unrolled 7 × 7 path gives the bits of the generic loop (FuzzyBasis.memberships),
+    # also far outside the sets, where the textbook formula gives 0/0
+    for x1, x2 in np.vstack([rng.normal(0, 2.0, (200, 2)), [[0.0, 0.0], [1e3, -1e3]]]):
+        mu, scale = basis.memberships(x1, x2)
+        mu_g, scale_g = FuzzyBasis.memberships(basis, x1, x2)
+        assert list(mu) == list(mu_g) and scale == scale_g
 
 
 # ---- the scenarios: the ranking each variant is kept for ---------------------------------

@@ -1,6 +1,6 @@
 """Per-call cost of the FSMC controllers (µs per control step), measured with timeit.
 
-    python tools/fsmc_percall.py [--reps 7]
+    python tools/fsmc_percall.py [--reps 7] [--clock wall|cpu]
 
 Records the 1000 measurements a controller sees in the 10 s paper sine run
 (scenarios/paper/sine_fsmc.toml, machine conditions), then times reset() + those 1000 calls
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 import timeit
 from pathlib import Path
 
@@ -55,7 +56,14 @@ def calls_of(kind: str):
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall time (perf_counter) or this process's CPU time (process_time: "
+                         "steadier on a shared, loaded machine)")
     a = ap.parse_args()
+    if a.reps < 1:
+        print(f"error: --reps must be >= 1, got {a.reps}", file=sys.stderr)
+        return 2
+    timer = time.perf_counter if a.clock == "wall" else time.process_time
     for kind in KINDS:
         ctl, calls = calls_of(kind)
 
@@ -63,7 +71,7 @@ def main() -> int:
             ctl.reset()
             for t, m in calls:
                 ctl(t, m)
-        best = min(timeit.repeat(once, number=1, repeat=a.reps))
+        best = min(timeit.repeat(once, number=1, repeat=a.reps, timer=timer))
         print(f"{kind:16s} {1e6 * best / len(calls):7.2f} µs per call ({len(calls)} calls, best of {a.reps})")
     ctl, calls = calls_of("fsmc")
     basis = ctl.basis
@@ -72,7 +80,7 @@ def main() -> int:
     def fuzz():
         for x1, x2 in pts:
             basis.memberships(x1, x2)
-    best = min(timeit.repeat(fuzz, number=1, repeat=a.reps))
+    best = min(timeit.repeat(fuzz, number=1, repeat=a.reps, timer=timer))
     print(f"{'basis.memberships':16s} {1e6 * best / len(pts):7.2f} µs per call")
     return 0
 
