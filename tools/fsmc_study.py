@@ -6,6 +6,7 @@
     python tools/fsmc_study.py theta_p         # §5: how large θ_p1(0) must be
     python tools/fsmc_study.py gap             # §7 (docs/paper-gap.md): plant readings vs the paper's numbers
     python tools/fsmc_study.py sweep-file OUT  # §6: write the robustness sweeps for `a-axis sweep`
+    python tools/fsmc_study.py sweep-table OUT # §6: their table, once `a-axis sweep` has run them
     python tools/fsmc_study.py all --out DIR   # everything, one markdown file per table
 
 The structural readings of the law (`controllers.fsmc.Reading`) are not scenario parameters:
@@ -223,49 +224,100 @@ def gap() -> str:
 
 def sweep_files(out: Path, runs: int = 30) -> list[Path]:
     """The robustness sweep (scenarios/sweeps/robustness.toml) for the two TSMCs and the FSMC
-    variants, `runs` draws per controller, twice: from the paper's x(0) = [0.5, 0] and from
-    rest at x(0) = [0, 0] (a copy of its base scenario with that start, written beside it).
-    Writes OUT/robustness_fsmc_x0_05.toml and OUT/robustness_fsmc_x0_0.toml."""
+    variants, `runs` draws per controller, from the paper's x(0) = [0.5, 0] and from rest at
+    [0, 0], under machine and idealised conditions: four sweep files, each on a copy of the
+    sweep's base scenario with that start and those conditions (written beside it), named
+    OUT/robustness_fsmc_x0_{05,0}[_ideal].toml."""
     import tomli_w
     src = ROOT / "scenarios" / "sweeps" / "robustness.toml"
     raw = read_toml(src)
-    base = (src.parent / raw["base"]).resolve()
+    base_raw = read_toml((src.parent / raw["base"]).resolve())
     out.mkdir(parents=True, exist_ok=True)
-    rest = read_toml(base)
-    rest["name"] = f"{rest['name']}_from_rest"
-    rest["sim"]["x0"] = [0.0, 0.0]
-    rest.pop("expect", None)
-    rest_path = out / f"{base.stem}_from_rest.toml"
-    write_atomic(rest_path, tomli_w.dumps(rest))
     paths = []
-    for tag, b, x0 in (("05", base, "[0.5, 0]"), ("0", rest_path, "[0, 0]")):
-        sw = copy.deepcopy(raw)
-        sw["name"] = f"robustness_fsmc_x0_{tag}"
-        sw["base"] = str(b)
-        sw["runs"] = runs
-        sw["vary"]["controller.kind"] = ["tsmc_sign", "tsmc_sat", "fsmc_worm_layer",
-                                         "fsmc_robust"]
-        sw.pop("controller_params", None)                  # only the PID had some
-        sw["description"] = (f"{raw['description']} Here: the two TSMCs and the FSMC variants "
-                             f"only, x(0) = {x0}, {runs} draws each (tools/fsmc_study.py "
-                             "sweep-file).")
-        path = out / f"{sw['name']}.toml"
-        write_atomic(path, tomli_w.dumps(sw))
-        paths.append(path)
+    for tag, x0 in (("05", [0.5, 0.0]), ("0", [0.0, 0.0])):
+        for ideal in (False, True):
+            name = f"robustness_fsmc_x0_{tag}" + ("_ideal" if ideal else "")
+            base = copy.deepcopy(base_raw)
+            base["name"] = f"{base_raw['name']}_{name}"
+            base["sim"]["x0"] = x0
+            base.pop("expect", None)
+            if ideal:
+                for sec, vals in IDEAL.items():
+                    base.setdefault(sec, {}).update(vals)
+            base_path = out / f"base_{name}.toml"
+            write_atomic(base_path, tomli_w.dumps(base))
+            sw = copy.deepcopy(raw)
+            sw["name"] = name
+            sw["base"] = str(base_path.resolve())
+            sw["runs"] = runs
+            sw["vary"]["controller.kind"] = ["tsmc_sign", "tsmc_sat", "fsmc_worm_layer",
+                                             "fsmc_robust"]
+            sw.pop("controller_params", None)              # only the PID had some
+            cond = "idealised (ideal sensors, no torque limit)" if ideal else "machine"
+            sw["description"] = (f"{raw['description']} Here: the two TSMCs and the FSMC "
+                                 f"variants only, x(0) = {x0}, {cond} conditions, {runs} draws "
+                                 "each (tools/fsmc_study.py sweep-file).")
+            path = out / f"{name}.toml"
+            write_atomic(path, tomli_w.dumps(sw))
+            paths.append(path)
     return paths
+
+
+def sweep_table(root: Path) -> str:
+    """The table of docs/fsmc.md §6 from the sweeps' results (ROOT/robustness_fsmc_*/results.csv,
+    as `a-axis sweep FILE --out ROOT/<name>` writes them): per sweep and controller the median,
+    p95 and max of max |e| (rad), the median chattering (Nm/s), and in how many draws each FSMC
+    variant beats both TSMCs in max |e| and TSMC-sign in chattering on the same plant."""
+    import csv
+
+    import numpy as np
+    kinds = ("tsmc_sign", "tsmc_sat", "fsmc_worm_layer", "fsmc_robust")
+    out = ["| sweep | controller | max\\|e\\| median (rad) | p95 | max | chattering median (Nm/s) "
+           "| draws won |", "|---|---|---|---|---|---|---|"]
+    for res in sorted(root.glob("robustness_fsmc_*/results.csv")):
+        rows = [r for r in csv.DictReader(res.open()) if r["status"] == "ok"]
+        plant = ("plant.mu", "plant.load_mass", "plant.J_s")
+        by: dict = {}
+        for r in rows:
+            by.setdefault(tuple(r[k] for k in plant), {})[r["controller.kind"]] = (
+                float(r["max_abs_error"]), float(r["chattering"]))
+        for k in kinds:
+            e = np.array([d[k][0] for d in by.values() if k in d])
+            ch = np.array([d[k][1] for d in by.values() if k in d])
+            if not e.size:
+                continue
+            won = "–"
+            if k.startswith("fsmc"):
+                full = [d for d in by.values() if all(q in d for q in kinds)]
+                n = sum(d[k][0] < min(d["tsmc_sign"][0], d["tsmc_sat"][0])
+                        and d[k][1] < d["tsmc_sign"][1] for d in full)
+                won = f"{n} / {len(full)}"
+            out.append(f"| {res.parent.name} | {k} | {_e(float(np.median(e)))} | "
+                       f"{_e(float(np.percentile(e, 95)))} | {_e(float(e.max()))} | "
+                       f"{float(np.median(ch)):.1f} | {won} |")
+    return "\n".join(out) + "\n"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("readings", "starts", "far", "theta_p", "gap", "sweep-file", "all"))
-    ap.add_argument("dir", nargs="?", help="output directory of sweep-file")
+    ap.add_argument("what", choices=("readings", "starts", "far", "theta_p", "gap", "sweep-file",
+                                     "sweep-table", "all"))
+    ap.add_argument("dir", nargs="?", help="output directory of sweep-file; the folder of the "
+                                           "sweeps' outputs for sweep-table")
     ap.add_argument("--out", help="also write each table to OUT/<what>.md")
     ap.add_argument("--runs", type=int, default=30, help="draws per controller (sweep-file)")
     a = ap.parse_args(argv)
-    if a.what == "sweep-file":
-        if not a.dir:
-            print("error: sweep-file needs an output directory", file=sys.stderr)
+    if a.what in ("sweep-file", "sweep-table") and not a.dir:
+        print(f"error: {a.what} needs a directory", file=sys.stderr)
+        return 2
+    if a.what == "sweep-table":
+        if not any(Path(a.dir).glob("robustness_fsmc_*/results.csv")):
+            print(f"error: {a.dir}: no robustness_fsmc_*/results.csv (run the sweeps first)",
+                  file=sys.stderr)
             return 2
+        print(sweep_table(Path(a.dir)))
+        return 0
+    if a.what == "sweep-file":
         if a.runs < 1:
             print(f"error: --runs must be >= 1, got {a.runs}", file=sys.stderr)
             return 2
