@@ -53,8 +53,16 @@ def calls_of(kind: str):
     return prep.controller, rec.calls
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments: one line ``error: ...`` and exit status 2, as the a-axis command does."""
+
+    def error(self, message):  # noqa: D102
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def main() -> int:
-    ap = argparse.ArgumentParser()
+    ap = _Parser()
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall time (perf_counter) or this process's CPU time (process_time: "

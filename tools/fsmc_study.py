@@ -298,8 +298,16 @@ def sweep_table(root: Path) -> str:
     return "\n".join(out) + "\n"
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments: one line ``error: ...`` and exit status 2, as the a-axis command does."""
+
+    def error(self, message):  # noqa: D102
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = _Parser(description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=("readings", "starts", "far", "theta_p", "gap", "sweep-file",
                                      "sweep-table", "all"))
     ap.add_argument("dir", nargs="?", help="output directory of sweep-file; the folder of the "
