@@ -71,8 +71,10 @@ class FuzzyBasis:
 
     def memberships(self, x1: float, x2: float) -> tuple[list[float], float]:
         """The hot path: (mu, scale) with mu = [μ_1 of x1 …, μ_2 of x2 …] (n1 + n2 plain
-        floats, a list or a tuple), each input's memberships divided by its largest one (so its largest is
-        exactly 1), and ξ = scale·outer(mu[:n1], mu[n1:]).ravel(), 0 < scale <= 1."""
+        floats, a list or a tuple), each input's memberships divided by its largest one (so
+        its largest is exactly 1), and ξ = scale·outer(mu[:n1], mu[n1:]).ravel(),
+        0 < scale <= 1. For the paper's 7 × 7 grid an unrolled version with the same bits
+        replaces this method on the instance (`_unrolled_7x7`)."""
         # plain floats: for 7 sets this is several times faster than numpy calls
         exp = math.exp
         z = x1 * self._inv_sigma
@@ -82,9 +84,9 @@ class FuzzyBasis:
         a0 = min(a)                                   # log-space shift: max μ becomes exp(0)
         b0 = min(b)
         mu = [exp(a0 - ai) for ai in a]
-        s1 = sum(mu)                                  # >= 1: no 0/0
+        s1 = _sum_left_to_right(mu)                   # >= 1: no 0/0
         mu2 = [exp(b0 - bi) for bi in b]
-        scale = 1.0 / (s1 * sum(mu2))
+        scale = 1.0 / (s1 * _sum_left_to_right(mu2))
         mu += mu2
         return mu, scale
 
@@ -102,6 +104,16 @@ class FuzzyBasis:
         total = prod.sum()
         with np.errstate(invalid="ignore", divide="ignore"):
             return prod / total
+
+
+def _sum_left_to_right(xs) -> float:
+    """Σ xs in plain left-to-right double additions (sum() of floats compensates its rounding
+    from Python 3.12 on; this keeps the bits the same on every version and equal to the
+    unrolled sums below)."""
+    total = 0.0
+    for x in xs:
+        total += x
+    return total
 
 
 def _unrolled_7x7(inv_sigma: float, cs1: Sequence[float], cs2: Sequence[float]):
@@ -124,7 +136,7 @@ def _unrolled_7x7(inv_sigma: float, cs1: Sequence[float], cs2: Sequence[float]):
         m = min(e0, e1, e2, e3, e4, e5, e6)
         n0 = exp(m - e0); n1 = exp(m - e1); n2 = exp(m - e2); n3 = exp(m - e3)  # noqa: E702
         n4 = exp(m - e4); n5 = exp(m - e5); n6 = exp(m - e6)  # noqa: E702
-        # Σ left to right, as sum() of a list of floats adds them (Python 3.11)
+        # Σ left to right, as _sum_left_to_right adds them
         scale = 1.0 / ((m0 + m1 + m2 + m3 + m4 + m5 + m6) * (n0 + n1 + n2 + n3 + n4 + n5 + n6))
         return (m0, m1, m2, m3, m4, m5, m6, n0, n1, n2, n3, n4, n5, n6), scale
 
