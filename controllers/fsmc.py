@@ -32,7 +32,8 @@ The structural readings (`Reading`) are not scenario parameters: the study that 
 them (tools/fsmc_study.py) builds ``FSMC(params, reading=Reading(...), ...)`` directly.
 
 Speed: the per-call path works on Python floats and preallocated arrays (no array is
-allocated per call); its results are bit for bit those of the plain numpy formulation.
+allocated per call; the only objects made are the floats, the membership tuple and the list
+of f̂, ĝ); its results are bit for bit those of the plain numpy formulation.
 """
 from __future__ import annotations
 
@@ -253,7 +254,8 @@ class FSMC:
         # what a call touches, in one tuple (one attribute load per call); the products
         # use ndarray.dot, the same routine as np.dot without its dispatch layer
         self._buffers = (self.basis.memberships, self._mu, self._mu1, self._mu2, self._xi_raw2d,
-                         self._xi_raw, self._xi_raw_row, self._theta, self._rates, self._step)
+                         self._xi_raw, self._xi_raw_row, self._theta, self._rates, self._step,
+                         np.empty(2))
         self.reset()
 
     @classmethod
@@ -291,14 +293,14 @@ class FSMC:
         theta, theta_dot, x_d, xd_dot, xd_ddot = m
         (c, delta, dk, dt, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
          compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
-        memberships, mu, mu1, mu2, xi2d, xi, xi_row, weights, rates, step = self._buffers
+        memberships, mu, mu1, mu2, xi2d, xi, xi_row, weights, rates, step, fg = self._buffers
         e_dot = theta_dot - xd_dot
         s = c * (theta - x_d) + e_dot
 
         mu[:], scale = memberships(theta, theta_dot)
         self._xi_scale = scale
         mu1.dot(mu2, out=xi2d)                            # ξ/scale = outer(μ1, μ2)
-        f_fuzzy, g_hat = weights.dot(xi).tolist()
+        f_fuzzy, g_hat = weights.dot(xi, out=fg).tolist()   # [θ_f; θ_g]·ξ/scale
         f_fuzzy *= scale                                  # θ_fᵀξ (eq. 18)
         g_hat *= scale                                    # θ_gᵀξ
 
