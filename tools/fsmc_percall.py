@@ -1,10 +1,11 @@
 """Per-call cost of the FSMC controllers (µs per control step), measured with timeit.
 
-    python tools/fsmc_percall.py [--reps 7] [--clock wall|cpu]
+    python tools/fsmc_percall.py [--reps 7] [--clock wall|cpu] [--whole]
 
 Records the 1000 measurements a controller sees in the 10 s paper sine run
 (scenarios/paper/sine_fsmc.toml, machine conditions), then times reset() + those 1000 calls
-for each kind (best of --reps) and the fuzzy basis alone. Not a test: timings depend on the
+for each kind (best of --reps) and the fuzzy basis alone; with --whole also whole runs of
+the paper sine scenarios against bare MuJoCo stepping. Not a test: timings depend on the
 machine and its load.
 """
 from __future__ import annotations
@@ -67,6 +68,8 @@ def main() -> int:
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall time (perf_counter) or this process's CPU time (process_time: "
                          "steadier on a shared, loaded machine)")
+    ap.add_argument("--whole", action="store_true",
+                    help="also time whole 10 s runs against bare mj_step of the same model")
     a = ap.parse_args()
     if a.reps < 1:
         print(f"error: --reps must be >= 1, got {a.reps}", file=sys.stderr)
@@ -90,7 +93,39 @@ def main() -> int:
             basis.memberships(x1, x2)
     best = min(timeit.repeat(fuzz, number=1, repeat=a.reps, timer=timer))
     print(f"{'basis.memberships':16s} {1e6 * best / len(pts):7.2f} µs per call")
+    if a.whole:
+        whole_runs(a.reps, timer)
     return 0
+
+
+def whole_runs(reps: int, timer) -> None:
+    """runner.run of each paper sine scenario against bare mj_step of the same compiled model
+    (same integrator, step and step count), best of `reps`, with `timer`: the figure of
+    `a-axis bench`'s "per controller" lines, on the chosen clock."""
+    import mujoco
+
+    from twin.runner import run
+    from twin.scenario import load_scenario
+    for name in ("sine_tsmc_sat", "sine_fsmc", "sine_fsmc_worm_layer", "sine_fsmc_robust"):
+        path = ROOT / "scenarios" / "paper" / f"{name}.toml"
+        if not path.exists():
+            continue
+        prep = prepare(load_scenario(path))
+        sim = prep.scenario.sim
+        run(prep)
+        wall = min(timeit.repeat(lambda: run(prep), number=1, repeat=reps, timer=timer))
+        model = prep.plant.model
+        data = mujoco.MjData(model)
+        model.opt.timestep = sim.dt_physics
+
+        def bare():
+            mujoco.mj_resetData(model, data)
+            data.qpos[prep.plant.qadr] = sim.x0[0]
+            mujoco.mj_step(model, data, sim.n_steps)
+        bare()
+        b = min(timeit.repeat(bare, number=1, repeat=reps, timer=timer))
+        print(f"{name:22s} run {1e3 * wall:6.2f} ms, bare mj_step {1e3 * b:6.2f} ms: "
+              f"{wall / b:4.2f} × bare, real-time factor {sim.duration / wall:4.0f}")
 
 
 if __name__ == "__main__":
