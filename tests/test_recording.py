@@ -158,222 +158,148 @@ def _blueprint_chunks(path):
     return sorted(kinds), sorted(map(str, titles))
 
 
-# ------------------------------------------------------------------ encoding = the public API
+# ------------------------------------------------------------------ the default layout
 
-def _public(archetype, fields, static):
-    """component -> (archetype, component type, Arrow array) of ``fields`` encoded by the public
-    rerun API: static, one archetype instance's batches; temporal, its ``.columns``."""
-    cls = getattr(rr, archetype)
-    if static:
-        items = [(b.component_descriptor(), b.as_arrow_array())
-                 for b in cls(**fields).as_component_batches()]
-    else:
-        items = [(c.component_descriptor(), c.as_arrow_array()) for c in cls.columns(**fields)]
-    return {d.component: (d.archetype, d.component_type, a) for d, a in items}
-
-
-def _every_chunk(result):
-    chunks, styles = recording.result_chunks(result)
-    return (chunks + recording.scene_chunks(result.plant.full_model)
-            + [recording.style_chunk(*s) for s in styles])
-
-
-@pytest.mark.parametrize("scenario", [SINE_FSMC, STEP_PID])
-def test_every_column_is_what_the_public_api_writes(fsmc_run, scenario):
-    """twin.recording encodes its chunks itself (rerun_bindings + pyarrow, without importing
-    the public package): every column of every chunk, data and metadata, equals what
-    ``rr.<Archetype>(...)`` / ``rr.<Archetype>.columns(...)`` make of the same values."""
-    result = fsmc_run[0] if scenario == SINE_FSMC else _run(scenario)
-    chunks = _every_chunk(result)
-    kinds = set()
-    for ch in chunks:
-        timelines, comps = recording.encode(ch)
-        static = ch.times is None
-        if static:
-            assert timelines == {}
-        else:
-            expect = rr.TimeColumn("sim_time", duration=ch.times.astype("timedelta64[ns]"))
-            assert list(timelines) == ["sim_time"]
-            assert timelines["sim_time"].equals(expect.as_arrow_array())
-        got = {d.component: (d.archetype, d.component_type, a) for d, a in comps.items()}
-        want = {}
-        for archetype, fields in ch.parts:
-            want.update(_public(archetype, fields, static))
-            kinds.add(archetype)
-        assert sorted(got) == sorted(want), ch.path
-        for comp, (arch, ctype, arr) in got.items():
-            w_arch, w_ctype, w_arr = want[comp]
-            assert (arch, ctype) == (w_arch, w_ctype), comp
-            if static:            # one row holding all the instances
-                assert len(arr) == 1 and arr.type.value_type == w_arr.type, comp
-                assert arr.flatten().equals(w_arr), (ch.path, comp)
-            else:
-                assert arr.type == w_arr.type and arr.equals(w_arr), (ch.path, comp)
-    assert {"Transform3D", "Scalars", "SeriesLines", "ViewCoordinates", "Boxes3D",
-            "Cylinders3D"} <= kinds
-    # the view coordinates are the public constant
-    (vc,) = [c for c in chunks if c.path == "world"]
-    mine = recording.encode(vc)[1]
-    (pub,) = rr.ViewCoordinates.RIGHT_HAND_Z_UP.as_component_batches()
-    assert list(mine.values())[0].flatten().equals(pub.as_arrow_array())
-
-
-def test_capsules_and_spheres_are_encoded_as_the_public_api_does():
-    """Kinds the A-axis model does not use: a capsule and a sphere (an ellipsoid)."""
-    m = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
-        <geom name="c" type="capsule" size="0.1 0.3" pos="1 0 0" euler="0 90 0" rgba="1 0 0 1"/>
-        <geom name="s" type="sphere" size="0.2" pos="0 1 0"/>
-        <body name="b"><joint name="a_axis" axis="0 1 0"/><geom type="box" size="1 1 1"/></body>
-        </worldbody></mujoco>""")
-    chunks = recording.scene_chunks(m)
-    kinds = set()
-    for ch in chunks:
-        comps = recording.encode(ch)[1]
-        got = {d.component: a for d, a in comps.items()}
-        for archetype, fields in ch.parts:
-            kinds.add(archetype)
-            for comp, (_, _, w_arr) in _public(archetype, fields, True).items():
-                assert got[comp].flatten().equals(w_arr), comp
-    assert {"Capsules3D", "Ellipsoids3D", "Boxes3D"} <= kinds
-
-
-def _store(path):
-    """(entity, static) -> [(schema metadata, {field: (type, metadata, column)})] of a file's
-    recording, without row ids, chunk ids and the recording's start time."""
-    out = defaultdict(list)
-    for ch in RrdReader(path).stream():
-        rb = ch.to_record_batch()
-        fields = {f.name: (str(f.type), dict(f.metadata or {}), col)
-                  for f, col in zip(rb.schema, rb.columns)
-                  if f.name not in ("rerun.controls.RowId", "RecordingInfo:start_time")}
-        meta = {k: v for k, v in (rb.schema.metadata or {}).items() if k != b"rerun:id"}
-        out[(str(ch.entity_path), ch.is_static)].append((meta, fields))
-    return out
-
-
-def test_the_file_equals_one_written_through_the_public_api(fsmc_run, tmp_path):
-    """End to end: the same chunks logged with the public API (``rr.send_columns`` for the
-    columns, ``rr.log(..., static=True)`` for the static parts) give the same recording,
-    chunk for chunk: schema and field metadata, Arrow types, values."""
-    result = fsmc_run[0]
-    mine = recording.write_rrd(result, tmp_path / "mine.rrd", recording_id="same")
-    rec = rr.RecordingStream(recording.APP_ID, recording_id="same")
-    rec.save(tmp_path / "public.rrd")
-    rec.send_recording_name(result.scenario.name)
-    for ch in _every_chunk(result):
-        if ch.times is None:        # one log call: one chunk with every archetype's batches
-            rec.log(ch.path, *[getattr(rr, a)(**f) for a, f in ch.parts], static=True)
-            continue
-        for archetype, fields in ch.parts:
-            rec.send_columns(ch.path, indexes=[rr.TimeColumn(
-                "sim_time", duration=ch.times.astype("timedelta64[ns]"))],
-                columns=getattr(rr, archetype).columns(**fields))
-    rec.disconnect()
-    a, b = _store(mine), _store(tmp_path / "public.rrd")
-    assert sorted(a) == sorted(b)
-    for key in a:   # one chunk per entity and kind (the properties: start time, name)
-        assert len(a[key]) == len(b[key]) == (2 if key[0] == "/__properties" else 1), key
-        for (ma, fa), (mb, fb) in zip(a[key], b[key]):
-            assert ma == mb, key
-            assert sorted(fa) == sorted(fb), key
-            for name, (ta, mda, ca) in fa.items():
-                tb, mdb, cb = fb[name]
-                assert (ta, mda) == (tb, mdb), (key, name)
-                assert ca.equals(cb), (key, name)
-
-
-def _blueprint_tree(path):
-    """The blueprint of a file as {entity: {component: (value, Arrow type, archetype,
-    component type)}}, its view and container ids replaced by their order in a walk from
-    the viewport (ids are random), and every entity reached by that walk."""
+def _blueprint(path):
+    """The default blueprint of a file as a tree read back from it: containers as
+    (kind, name, column shares, [children]), views as (class, name, origin, query)."""
     reader = RrdReader(path)
     (store,) = reader.blueprints()
     ents = defaultdict(dict)
     for ch in reader.stream(store=store):
         rb = ch.to_record_batch()
-        for f, col in zip(rb.schema, rb.columns):
-            md = f.metadata or {}
-            if md.get(b"rerun:kind") == b"data":
-                ents[str(ch.entity_path).strip("/")][f.name] = (
-                    col.to_pylist()[-1], str(f.type), md.get(b"rerun:archetype"),
-                    md.get(b"rerun:component_type"))
-            else:
-                assert f.name in ("rerun.controls.RowId", "blueprint", "log_time"), f.name
-    ids = {}
+        for name, col in zip(rb.schema.names, rb.columns):
+            if ":" in name:
+                ents[str(ch.entity_path).strip("/")][name] = col.to_pylist()[-1]
 
-    def walk(path):
-        ids[path.split("/")[1]] = f"#{len(ids)}"
-        for child in ents[path].get("ContainerBlueprint:contents", ([],))[0]:
-            walk(child)
-    (root,) = ents["viewport"]["ViewportBlueprint:root_container"][0]
-    walk(f"container/{uuid.UUID(bytes=bytes(root))}")
+    def one(v):
+        return v[0] if isinstance(v, list) and len(v) == 1 else v
 
-    def relabel(v):
-        if isinstance(v, str):
-            for u, k in ids.items():
-                v = v.replace(u, k)
-            return v
-        if isinstance(v, list) and len(v) == 16 and all(isinstance(x, int) for x in v):
-            return ids[str(uuid.UUID(bytes=bytes(v)))]
-        return [relabel(x) for x in v] if isinstance(v, list) else v
-    out = {relabel(e): {c: (relabel(v[0]),) + v[1:] for c, v in comps.items()}
-           for e, comps in ents.items()}
-    reached = {e for e in out if e == "viewport" or e.split("/")[1] in ids.values()}
-    assert reached == set(out), set(out) - reached
-    return out
+    def node(path):
+        e = ents[path]
+        if path.startswith("view/"):
+            q = ents.get(f"{path}/ViewContents", {}).get("ViewContents:query")
+            return (one(e["ViewBlueprint:class_identifier"]),
+                    one(e.get("ViewBlueprint:display_name")),
+                    one(e["ViewBlueprint:space_origin"]), q)
+        kind = one(e["ContainerBlueprint:container_kind"])
+        shares = e.get("ContainerBlueprint:col_shares")
+        return (kind, one(e.get("ContainerBlueprint:display_name")),
+                [round(x, 3) for x in shares] if shares else None,
+                [node(c.strip("/")) for c in e["ContainerBlueprint:contents"]])
+
+    (root,) = ents["viewport"]["ViewportBlueprint:root_container"]
+    return node(f"container/{uuid.UUID(bytes=bytes(root))}")
 
 
-def _public_blueprint(node):
-    """The layout node as the public blueprint API builds it."""
-    import rerun.blueprint as rrb
-    if node[0] in ("horizontal", "vertical"):
-        kind, name, shares, children = node
-        cls = rrb.Horizontal if kind == "horizontal" else rrb.Vertical
-        kw = {"column_shares": list(shares)} if shares else {}
-        return cls(*[_public_blueprint(c) for c in children], name=name, **kw)
-    cls, name, origin = node
-    view = rrb.Spatial3DView if cls == "3D" else rrb.TimeSeriesView
-    return view(name=name, origin=origin)
+def _kind(k):
+    # the container kind as read back: the enum's name or its number (1-based: Tabs,
+    # Horizontal, Vertical, Grid)
+    return {2: "Horizontal", 3: "Vertical"}.get(k, k) if isinstance(k, int) else k
 
 
 @pytest.mark.parametrize("scenario", [SINE_FSMC, STEP_PID])
-def test_blueprint_is_the_one_the_public_api_saves(fsmc_run, tmp_path, scenario):
-    """The file's default blueprint equals, component for component (ids aside), the one
-    ``rec.save(path, default_blueprint=rrb.Blueprint(...))`` writes for the same layout."""
-    import rerun.blueprint as rrb
-    result = fsmc_run[0] if scenario == SINE_FSMC else _run(scenario)
-    mine = recording.write_rrd(result, tmp_path / "mine.rrd")
-    rec = rr.RecordingStream(recording.APP_ID, recording_id="public")
-    rec.save(tmp_path / "public.rrd", default_blueprint=rrb.Blueprint(
-        _public_blueprint(recording.layout(result)), collapse_panels=False))
-    rec.disconnect()
-    public = _blueprint_tree(tmp_path / "public.rrd")
-    assert _blueprint_tree(mine) == public
-    views = [c for e, c in public.items() if "ViewBlueprint:class_identifier" in c]
-    assert len(views) == 1 + len(recording.PLANT_PLOTS) + len(
-        recording.controller_plots(result))
-    # written a second time from the per-process cache: the same blueprint
-    again = recording.write_rrd(result, tmp_path / "again.rrd")
-    assert _blueprint_tree(again) == public
+def test_the_default_layout_is_the_scene_the_plant_and_the_controller(tmp_path, scenario):
+    result = _run(scenario)
+    tree = _blueprint(recording.write_rrd(result, tmp_path / "r.rrd"))
+    kind, _, shares, cols = tree
+    assert _kind(kind) == "Horizontal" and shares == [2.0, 2.0, 1.3]
+    scene, plant, ctrl = cols
+    assert scene[:3] == ("3D", "A-axis (MJCF geometry)", "/world")
+    assert _kind(plant[0]) == "Vertical" and plant[1] == "Plant"
+    # one time-series view per plant entity, titled with its units, showing that entity
+    assert [v[2] for v in plant[3]] == ["/signals/position", "/signals/error",
+                                        "/signals/speed", "/signals/torque", "/signals/mesh"]
+    assert all(v[0] == "TimeSeries" and "(" in v[1] for v in plant[3])
+    assert [v[1] for v in plant[3]][0] == "Position θ, θ_ref, θ_meas (rad)"
+    assert _kind(ctrl[0]) == "Vertical" and ctrl[1] == "Controller state"
+    names = set(result.signals)
+    origins = [v[2] for v in ctrl[3]]
+    if "f_hat" in names:      # FSMC
+        assert origins == ["/controller/output", "/controller/estimates",
+                           "/controller/pi_gains"]
+    else:                     # PID: its terms in Nm with τ_cmd, the integral apart
+        assert origins == ["/controller/output", "/controller/integral"]
+    for v in plant[3] + ctrl[3] + [scene]:
+        assert v[3] is None or v[3] == ["$origin/**"]
 
 
-def test_writing_a_recording_does_not_import_the_rerun_package(tmp_path):
-    """The point of encoding here: ``import rerun`` costs ~0.5 s; the CLI's --rrd run must
-    not pay it."""
-    code = (
-        "import sys\n"
-        "from twin import cli\n"
-        f"rc = cli.main(['run', {str(SINE_FSMC)!r}, '--set', 'sim.duration=3', "
-        f"'--out', {str(tmp_path / 'out')!r}, '--rrd', {str(tmp_path / 'r.rrd')!r}])\n"
-        "assert rc in (0, 4), rc\n"
-        "bad = sorted(m for m in sys.modules if m == 'rerun' or m.startswith('rerun.'))\n"
-        "assert not bad, bad\n")
-    proc = subprocess.run([os.sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=300, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    assert Recording(tmp_path / "r.rrd").temporal("signals/position", "Scalars:scalars")[
-        1].shape == (601, 3)
+def test_the_layout_without_controller_signals_still_has_the_output(tmp_path):
+    result = _run(SINE_FSMC, **{"controller.kind": "open_loop",
+                                "controller.torque": [[0.0, 2.0]]})
+    _, _, _, cols = _blueprint(recording.write_rrd(result, tmp_path / "ol.rrd"))
+    assert [v[2] for v in cols[2][3]] == ["/controller/output"]
 
+
+# ------------------------------------------------------------------ writing, and failing to
+
+def test_no_private_rerun_module_nor_arrow_is_used():
+    src = (ROOT / "twin").rglob("*.py")
+    for p in src:
+        text = p.read_text()
+        assert "rerun_bindings" not in text, p
+        assert "import pyarrow" not in text, p
+
+
+def _limited(code, limit_bytes, *args, timeout=120):
+    """Run ``code`` in a fresh interpreter whose files may not grow past ``limit_bytes``
+    (RLIMIT_FSIZE: a write past it fails with EFBIG, as on a full disk)."""
+    import resource
+    import sys
+
+    def cap():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, preexec_fn=cap,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), "RERUN_ANALYTICS": "0"})
+
+
+WRITE = ("import sys\n"
+         "from twin.runner import simulate\n"
+         "from twin.scenario import load_scenario\n"
+         "from twin.recording import write_rrd\n"
+         f"r = simulate(load_scenario({str(SINE_FSMC)!r}, {{'sim.duration': 3.0}}))\n"
+         "try:\n"
+         "    write_rrd(r, sys.argv[1])\n"
+         "except OSError as e:\n"
+         "    print('OSError', e.errno, e)\n"
+         "    sys.exit(7)\n")
+
+
+def test_a_recording_that_does_not_fit_is_an_error_and_leaves_no_file(fsmc_run, tmp_path):
+    """A file size limit below the recording's size (the writes fail as on a full disk):
+    write_rrd raises OSError promptly (no hang: the subprocess has a timeout), no file and
+    no temporary file is left, a previous recording stays as it was."""
+    size = fsmc_run[1].stat().st_size
+    target = tmp_path / "run.rrd"
+    target.write_bytes(b"old")
+    proc = _limited(WRITE, size // 3, target)
+    assert proc.returncode == 7, proc.stdout + proc.stderr
+    assert "OSError 27" in proc.stdout       # EFBIG
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]
+    assert target.read_bytes() == b"old"
+    # the same with room enough writes it
+    proc = _limited(WRITE, 4 * size, target)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert Recording(target).temporal("signals/error", "Scalars:scalars")[1].shape == (601, 1)
+
+
+def test_a_device_node_is_not_replaced(fsmc_run, tmp_path):
+    """A path that is not a regular file (here a copy of /dev/full, a disk that is always
+    full) is refused: an error, the node is left in place, no temporary file."""
+    dev = tmp_path / "full.rrd"
+    st = os.stat("/dev/full")
+    try:
+        os.mknod(dev, st.st_mode, st.st_rdev)
+    except (PermissionError, OSError) as e:
+        pytest.skip(f"cannot make a device node here ({e})")
+    with pytest.raises(OSError):
+        recording.write_rrd(fsmc_run[0], dev)
+    import stat
+    assert stat.S_ISCHR(os.stat(dev).st_mode) and os.stat(dev).st_rdev == st.st_rdev
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full.rrd"]
+    with pytest.raises(OSError):          # a directory neither
+        recording.write_rrd(fsmc_run[0], tmp_path)
 
 def test_write_is_atomic_and_leaves_no_temporary_files(fsmc_run, tmp_path, monkeypatch):
     result = fsmc_run[0]
@@ -792,6 +718,33 @@ def test_a_body_off_its_shaft_gets_its_own_group():
     np.testing.assert_allclose(wrap(angle_about(spin, [0, 0, 1]) - 90.0 * theta), 0, atol=1e-5)
 
 
+def test_capsules_and_spheres_are_drawn_where_mujoco_puts_them(tmp_path):
+    """Kinds the A-axis model does not use: a capsule (Rerun's starts at its translation,
+    MuJoCo's is centred) and a sphere (an ellipsoid of equal half sizes), read back."""
+    m = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
+        <geom name="c" type="capsule" size="0.1 0.3" pos="1 0 0" euler="0 90 0" rgba="1 0 0 1"/>
+        <geom name="s" type="sphere" size="0.2" pos="0 1 0"/>
+        <body name="b"><joint name="a_axis" axis="0 1 0"/><geom name="x" type="box" size="1 1 1"/></body>
+        </worldbody></mujoco>""")
+    rec = recording.new_recording()
+    out = recording.RrdFile(tmp_path / "s.rrd", rec.binary_stream())
+    recording.Recorder(rec, m, 2.0, 90.0, [], {}).start()
+    got = Recording(out.close(rec))
+    seen = _drawn_geoms(got)
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    for name, kind in (("c", "Capsules3D"), ("s", "Ellipsoids3D"), ("x", "Boxes3D")):
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+        (entity, k, _, p, q), = seen[name]
+        assert k == kind
+        np.testing.assert_allclose(p, d.geom_xpos[g], atol=1e-6)   # both at rest: the world
+        qm = np.empty(4)
+        mujoco.mju_mat2Quat(qm, d.geom_xmat[g])
+        assert _same_rotation(q, np.roll(qm, -1))
+    half = got.static("world/frame")["Ellipsoids3D:half_sizes"].to_pylist()[0]
+    np.testing.assert_allclose(half, [[0.2, 0.2, 0.2]], atol=1e-7)
+
+
 # ------------------------------------------------------------------ the command line
 
 def test_unwritable_rrd_path_exits_2_before_running(tmp_path, capsys):
@@ -827,3 +780,19 @@ def test_a_diverged_run_records_and_skips_non_finite_poses(fsmc_run, tmp_path):
         np.testing.assert_array_equal(t, _ns(result.t[:-3]))
     _, v = _series(rec, "theta")
     assert np.isnan(v[-3:]).all() and len(v) == len(theta)
+
+
+def test_cli_refuses_a_device_node_as_rrd_before_running(tmp_path, capsys):
+    from twin import cli
+    dev = tmp_path / "full.rrd"
+    st = os.stat("/dev/full")
+    try:
+        os.mknod(dev, st.st_mode, st.st_rdev)
+    except (PermissionError, OSError) as e:
+        pytest.skip(f"cannot make a device node here ({e})")
+    out = tmp_path / "out"
+    assert cli.main(["run", str(SINE_FSMC), "--rrd", str(dev), "--out", str(out)]) == 2
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "not a regular file" in err
+    assert len(err.strip().splitlines()) == 1

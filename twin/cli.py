@@ -154,6 +154,8 @@ def _check_run(args):
         writing_rrd = None
         if rrd is not None:
             check_writable(rrd, "--rrd", src)
+            if rrd.exists() and not rrd.is_file():   # a device or a pipe: never replaced
+                raise ScenarioError("--rrd", f"{rrd} exists and is not a regular file", src)
             try:  # before the run: a missing recorder must not cost the run
                 from twin.recording import writing_rrd
             except ImportError as e:

@@ -1,12 +1,15 @@
-"""A Rerun recording (.rrd) of one run, built from its Result (nothing is re-simulated).
+"""A Rerun recording (.rrd) of one run, on rerun-sdk's public API (``rerun``): the scene, the
+series and the default layout, sent from a Result (``writing_rrd``, ``write_rrd``) or batch by
+batch while a run goes (``Recorder``, used by ``twin.live``).
 
 Layout (docs/recording.md is the user's guide):
 
 * ``world``: the view coordinates (z up). The scene is drawn as four rigid groups, each one
   entity directly under ``world`` holding the geoms of all its bodies (transformed once,
-  from the compiled model as written (``result.plant.full_model``) at qpos0, into the group's frame; static,
-  one batch per primitive kind, one instance per geom labelled with its name, the geom's
-  colour; planes, height fields and meshes are skipped) and the group's world transform:
+  from the compiled model as written (``result.plant.full_model``) at qpos0, into the
+  group's frame; static, one batch per primitive kind, one instance per geom labelled with
+  its name, the geom's colour; planes, height fields and meshes are skipped) and the group's
+  world transform:
 
   - ``world/frame``: every static body (support, motor housing, belt, locking mechanism,
     encoder head, ...), in the world frame, no transform;
@@ -24,59 +27,43 @@ Layout (docs/recording.md is the user's guide):
 
   The three moving groups get one transform row per physics step (translation and
   quaternion columns), computed here in closed form from θ, vectorised over all rows.
-  Per-group rather than per-body or per-geom entities: every chunk costs ~0.1-0.2 ms to
-  send, encode and index whatever its size, and the scene is sent with every recording.
 * ``signals/...``: the plant at the physics rate, one entity per plot, series drawn alike
   and plotted together sharing it as a multi-series Scalars column (``PLANT_SERIES``:
   ``signals/position`` θ, θ_ref, θ_meas; ``signals/error`` e; ``signals/speed`` θ̇, θ̇_ref;
   ``signals/torque`` τ_m, τ_lt; ``signals/mesh`` P_loss and the mesh mode; one column each,
-  named with its unit in its SeriesLines); ``controller/...``: at the control instants, one
-  entity per plot (``controller_plots``): ``controller/output`` τ_cmd (before saturation)
-  with every controller signal in Nm, FSMC's s, f̂, ĝ and θ_p1, θ_p2 pairwise grouped
-  (``CONTROLLER_PLOTS``), every other signal ``controller/<name>``. No text log or summary
-  document: each would be one more chunk (the mode is a series of ``signals/mesh``).
+  named with its unit in its static SeriesLines); ``controller/...``: at the control
+  instants, one entity per plot (``controller_plots``): ``controller/output`` τ_cmd (before
+  saturation) with every controller signal in Nm, FSMC's s, f̂, ĝ and θ_p1, θ_p2 pairwise
+  grouped (``CONTROLLER_PLOTS``), every other signal ``controller/<name>``.
 
 Time: one timeline, ``sim_time`` (a duration, the simulated time in exact integer ns; the
 physics step k is at k·dt, control instant k at step k·n_sub). Everything time-varying is
-sent as whole columns, one chunk per entity: there is no per-step log call. The file is
-written headless (no viewer is started) to a temporary name beside the target and renamed
-into place.
+sent as whole columns (``RecordingStream.send_columns`` with a ``TimeColumn``), one call per
+entity and batch; the static content (scene, view coordinates, series styles) with
+``log(..., static=True)``; the default layout as an ``rerun.blueprint.Blueprint``.
 
-How it is written: each chunk is described (``Chunk``: entity, times, archetype fields),
-encoded to Arrow here (``encode``) and handed to rerun-sdk's native layer,
-``rerun_bindings`` (``ChunkInternal.from_columns``, ``send_chunks``, ``save``), the module
-under the public ``rerun``
-package. The public package is not imported: ``import rerun`` alone takes ~0.55 s (it loads
-every archetype and the blueprint API) against ~0.05 s for ``rerun_bindings`` and pyarrow,
-so a single ``a-axis run --rrd`` would pay more for the import than for the run.
-tests/test_recording.py checks every column this module writes against the public API's
-encoding of the same values (``rr.<Archetype>(...)``, ``.columns(...)``, ``rrb`` for the
-blueprint), so a change of the format in a new rerun-sdk shows up as a failing test
-(pyproject.toml pins rerun-sdk to 0.41.x).
-
-Cost (the issue: recording a 10 s run must add < 20 % to its wall time). Most of it is in
-the native encoder: ~0.07 ms per chunk plus ~0.025 ms per component column whatever their
-size, and ~8 ms per MB of rows (each row also carries a 16-byte row id). Hence the layout
-keeps chunks and columns few: one entity per rigid group, one entity per plot, one
-timeline, and a blueprint of the 3D view and one view per plot entity only (no text views,
-no time-panel entity). What depends only on the model or on the controller's signal names
-is encoded once per process: the static scene, the series styles, the default blueprint.
+The file: rerun encodes the stream into a ``BinaryStream`` and this module writes its bytes
+(``RrdFile``), to a temporary name beside the target, renamed into place once complete, so
+that a write error (a full disk, a file size limit) is an ordinary OSError raised here, at
+once, and never leaves a partial file; a target that exists and is not a regular file (a
+device, a directory) is refused and left alone.
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
+import errno
+import os
+import tempfile
 import uuid
 from pathlib import Path
-from typing import NamedTuple
 
 import mujoco
 import numpy as np
-import pyarrow as pa
-import rerun_bindings as _rb   # rerun-sdk's native layer (see "encoding" below)
+import rerun as rr
+import rerun.blueprint as rrb
 
-from twin.io import atomic_path
+from twin.io import FILE_MODE
 
 APP_ID = "a_axis"
 JOINT = "a_axis"
@@ -315,168 +302,6 @@ class Kinematics:
         return out
 
 
-# --------------------------------------------------------------------------- encoding
-#
-# A chunk is described as ``Chunk(path, times, parts)`` and ``encode`` turns it into the Arrow
-# columns ``rerun_bindings.send_arrow_chunk`` takes, as the public API would (see the module
-# docstring; tests/test_recording.py compares every column with the public API's).
-
-VEC3, VEC4, F32, F64, COLOR, U8, TEXT, BOOL, UUID = ("vec3", "vec4", "f32", "f64", "color",
-                                                     "u8", "text", "bool", "uuid")
-_C, _BC = "rerun.components.", "rerun.blueprint.components."
-_INSTANCES = {"colors": (_C + "Color", COLOR), "fill_mode": (_C + "FillMode", U8),
-              "labels": (_C + "Text", TEXT), "show_labels": (_C + "ShowLabels", BOOL),
-              "quaternions": (_C + "RotationQuat", VEC4)}
-# archetype -> (its full name, {field: (component type, encoding)})
-ARCHETYPES = {
-    "Boxes3D": {"half_sizes": (_C + "HalfSize3D", VEC3), "centers": (_C + "Translation3D", VEC3),
-                **_INSTANCES},
-    "Cylinders3D": {"lengths": (_C + "Length", F32), "radii": (_C + "Radius", F32),
-                    "centers": (_C + "Translation3D", VEC3), **_INSTANCES},
-    "Capsules3D": {"lengths": (_C + "Length", F32), "radii": (_C + "Radius", F32),
-                   "translations": (_C + "Translation3D", VEC3), **_INSTANCES},
-    "Ellipsoids3D": {"half_sizes": (_C + "HalfSize3D", VEC3),
-                     "centers": (_C + "Translation3D", VEC3), **_INSTANCES},
-    "ViewCoordinates": {"xyz": (_C + "ViewCoordinates", "u8x3")},
-    "Transform3D": {"translation": (_C + "Translation3D", VEC3),
-                    "quaternion": (_C + "RotationQuat", VEC4)},
-    "Scalars": {"scalars": (_C + "Scalar", F64)},
-    "SeriesLines": {"names": (_C + "Name", TEXT), "colors": (_C + "Color", COLOR),
-                    "interpolation_mode": (_C + "InterpolationMode", U8)},
-    # the blueprint's
-    "ViewBlueprint": {"class_identifier": (_BC + "ViewClass", TEXT),
-                      "display_name": (_C + "Name", TEXT),
-                      "space_origin": (_BC + "ViewOrigin", TEXT)},
-    "ViewContents": {"query": (_BC + "QueryExpression", TEXT)},
-    "ContainerBlueprint": {"container_kind": (_BC + "ContainerKind", U8),
-                           "display_name": (_C + "Name", TEXT),
-                           "contents": (_BC + "IncludedContent", TEXT),
-                           "col_shares": (_BC + "ColumnShare", F32)},
-    "ViewportBlueprint": {"root_container": (_BC + "RootContainer", UUID)},
-}
-BLUEPRINT_ARCHETYPES = ("ViewBlueprint", "ViewContents", "ContainerBlueprint",
-                        "ViewportBlueprint")
-# enum values as the public API writes them (rerun.components.FillMode, InterpolationMode)
-ENUMS = {"fill_mode": {"solid": 3}, "interpolation_mode": {"StepAfter": 2},
-         "container_kind": {"Horizontal": 2, "Vertical": 3}}
-RIGHT_HAND_Z_UP = (3, 5, 1)      # rerun.components.ViewCoordinates: X=Right Y=Forward Z=Up
-
-
-class Chunk(NamedTuple):
-    """One chunk of the file: entity ``path``, ``times`` (sim_time, int64 ns, one per row) or
-    None for static data (one row), and ``parts``: ((archetype, {field: values}), ...); a
-    static field holds all its instances, a temporal one (rows, k) values (k per row)."""
-    path: str
-    times: np.ndarray | None
-    parts: tuple
-
-
-def _numeric(values, item) -> pa.Array:
-    """A numpy array as an Arrow array of ``item``, in a buffer of Arrow's own (``_owned``;
-    ``pa.array`` on an ndarray also imports numpy.ma on first use, ~15 ms a process)."""
-    a = np.ascontiguousarray(values, dtype=_NUMPY[item]).reshape(-1)
-    return pa.Array.from_buffers(item, len(a), [None, _owned(a)])
-
-
-def _owned(a: np.ndarray) -> pa.Buffer:
-    """A copy of ``a`` in a buffer allocated by Arrow. rerun's writer thread releases the
-    arrays once written; a buffer wrapping a numpy array needs the GIL to be released, so a
-    busy main thread (writing the other outputs inside ``writing_rrd``) stalls the writer:
-    measured, 4.7 ms instead of 6.6 ms left to wait after 30 ms of Python work."""
-    buf = pa.allocate_buffer(a.nbytes)
-    np.frombuffer(buf, dtype=a.dtype)[:] = a
-    return buf
-
-
-_NUMPY = {pa.float32(): np.float32, pa.float64(): np.float64, pa.uint8(): np.uint8,
-          pa.uint32(): np.uint32, pa.int64(): np.int64, pa.duration("ns"): np.int64}
-
-
-def _fsl(values, size, item) -> pa.Array:
-    return pa.FixedSizeListArray.from_arrays(
-        _numeric(values, item), type=pa.list_(pa.field("item", item, nullable=False), size))
-
-
-def _instances(field: str, kind: str, values) -> pa.Array:
-    """The instances of ``values`` (all rows') as one flat Arrow array."""
-    if kind in (VEC3, VEC4):
-        d = 3 if kind == VEC3 else 4
-        a = np.asarray(values, dtype=np.float32)
-        return _fsl(a, d, pa.float32())
-    if kind == "u8x3":
-        return _fsl(np.asarray(values, dtype=np.uint8), 3, pa.uint8())
-    if kind == UUID:
-        return _fsl(np.frombuffer(bytes(values), dtype=np.uint8), 16, pa.uint8())
-    if kind in (F32, F64):
-        a = np.asarray(values, dtype=np.float32 if kind == F32 else np.float64)
-        return _numeric(a, pa.float32() if kind == F32 else pa.float64())
-    if kind == COLOR:   # rgba (n, 4) uint8 -> 0xRRGGBBAA
-        c = np.asarray(values, dtype=np.uint32).reshape(-1, np.shape(values)[-1])
-        if c.shape[1] == 3:
-            c = np.column_stack([c, np.full(len(c), 255, dtype=np.uint32)])
-        return _numeric(c[:, 0] << 24 | c[:, 1] << 16 | c[:, 2] << 8 | c[:, 3], pa.uint32())
-    if kind == U8:
-        v = [values] if isinstance(values, (str, int)) else list(values)
-        table = ENUMS.get(field, {})
-        return pa.array([table[x] if isinstance(x, str) else int(x) for x in v],
-                        type=pa.uint8())
-    if kind == TEXT:
-        v = [values] if isinstance(values, str) else list(values)
-        return pa.array(v, type=pa.utf8())
-    if kind == BOOL:
-        v = [values] if isinstance(values, bool) else list(values)
-        return pa.array(v, type=pa.bool_())
-    raise ValueError(f"unknown encoding {kind!r}")
-
-
-@functools.lru_cache(maxsize=None)
-def descriptor(archetype: str, field: str):
-    """The native ComponentDescriptor of an archetype's field (e.g. "Boxes3D:centers")."""
-    ctype = ARCHETYPES[archetype][field][0]
-    ns = "rerun.blueprint.archetypes." if archetype in BLUEPRINT_ARCHETYPES else \
-        "rerun.archetypes."
-    return _rb.ComponentDescriptor(f"{archetype}:{field}", archetype=ns + archetype,
-                                   component_type=ctype)
-
-
-def encode(chunk: Chunk, timeline: str = "sim_time") -> tuple[dict, dict]:
-    """(timelines, components) of ``chunk`` as ``rerun_bindings.send_arrow_chunk`` takes them:
-    each component a list array, one list per row (static: one row of all instances)."""
-    rows = 1 if chunk.times is None else len(chunk.times)
-    comps = {}
-    for archetype, fields in chunk.parts:
-        spec = ARCHETYPES[archetype]
-        for field, values in fields.items():
-            flat = _instances(field, spec[field][1], values)
-            k = len(flat) // rows if rows else 0      # values per row
-            if k * rows != len(flat):
-                raise ValueError(f"{chunk.path}: {archetype}:{field} has {len(flat)} values "
-                                 f"for {rows} rows")
-            offsets = np.arange(rows + 1, dtype=np.int32) * np.int32(k)
-            # (from_buffers: ListArray.from_arrays imports numpy.ma on first use, ~15 ms)
-            comps[descriptor(archetype, field)] = pa.Array.from_buffers(
-                pa.list_(flat.type), len(offsets) - 1, [None, _owned(offsets)],
-                children=[flat])
-    if chunk.times is None:
-        return {}, comps
-    # sim_time a duration in ns; the blueprint's timeline a sequence (its edit history)
-    return {timeline: _numeric(chunk.times, pa.int64() if timeline == "blueprint"
-                               else pa.duration("ns"))}, comps
-
-
-def native(chunks, timeline: str = "sim_time") -> tuple:
-    """``chunks`` encoded and built into rerun's native chunks (row ids assigned now), for
-    content sent unchanged to every file: built once, sent with one call (``send``)."""
-    return tuple(_rb.ChunkInternal.from_columns(ch.path, *encode(ch, timeline))
-                 for ch in chunks)
-
-
-def send(stream, chunks) -> None:
-    """Send ``Chunk``s (encoded now) or native chunks to the native recording ``stream``."""
-    built = [ch if isinstance(ch, _rb.ChunkInternal) else
-             _rb.ChunkInternal.from_columns(ch.path, *encode(ch)) for ch in chunks]
-    _rb.send_chunks(built, recording=stream)
-
 
 # --------------------------------------------------------------------------- static scene
 
@@ -485,9 +310,9 @@ def _rgba(m: mujoco.MjModel, gs) -> np.ndarray:
 
 
 def _primitives(m: mujoco.MjModel, geoms: list[int], pos: np.ndarray, quat: np.ndarray) -> list:
-    """The geoms ``geoms`` as (archetype, fields) of Rerun primitives, at the poses ``pos``
-    (n, 3), ``quat`` (n, 4) wxyz in their entity's frame: one batch per kind, one instance per
-    geom (labelled with its name), MuJoCo's rgba as the colour."""
+    """The geoms ``geoms`` as Rerun archetypes, at the poses ``pos`` (n, 3), ``quat`` (n, 4)
+    wxyz in their entity's frame: one batch per kind, one instance per geom (labelled with
+    its name), MuJoCo's rgba as the colour."""
     G = mujoco.mjtGeom
     kinds: dict[int, list[int]] = {}
     for i, g in enumerate(geoms):
@@ -501,18 +326,18 @@ def _primitives(m: mujoco.MjModel, geoms: list[int], pos: np.ndarray, quat: np.n
                       labels=[mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
                               for g in gs], show_labels=False)
         if kind == G.mjGEOM_BOX:
-            out.append(("Boxes3D", dict(half_sizes=size, centers=p, **common)))
+            out.append(rr.Boxes3D(half_sizes=size, centers=p, **common))
         elif kind == G.mjGEOM_CYLINDER:   # MuJoCo: radius, half-length along local z
-            out.append(("Cylinders3D", dict(lengths=2 * size[:, 1], radii=size[:, 0],
-                                            centers=p, **common)))
+            out.append(rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=p,
+                                      **common))
         elif kind == G.mjGEOM_CAPSULE:
             # MuJoCo's capsule is centred on pos; Rerun's starts at its translation, along +z
             zaxis = np.array([_quat_mat(x)[:, 2] for x in q])
-            out.append(("Capsules3D", dict(lengths=2 * size[:, 1], radii=size[:, 0],
-                                           translations=p - zaxis * size[:, 1:2], **common)))
+            out.append(rr.Capsules3D(lengths=2 * size[:, 1], radii=size[:, 0],
+                                     translations=p - zaxis * size[:, 1:2], **common))
         elif kind == G.mjGEOM_ELLIPSOID:   # a sphere is an ellipsoid of equal half sizes
             half = np.where((m.geom_type[gs] == G.mjGEOM_SPHERE)[:, None], size[:, :1], size)
-            out.append(("Ellipsoids3D", dict(half_sizes=half, centers=p, **common)))
+            out.append(rr.Ellipsoids3D(half_sizes=half, centers=p, **common))
         # plane, height field, mesh, sdf: not drawn
     return out
 
@@ -525,11 +350,11 @@ def _model_key(m: mujoco.MjModel) -> bytes:
     return b"|".join(np.ascontiguousarray(a).tobytes() for a in parts)
 
 
-def scene_chunks(m: mujoco.MjModel, kin: Kinematics | None = None) -> list[Chunk]:
-    """Static chunks: the view coordinates on ``world``, and per rigid group one chunk with
-    all its geoms in the group's frame (a chunk costs far more than its bytes)."""
+def scene(m: mujoco.MjModel, kin: Kinematics | None = None) -> list[tuple[str, list]]:
+    """The static scene as (entity path, [archetypes]): the view coordinates on ``world``, and
+    per rigid group all its geoms in the group's frame."""
     kin = Kinematics(m, 1.0, 1.0) if kin is None else kin   # (the groups: any ratios)
-    chunks = [Chunk("world", None, (("ViewCoordinates", {"xyz": RIGHT_HAND_Z_UP}),))]
+    out = [("world", [rr.ViewCoordinates.RIGHT_HAND_Z_UP])]
     for g in kin.groups:
         members = set(g.bodies)
         geoms = [i for i in range(m.ngeom) if int(m.geom_bodyid[i]) in members]
@@ -539,25 +364,25 @@ def scene_chunks(m: mujoco.MjModel, kin: Kinematics | None = None) -> list[Chunk
         parts = _primitives(m, geoms, np.array([p for p, _ in poses]),
                             np.array([q for _, q in poses]))
         if parts:
-            chunks.append(Chunk(g.path, None, tuple(parts)))
-    return chunks
+            out.append((g.path, parts))
+    return out
 
 
-_SCENES: dict[bytes, tuple] = {}   # model signature -> static scene, native chunks
+_SCENES: dict[bytes, list] = {}   # model signature -> its static scene
 
 
 def static_scene(model: mujoco.MjModel, key: bytes | None = None,
-                 kin: Kinematics | None = None) -> tuple:
-    """The static scene of ``model`` (native chunks), built once per distinct geometry (the
-    twin compiles a fresh, usually identical, model for every run). ``key``: its
-    ``_model_key``; ``kin``: its Kinematics if already built (any ratios)."""
+                 kin: Kinematics | None = None) -> list:
+    """``scene(model)``, built once per distinct geometry (the twin compiles a fresh, usually
+    identical, model for every run). ``key``: its ``_model_key``; ``kin``: its Kinematics if
+    already built (any ratios)."""
     key = _model_key(model) if key is None else key
-    scene = _SCENES.get(key)
-    if scene is None:
+    hit = _SCENES.get(key)
+    if hit is None:
         if len(_SCENES) >= 8:
             _SCENES.clear()
-        scene = _SCENES[key] = native(scene_chunks(model, kin))
-    return scene
+        hit = _SCENES[key] = scene(model, kin)
+    return hit
 
 
 _KINEMATICS: dict[tuple, Kinematics] = {}
@@ -575,232 +400,301 @@ def kinematics(model: mujoco.MjModel, i_b: float, i_wg: float,
     return kin
 
 
-def style_chunk(path: str, names, colors, hold: bool) -> Chunk:
-    """The static SeriesLines chunk of ``path``: one name and colour per series; ``hold``:
-    drawn as a zero-order hold (the value of row i holds on [t_i, t_i+1))."""
-    fields = {"names": list(names), "colors": np.array(colors, dtype=np.uint8)}
-    if hold:
-        fields["interpolation_mode"] = "StepAfter"
-    return Chunk(path, None, (("SeriesLines", fields),))
-
-
-@functools.lru_cache(maxsize=256)
-def _series_style(path: str, names: tuple, colors: tuple, hold: bool):
-    """``style_chunk``, built once per process."""
-    return native([style_chunk(path, names, colors, hold)])[0]
-
-
-# --------------------------------------------------------------------------- the recording
+# --------------------------------------------------------------------------- series and plots
 
 def _ns(t) -> np.ndarray:
     """Times (s) as exact integer ns."""
     return np.rint(np.asarray(t, dtype=float) * 1e9).astype(np.int64)
 
 
-def _label(result, name: str) -> str:
-    unit = result.signal_units.get(name, "")
-    return f"{name} ({unit})" if unit else name
+def _time(t_ns: np.ndarray) -> list:
+    """The ``sim_time`` index of ``send_columns`` (int ns, exact)."""
+    return [rr.TimeColumn("sim_time", duration=np.asarray(t_ns, dtype=np.int64)
+                          .astype("timedelta64[ns]"))]
 
 
-def controller_plots(result) -> list[tuple[str, str, tuple]]:
-    """(entity, plot title, signal names) of the controller's series at the control instants,
-    one entity and plot each, in order: ``OUTPUT`` (``"tau_cmd"``, the output before
-    saturation, if the run has it, and every signal in Nm), the ``CONTROLLER_PLOTS`` the
-    controller has all the signals of, then one per remaining signal (``controller/<name>``).
-    Titles carry the units."""
-    sig, units = result.signals, result.signal_units
-    n = len(result.t_control)
-    sig = {nm: v for nm, v in sig.items() if len(v) >= n}
+def plots(names, units: dict, has_cmd: bool) -> list[tuple[str, str, tuple]]:
+    """(entity, plot title, signal names) of the controller's series at the control instants
+    (controller signals ``names`` with their ``units``; ``has_cmd``: the output before
+    saturation "tau_cmd" is recorded), one entity and plot each, in order: ``OUTPUT``
+    (τ_cmd and every signal in Nm), the ``CONTROLLER_PLOTS`` the controller has all the
+    signals of, then one per remaining signal (``controller/<name>``). Titles carry units."""
+    names = list(names)
     out, used = [], set()
-    nm_out = [nm for nm in sig if units.get(nm) == "Nm"]
-    has_cmd = result.tau_cmd is not None and n and len(result.tau_cmd) == n
+    nm_out = [nm for nm in names if units.get(nm) == "Nm"]
     if has_cmd or nm_out:
-        names = (("tau_cmd",) if has_cmd else ()) + tuple(nm_out)
+        sel = (("tau_cmd",) if has_cmd else ()) + tuple(nm_out)
         title = ", ".join((["τ_cmd"] if has_cmd else []) + nm_out)
-        out.append((OUTPUT, f"Controller output {title} (Nm)", names))
+        out.append((OUTPUT, f"Controller output {title} (Nm)", sel))
         used.update(nm_out)
-    for path, title, names in CONTROLLER_PLOTS:
-        if (all(nm in sig and nm not in used for nm in names)
-                and path.rpartition("/")[2] not in sig):
-            us = ", ".join(units.get(nm, "-") for nm in names)
-            out.append((path, f"{title} ({us})", names))
-            used.update(names)
-    out += [(f"controller/{nm}", f"{nm} ({units.get(nm, '-')})", (nm,)) for nm in sig
+    for path, title, sel in CONTROLLER_PLOTS:
+        if (all(nm in names and nm not in used for nm in sel)
+                and path.rpartition("/")[2] not in names):
+            us = ", ".join(units.get(nm, "-") for nm in sel)
+            out.append((path, f"{title} ({us})", sel))
+            used.update(sel)
+    out += [(f"controller/{nm}", f"{nm} ({units.get(nm, '-')})", (nm,)) for nm in names
             if nm not in used]
     return out
 
 
-def _scene_of(result) -> tuple | None:
-    """(model as written, its ``_model_key``, its Kinematics with the run's ratios) of the
-    run's plant, or None if there is nothing to draw."""
-    model = getattr(result.plant, "full_model", None)
-    if model is None or not len(result.t):
-        return None
-    key = _model_key(model)
-    der = result.derived or {}
-    return model, key, kinematics(model, float(der.get("i_b", 2.0)),
-                                  float(der.get("i_wg", 90.0)), key)
+def controller_plots(result) -> list[tuple[str, str, tuple]]:
+    """``plots`` of ``result``'s controller (its signals with a value per control instant)."""
+    n = len(result.t_control)
+    names = [nm for nm, v in result.signals.items() if len(v) >= n]
+    has_cmd = bool(result.tau_cmd is not None and n and len(result.tau_cmd) == n)
+    return plots(names, result.signal_units, has_cmd)
 
 
-def result_chunks(result, scene: tuple | None = None) -> tuple[list[Chunk], list]:
-    """The time-varying chunks of ``result`` (body transforms, plant and controller series),
-    and the keys of the static series styles they need (``_series_style`` arguments).
-    ``scene``: ``_scene_of(result)`` if already computed."""
-    t_ns = _ns(result.t)
-    chunks, styles = [], []
+def _label(units: dict, name: str) -> str:
+    if name == "tau_cmd":
+        return TAU_CMD_LABEL
+    unit = units.get(name, "")
+    return f"{name} ({unit})" if unit else name
 
-    # 3D scene: the moving groups, one transform row per physics step
-    scene = _scene_of(result) if scene is None else scene
-    if scene is not None:
-        kin = scene[2]
-        theta = np.asarray(result.theta, dtype=float)
-        ok = np.isfinite(theta)   # a diverged run's last row may not be
-        body_t = t_ns if ok.all() else t_ns[ok]
-        for path, pos, quat in kin.columns(theta[ok]):   # one column set per moving group
-            chunks.append(Chunk(path, body_t, (("Transform3D", {"translation": pos,
-                                                                "quaternion": quat}),)))
 
-    # the plant, physics rate
+def styles(ctrl_plots, units: dict) -> list[tuple[str, rr.SeriesLines]]:
+    """The static series styles (entity, SeriesLines: one name with its unit and one colour
+    per series; the held ones drawn as steps) of the plant's entities and ``ctrl_plots``."""
+    out = []
     for path, hold, series in PLANT_SERIES:
-        values = np.column_stack([np.asarray(getattr(result, attr), dtype=np.float64)
-                                  for attr, _, _ in series])
-        chunks.append(Chunk(path, t_ns, (("Scalars", {"scalars": values}),)))
-        styles.append((path, tuple(nm for _, nm, _ in series),
-                       tuple(c for _, _, c in series), hold))
-
-    # the controller, control rate
-    tc = np.asarray(result.t_control, dtype=float)
-    if len(tc):
-        tc_ns = _ns(tc)
-        for path, _, names in controller_plots(result):
-            values, labels = [], []
-            for nm in names:
-                if path == OUTPUT and nm == "tau_cmd":
-                    values.append(np.asarray(result.tau_cmd, dtype=np.float64))
-                    labels.append(TAU_CMD_LABEL)
-                else:
-                    values.append(np.asarray(result.signals[nm], dtype=np.float64)[:len(tc)])
-                    labels.append(_label(result, nm))
-            chunks.append(Chunk(path, tc_ns, (("Scalars", {"scalars":
-                                                           np.column_stack(values)}),)))
-            styles.append((path, tuple(labels), tuple(
-                CONTROLLER_COLORS[i % len(CONTROLLER_COLORS)] for i in range(len(names))),
-                True))
-    return chunks, styles
-
-
-def log_result(stream, result) -> None:
-    """Send everything about ``result`` into the native recording stream ``stream``: the
-    time-varying columns, then the static scene (cached per model) and series styles."""
-    scene = _scene_of(result)
-    chunks, styles = result_chunks(result, scene)
-    if scene is not None:
-        chunks += static_scene(*scene)
-    send(stream, chunks + [_series_style(*s) for s in styles])
+        out.append((path, rr.SeriesLines(names=[nm for _, nm, _ in series],
+                                         colors=[c for _, _, c in series],
+                                         interpolation_mode="StepAfter" if hold else None)))
+    for path, _, names in ctrl_plots:
+        out.append((path, rr.SeriesLines(
+            names=[_label(units, nm) for nm in names],
+            colors=[CONTROLLER_COLORS[i % len(CONTROLLER_COLORS)] for i in range(len(names))],
+            interpolation_mode="StepAfter")))
+    return out
 
 
 # --------------------------------------------------------------------------- the blueprint
 
-def layout(result) -> tuple:
+def layout(ctrl_plots) -> tuple:
     """The default layout, as nested tuples: ("horizontal"|"vertical", name, column shares,
     children) and ("3D"|"TimeSeries", view name, origin). The 3D scene | the plant's plots
-    (position, tracking error, speed, torque, mesh) | the controller's state. Nothing else:
-    every view is two chunks and every container one in each file."""
+    (position, tracking error, speed, torque, mesh) | the controller's state."""
     plant = ("vertical", "Plant", None,
              tuple(("TimeSeries", title, f"/{path}") for path, title in PLANT_PLOTS.items()))
-    views = tuple(("TimeSeries", title, f"/{path}") for path, title, _ in
-                  controller_plots(result))
+    views = tuple(("TimeSeries", title, f"/{path}") for path, title, _ in ctrl_plots)
     cols, shares = [("3D", "A-axis (MJCF geometry)", "/world"), plant], [2.0, 2.0]
     if views:
         cols.append(("vertical", "Controller state", None, views))
         shares.append(1.3)
-    # no time panel: sim_time is the recording's only timeline, so the viewer selects it
     return ("horizontal", None, tuple(shares), tuple(cols))
 
 
-def blueprint_chunks(lay) -> list[Chunk]:
-    """The blueprint chunks of a layout (fresh view and container ids), as
-    ``rrb.Blueprint(...)`` logs them: per view its ViewBlueprint and its ViewContents (the
-    origin's subtree), per container its ContainerBlueprint, and the viewport's root."""
-    chunks = []
-    t0 = np.zeros(1, dtype=np.int64)
-
-    def add(node) -> tuple[str, uuid.UUID]:
-        """Append the chunks of ``node`` (children first); its (entity path, id)."""
-        if node[0] in ("horizontal", "vertical"):
-            kind, name, shares, children = node
-            fields = {"container_kind": kind.capitalize(),
-                      "contents": [add(c)[0] for c in children]}
-            if name:
-                fields["display_name"] = name
-            if shares:
-                fields["col_shares"] = np.asarray(shares, dtype=np.float32)
-            cid = uuid.uuid4()
-            chunks.append(Chunk(f"container/{cid}", t0, (("ContainerBlueprint", fields),)))
-            return f"container/{cid}", cid
-        cls, name, origin = node
-        vid = uuid.uuid4()
-        chunks.append(Chunk(f"view/{vid}", t0, (("ViewBlueprint", {
-            "class_identifier": cls, "display_name": name, "space_origin": origin}),)))
-        chunks.append(Chunk(f"view/{vid}/ViewContents", t0,
-                            (("ViewContents", {"query": ["$origin/**"]}),)))
-        return f"view/{vid}", vid
-
-    _, root = add(lay)
-    chunks.append(Chunk("viewport", t0, (("ViewportBlueprint",
-                                          {"root_container": root.bytes}),)))
-    return chunks
+def _node(node):
+    if node[0] in ("horizontal", "vertical"):
+        kind, name, shares, children = node
+        cls = rrb.Horizontal if kind == "horizontal" else rrb.Vertical
+        kw = {"column_shares": list(shares)} if shares and kind == "horizontal" else {}
+        return cls(*(_node(c) for c in children), name=name, **kw)
+    cls, name, origin = node
+    view = rrb.Spatial3DView if cls == "3D" else rrb.TimeSeriesView
+    return view(origin=origin, name=name)
 
 
-_BLUEPRINTS: dict[tuple, tuple] = {}   # layout -> its blueprint, native chunks
+def blueprint(lay) -> rrb.Blueprint:
+    """The ``rerun.blueprint.Blueprint`` of a ``layout``."""
+    return rrb.Blueprint(_node(lay))
 
 
-def cached_blueprint(result) -> tuple:
-    """The default blueprint of ``result``'s layout (native chunks), built once per layout and
-    process (the same view ids in every file of a process, as one blueprint)."""
-    lay = layout(result)
-    hit = _BLUEPRINTS.get(lay)
-    if hit is None:
-        if len(_BLUEPRINTS) >= 16:
-            _BLUEPRINTS.clear()
-        hit = _BLUEPRINTS[lay] = native(blueprint_chunks(lay), "blueprint")
-    return hit
+# --------------------------------------------------------------------------- sending
+
+def _col(src, name: str) -> np.ndarray:
+    if name == "error":
+        return np.asarray(_col(src, "theta"), dtype=np.float64) - _col(src, "theta_ref")
+    v = src[name] if isinstance(src, dict) else getattr(src, name)
+    return np.asarray(v, dtype=np.float64)
+
+
+class Recorder:
+    """What one run's recording sends to a ``rerun.RecordingStream``: ``start`` the static
+    content (scene, series styles) once, then any number of batches of rows (``plant``: the
+    physics-rate rows, ``control``: the control-rate rows), whose times follow each other.
+
+    ``model``: the compiled model to draw (None: no scene); ``i_b``, ``i_wg``: the drive
+    ratios; ``ctrl_plots``: ``plots(...)`` of the controller; ``units``: its signal units.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, model, i_b: float, i_wg: float,
+                 ctrl_plots, units: dict):
+        self.rec, self.ctrl_plots, self.units = rec, list(ctrl_plots), dict(units)
+        self.model = model
+        if model is not None:
+            self.key = _model_key(model)
+            self.kin = kinematics(model, i_b, i_wg, self.key)
+        else:
+            self.key = self.kin = None
+
+    def start(self, name: str | None = None) -> None:
+        """The recording's name (shown by the viewer), the static scene and series styles."""
+        if name:
+            self.rec.send_recording_name(str(name))
+        if self.model is not None:
+            for path, parts in static_scene(self.model, self.key, self.kin):
+                self.rec.log(path, *parts, static=True)
+        for path, style in styles(self.ctrl_plots, self.units):
+            self.rec.log(path, style, static=True)
+
+    def plant(self, rows) -> None:
+        """Physics-rate rows (a Result or a dict of arrays: t, theta, theta_dot, theta_ref,
+        theta_ref_dot, theta_meas, tau_m, tau_load, p_loss, mode): the moving groups'
+        transforms and the plant's series."""
+        t_ns = _ns(_col(rows, "t"))
+        if not len(t_ns):
+            return
+        send = self.rec.send_columns
+        if self.kin is not None:
+            theta = _col(rows, "theta")
+            ok = np.isfinite(theta)   # a diverged run's last row may not be
+            idx = _time(t_ns if ok.all() else t_ns[ok])
+            if ok.any():
+                for path, pos, quat in self.kin.columns(theta[ok]):
+                    send(path, indexes=idx, columns=rr.Transform3D.columns(
+                        translation=pos, quaternion=quat))
+        idx = _time(t_ns)
+        for path, _, series in PLANT_SERIES:
+            values = np.column_stack([_col(rows, attr) for attr, _, _ in series])
+            send(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+
+    def control(self, t_control, values: dict) -> None:
+        """Control-rate rows: the instants (s) and per signal name (and "tau_cmd") its values."""
+        tc_ns = _ns(t_control)
+        if not len(tc_ns) or not self.ctrl_plots:
+            return
+        idx = _time(tc_ns)
+        for path, _, names in self.ctrl_plots:
+            cols = np.column_stack([np.asarray(values[nm], dtype=np.float64)[:len(tc_ns)]
+                                    for nm in names])
+            self.rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=cols))
+
+
+def _drive_ratios(derived) -> tuple[float, float]:
+    der = derived or {}
+    return float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0))
+
+
+def recorder_of(rec: rr.RecordingStream, result) -> Recorder:
+    """The ``Recorder`` of ``result`` (its model, drive ratios and controller)."""
+    model = getattr(result.plant, "full_model", None)
+    return Recorder(rec, model if len(result.t) else None, *_drive_ratios(result.derived),
+                    controller_plots(result), result.signal_units)
+
+
+def log_result(rec: rr.RecordingStream, result) -> None:
+    """Send the whole recording of ``result`` (static content, then every row) to ``rec``."""
+    r = recorder_of(rec, result)
+    r.start(getattr(result.scenario, "name", None))
+    r.plant(result)
+    values = dict(result.signals)
+    if result.tau_cmd is not None:
+        values["tau_cmd"] = result.tau_cmd
+    r.control(result.t_control, values)
 
 
 # --------------------------------------------------------------------------- the file
 
+FLUSH_TIMEOUT_S = 30.0   # the longest wait for rerun's encoder (an error past it)
+
+
+def check_target(path: Path) -> None:
+    """Raise OSError if ``path`` exists and is not a regular file (a directory, a device, a
+    pipe): a recording replaces only a regular file."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return
+    import stat
+    if not stat.S_ISREG(st.st_mode):
+        raise OSError(errno.EEXIST if not stat.S_ISDIR(st.st_mode) else errno.EISDIR,
+                      "exists and is not a regular file", str(path))
+
+
+class RrdFile:
+    """An .rrd file filled from a ``rerun.BinaryStream``: the bytes go to a temporary file
+    beside ``path`` (``pump`` appends what the encoder has produced so far; rows are not held
+    in memory), ``close`` flushes the stream (at most ``FLUSH_TIMEOUT_S``), disconnects the
+    recording (the footer), fsyncs and renames into place; ``discard`` removes it. Any write
+    error is an OSError from here; the temporary file is then gone, ``path`` untouched."""
+
+    def __init__(self, path, stream: rr.BinaryStream):
+        self.path = Path(path)
+        check_target(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp",
+                                   dir=self.path.parent)
+        self.tmp, self.f, self.stream = Path(tmp), os.fdopen(fd, "wb"), stream
+
+    def pump(self) -> None:
+        """Append what the encoder has produced so far (does not wait for it)."""
+        data = self.stream.read(flush=False)
+        if data:
+            self.f.write(data)
+
+    def close(self, rec: rr.RecordingStream) -> Path:
+        """Finish the file (everything sent to ``rec`` so far, the footer) and rename it."""
+        try:
+            try:
+                data = self.stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S)
+            except Exception as e:   # rerun raises RuntimeError on a timeout
+                raise OSError(errno.ETIMEDOUT, f"recording not flushed: {e}",
+                              str(self.path)) from None
+            if data:
+                self.f.write(data)
+            rec.disconnect()              # ends the stream: the footer
+            data = self.stream.read(flush=False)
+            if data:
+                self.f.write(data)
+            self.f.flush()
+            os.fchmod(self.f.fileno(), FILE_MODE)
+            os.fsync(self.f.fileno())
+            self.f.close()
+            check_target(self.path)
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.discard()
+            raise
+        return self.path
+
+    def discard(self) -> None:
+        with contextlib.suppress(OSError):
+            self.f.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.tmp)
+
+
+def new_recording(recording_id=None) -> rr.RecordingStream:
+    """A recording stream of its own (not the global one), id ``recording_id`` or a fresh
+    UUID (so that several runs opened in one viewer stay apart)."""
+    rid = str(recording_id) if recording_id is not None else str(uuid.uuid4())
+    return rr.RecordingStream(APP_ID, recording_id=rid)
+
+
 @contextlib.contextmanager
 def writing_rrd(result, path, *, recording_id=None):
-    """Send the recording of ``result`` to ``path`` and yield while rerun's writer thread
-    encodes and writes it: work done inside the block (other outputs of the run) overlaps
-    with that. Leaving the block waits for the writer, writes the footer and renames the
-    file into place; an exception inside the block (or while sending) leaves no file, and
-    a previous file at ``path`` as it was.
+    """Send the recording of ``result`` to ``path`` and yield while rerun encodes it: work
+    done inside the block (other outputs of the run) overlaps with that. Leaving the block
+    waits for the encoder, writes the file and renames it into place; an exception inside
+    the block (or while writing) leaves no file, and a previous file at ``path`` as it was.
 
-    ``recording_id``: the Rerun recording id (default: a fresh UUID, so that several runs
-    opened in one viewer stay apart).
+    ``recording_id``: the Rerun recording id (default: a fresh UUID).
     """
-    path = Path(path)
-    bp = cached_blueprint(result)
-    with atomic_path(path) as tmp:
-        rid = str(recording_id) if recording_id is not None else str(uuid.uuid4())
-        stream = _rb.new_recording(application_id=APP_ID, recording_id=rid,
-                                   make_default=False, make_thread_default=False,
-                                   default_enabled=True, send_properties=True)
-        try:
-            bp_stream = _rb.new_blueprint(application_id=APP_ID, make_default=False,
-                                          make_thread_default=False, default_enabled=True)
-            storage = _rb.memory_recording(bp_stream)
-            send(bp_stream, bp)
-            _rb.save(path=str(tmp), default_blueprint=storage, recording=stream,
-                     write_footer=True)
-            name = getattr(result.scenario, "name", None)
-            if name:
-                _rb.send_recording_name(str(name), recording=stream)
-            log_result(stream, result)
-            yield path
-        finally:
-            _rb.disconnect(recording=stream)      # flushes, writes the footer, closes the file
+    rec = new_recording(recording_id)
+    stream = rec.binary_stream()
+    out = RrdFile(path, stream)
+    try:
+        rec.send_blueprint(blueprint(layout(controller_plots(result))), make_active=False,
+                           make_default=True)
+        log_result(rec, result)
+        yield out.path
+    except BaseException:
+        out.discard()
+        rec.disconnect()
+        raise
+    out.close(rec)
 
 
 def write_rrd(result, path, *, recording_id=None) -> Path:
