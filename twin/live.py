@@ -1,0 +1,188 @@
+"""Live runs: a running twin streamed to Rerun (a spawned viewer, a running viewer or server, a
+server of its own, a file, any of them at once), paced to the wall clock, stopped cleanly.
+
+``LiveRun`` is the observer ``twin.runner.run`` calls after every control period (it is only
+built for a live run: a plain run has none, so it does no logging work at all). It keeps the
+period's rows and sends them in batches, when at least ``BATCH_S`` of wall time has passed
+since the last batch (and once at the end): whole columns per entity through
+``twin.recording.Recorder``, never a log call per physics step. With a ``Pacer`` it waits for
+each period's wall-clock deadline; a stop request (``stop()``, the CLI's SIGINT/SIGTERM
+handler) ends the run after the current period.
+
+The rows of a period are the twin's physics rows of its last step (``Twin.rows``) and what
+goes with them, computed here the way the run's Result has them: the reference and its rate
+at the rows' times, the encoder value the controller saw (held over the period), the load
+torque τ_lt = m g d cos θ + τ_cut − b θ̇ and the mesh loss power. The Result's final row (the
+state at the end, the last input repeated) is sent from the Result when the run is over
+(``finish``), so the stream holds exactly the Result's rows.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+BATCH_S = 0.04          # s of wall time between batches at least (one control period at least)
+DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"   # rerun's local viewer / server
+SPAWN_PORT = 9876
+
+
+@dataclass
+class Sinks:
+    """Where a live run goes: ``spawn`` a local viewer; ``connect`` to a running viewer or
+    server at this URL; ``serve`` a gRPC server of its own on this port; ``rrd`` a file."""
+
+    spawn: bool = False
+    connect: str | None = None
+    serve: int | None = None
+    rrd: Path | None = None
+
+    @property
+    def live(self) -> bool:
+        return bool(self.spawn or self.connect or self.serve is not None)
+
+
+def open_recording(sinks: Sinks, blueprint, recording_id=None):
+    """A RecordingStream sending to every sink of ``sinks`` (``blueprint`` the default
+    layout); (stream, RrdFile or None, URI of the own server or None)."""
+    import rerun as rr
+
+    from twin.recording import RrdFile, new_recording
+
+    rec = new_recording(recording_id)
+    out = []
+    uri = None
+    if sinks.spawn:
+        rec.spawn(port=SPAWN_PORT, connect=False)      # starts a viewer unless one listens
+        out.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"))
+    if sinks.connect:
+        url = sinks.connect
+        if not (sinks.spawn and url == f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"):
+            out.append(rr.GrpcSink(url))
+    if sinks.serve is not None:
+        server = rr.GrpcServerSink(port=int(sinks.serve))
+        uri = server.uri
+        out.append(server)
+    rrd = None
+    if sinks.rrd is not None:
+        stream = rec.binary_stream()
+        rrd = RrdFile(sinks.rrd, stream)
+        out.append(stream)
+    try:
+        rec.set_sinks(*out)
+        rec.send_blueprint(blueprint, make_active=False, make_default=True)
+    except BaseException:
+        if rrd is not None:
+            rrd.discard()
+        raise
+    return rec, rrd, uri
+
+
+class LiveRun:
+    """The observer of one live run (see the module docstring): ``rec`` the RecordingStream
+    (or None: pacing only), ``pacer`` a ``twin.realtime.Pacer`` (or None), ``rrd`` the
+    RrdFile the stream also fills (pumped after every batch, so its bytes are not held)."""
+
+    def __init__(self, prep, rec=None, pacer=None, rrd=None, batch_s: float = BATCH_S):
+        self.prep, self.rec, self.pacer, self.rrd = prep, rec, pacer, rrd
+        self.batch_s = batch_s
+        self.stop_requested = False
+        self.recorder = None
+        if rec is not None:
+            from twin.recording import Recorder, plots
+            ctrl = prep.controller
+            names = tuple(getattr(ctrl, "signals", ()) or ())
+            units = dict(zip(names, getattr(ctrl, "units", ()) or ()))
+            self.sig_names = names
+            self.ctrl_plots = plots(names, units, True)
+            der = prep.plant.derived
+            self.recorder = Recorder(rec, prep.plant.full_model, der.i_b, der.i_wg,
+                                     self.ctrl_plots, units)
+            self.recorder.start(prep.scenario.name)
+        self._reset_batch()
+        self.last_send = None
+        self.started = False
+
+    def layout(self):
+        from twin.recording import layout
+        return layout(self.ctrl_plots)
+
+    def _reset_batch(self):
+        self.rows, self.tc, self.thm, self.cmd, self.sig = [], [], [], [], []
+
+    def stop(self, *_):
+        """Ask the run to end after the current control period (a signal handler)."""
+        self.stop_requested = True
+
+    # -- the observer ---------------------------------------------------------------------
+    def __call__(self, twin, obs, tau_cmd: float, sig) -> bool:
+        """After a control period (``obs``: what the controller saw, ``tau_cmd`` its output,
+        ``sig`` its internal signals or None); True asks the run to stop."""
+        if not self.started:
+            self.started = True
+            self.twin = twin
+            self.last_send = time.perf_counter()
+            if self.pacer is not None:
+                self.pacer.start(obs.t)
+        if self.recorder is not None:
+            self.rows.append(twin.rows())
+            self.tc.append(obs.t)
+            self.thm.append(obs.measurement.theta)
+            self.cmd.append(tau_cmd)
+            self.sig.append(sig)
+            if time.perf_counter() - self.last_send >= self.batch_s:
+                self.flush()
+        if self.pacer is not None:
+            self.pacer.wait(twin.time)
+        return self.stop_requested
+
+    def flush(self) -> None:
+        """Send the rows kept since the last batch."""
+        self.last_send = time.perf_counter()
+        if not self.tc:
+            return
+        rows = self.rows
+        n_per = [len(r["t"]) for r in rows]
+        cols = {k: np.concatenate([r[k] for r in rows]) for k in
+                ("t", "theta", "theta_dot", "tau_m", "mode")}
+        cols["theta_meas"] = np.repeat(np.asarray(self.thm, dtype=float), n_per)
+        self._derive(cols)
+        self.recorder.plant(cols)
+        values = {"tau_cmd": np.asarray(self.cmd, dtype=float)}
+        if self.sig_names and self.sig[0] is not None:
+            S = np.asarray(self.sig, dtype=float).reshape(len(self.sig), len(self.sig_names))
+            values.update({nm: S[:, j] for j, nm in enumerate(self.sig_names)})
+        self.recorder.control(np.asarray(self.tc), values)
+        self._reset_batch()
+        if self.rrd is not None:
+            self.rrd.pump()
+
+    def _derive(self, cols: dict) -> None:
+        """The reference, load torque and mesh loss of the rows, as the Result has them."""
+        tw = self.twin
+        plant = tw.plant
+        der, gear = plant.derived, plant.gear
+        t, th, w = cols["t"], cols["theta"], cols["theta_dot"]
+        ref, ref_dot, _ = tw.task.setpoint(t)
+        cols["theta_ref"], cols["theta_ref_dot"] = ref, ref_dot
+        i = np.rint(t / tw.dt).astype(np.int64)
+        cut = tw.cut[i]
+        tlt = der.mgd * np.cos(th) + cut - der.viscous * w
+        cols["tau_load"] = tlt
+        cols["p_loss"] = gear.loss_power(cols["mode"], w, der.i_b * cols["tau_m"], tlt)
+
+    def finish(self, result) -> None:
+        """The last batch and the Result's final row (the state at the end)."""
+        if self.recorder is None:
+            return
+        self.flush()
+        if len(result.t):
+            last = {k: np.asarray(getattr(result, k))[-1:] for k in
+                    ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas",
+                     "tau_m", "mode", "tau_load", "p_loss")}
+            self.recorder.plant(last)
+        if self.rrd is not None:
+            self.rrd.pump()
