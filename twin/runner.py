@@ -105,12 +105,17 @@ def as_torque(u) -> float:
     return float(u)
 
 
-def run(prep: Prepared, progress=None) -> Result:
+def run(prep: Prepared, progress=None, observer=None) -> Result:
     """The closed loop: the controller on the twin, one control period at a time.
 
     A controller that raises (even SystemExit) or returns something that is not a number
     ends the run with status ``controller_failed``; the Result holds every control period
     finished before it.
+
+    ``observer(twin, obs, tau, signals)``, if given, is called after every control period
+    (``obs`` what the controller saw, ``tau`` its output, ``signals`` its internal signals or
+    None); a true return ends the run there, with status "interrupted" (twin.live uses it to
+    stream, pace and stop a run; without it the loop does nothing more).
     """
     twin = Twin(prep.scenario, prep.plant)
     ctrl = prep.controller
@@ -129,6 +134,7 @@ def run(prep: Prepared, progress=None) -> Result:
     except (Exception, SystemExit) as e:
         failed = ControllerFailed(ctrl, 0.0, "reset(): " + _why(e))
     k = 0
+    stopped = False
     while failed is None and not twin.done:
         try:   # zero-cost unless it raises (CPython 3.11)
             u = ctrl(obs.t, obs.measurement)
@@ -142,12 +148,20 @@ def run(prep: Prepared, progress=None) -> Result:
         except (Exception, SystemExit) as e:
             failed = ControllerFailed(ctrl, obs.t, _why(e))
             break
-        obs = step(tau)
+        seen, obs = obs, step(tau)
         k += 1
         if progress is not None and (k - 1) % every == 0:
             progress((k - 1) / K)
+        if observer is not None and observer(twin, seen, tau,
+                                             SIGK[-1] if internals is not None else None):
+            stopped = True
+            break
     wall = time.perf_counter() - t_wall
-    return result_of(twin, prep, SIGK, sig_names, wall, progress, failed)
+    result = result_of(twin, prep, SIGK, sig_names, wall, progress, failed)
+    if stopped and result.status == "ok":
+        result.status = "interrupted"
+        result.message = f"stopped at t = {result.duration:.4f} s"
+    return result
 
 
 def result_of(twin: Twin, prep: Prepared, sig_rows: list, sig_names: tuple, wall: float,
