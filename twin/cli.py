@@ -1,10 +1,12 @@
 """The ``a-axis`` command line (docs/formats.md).
 
 Exit status: 0 done; 2 bad input (nothing run, one line ``error: <file>: <where>: <why>``);
-3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed; 6 the
-controller failed while running (raised, or returned something that is not a torque: one line
-``controller failed: controller <Class> failed at t = <s>: <error>``, outputs up to it
-written); 1 the outputs could not be written (one line ``error: <file>: <why>``).
+3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed; 5 the run
+was stopped by SIGINT (Ctrl-C) or SIGTERM (outputs written up to the last finished control
+period, status "interrupted"); 6 the controller failed while running (raised, or returned
+something that is not a torque: one line ``controller failed: controller <Class> failed at
+t = <s>: <error>``, outputs up to it written); 1 the outputs could not be written (one line
+``error: <file>: <why>``).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import math
 import os
 import sys
 import tempfile
@@ -22,6 +25,7 @@ from pathlib import Path
 from twin.errors import ScenarioError
 
 EXIT_OK, EXIT_WRITE, EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_EXPECT = 0, 1, 2, 3, 4
+EXIT_INTERRUPTED = 5  # SIGINT/SIGTERM ended the run (outputs up to the last period written)
 EXIT_CONTROLLER = 6   # the controller raised or returned a non-number (outputs up to it written)
 
 
@@ -109,8 +113,15 @@ def cmd_run(args) -> int:
         return _fail(checked)
     for w in caught:
         warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-    sc, prep, out, rrd, writing_rrd = checked
-    result = run(prep, progress=_tty_progress(sc.name, sc.sim.duration))
+    sc, prep, out, rrd, writing_rrd, sinks = checked
+    progress = _tty_progress(sc.name, sc.sim.duration)
+    if sinks.live or args.realtime is not None:
+        from twin import live
+        return live.cli_run(sc, prep, out, rrd, writing_rrd, sinks, args.realtime, progress,
+                            _write_outputs)
+    from twin.live import stopping
+    with stopping() as stop:      # SIGINT/SIGTERM end the run after the current period
+        result = run(prep, progress=progress, observer=stop)
     return _write_outputs(sc, result, out, rrd, writing_rrd)
 
 
@@ -152,6 +163,7 @@ def _check_run(args):
             check_writable(out / name, "--out", src)
         rrd = Path(args.rrd) if args.rrd is not None else None
         writing_rrd = None
+        sinks = _sinks(args, rrd, src)
         if rrd is not None:
             check_writable(rrd, "--rrd", src)
             if rrd.exists() and not rrd.is_file():   # a device or a pipe: never replaced
@@ -163,14 +175,32 @@ def _check_run(args):
                                     src) from None
     except ScenarioError as e:
         return e
-    return sc, prep, out, rrd, writing_rrd
+    return sc, prep, out, rrd, writing_rrd, sinks
 
 
-def _write_outputs(sc, result, out, rrd, writing_rrd) -> int:
+def _sinks(args, rrd, src):
+    """The live options of ``a-axis run``, checked (twin.live.Sinks); ScenarioError if bad."""
+    from twin.live import Sinks
+    rt = args.realtime
+    if rt is not None and not (math.isfinite(rt) and rt > 0):
+        raise ScenarioError("--realtime", f"must be a positive factor (simulated s per wall "
+                                          f"s), got {rt:g}", src)
+    url = args.connect
+    if url is not None and not (url.startswith(("rerun://", "rerun+http://", "rerun+https://"))
+                                and url.rstrip("/").endswith("/proxy")):
+        raise ScenarioError("--connect", f"expected rerun+http://HOST:PORT/proxy (or rerun://, "
+                                         f"rerun+https://), got {url!r}", src)
+    if args.serve is not None and not 0 < args.serve < 65536:
+        raise ScenarioError("--serve", f"port must be 1-65535, got {args.serve}", src)
+    return Sinks(spawn=bool(args.spawn), connect=url, serve=args.serve, rrd=rrd)
+
+
+def _write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None) -> int:
     from twin import metrics as metrics_mod
     from twin.io import write_run
 
     met = metrics_mod.compute(result)
+    met.update(extra_metrics or {})
     try:
         # the recording first: rerun encodes it in its own thread while the other outputs
         # are written (the block), then it is closed and renamed into place
@@ -181,6 +211,9 @@ def _write_outputs(sc, result, out, rrd, writing_rrd) -> int:
               file=sys.stderr)
         return EXIT_WRITE
     _print_summary(result, met, out, rrd)
+    if result.status == "interrupted":
+        print(f"interrupted: {result.message}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if result.status == "controller_failed":
         print(f"controller failed: {_one_line(result.message)}", file=sys.stderr)
         return EXIT_CONTROLLER
@@ -256,6 +289,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--controller", metavar="MODULE:CLASS",
                    help="use your own controller class instead of [controller].kind; it is "
                         "built as CLASS(nominal=..., dt=..., **[controller] parameters)")
+    lv = r.add_argument_group("live runs (Rerun) and real time")
+    lv.add_argument("--spawn", action="store_true",
+                    help="start a Rerun viewer and stream the run to it while it goes")
+    lv.add_argument("--connect", nargs="?", const="rerun+http://127.0.0.1:9876/proxy",
+                    metavar="URL", help="stream to a running Rerun viewer or server "
+                    "(default rerun+http://127.0.0.1:9876/proxy)")
+    lv.add_argument("--serve", nargs="?", const=9876, type=int, metavar="PORT",
+                    help="host a Rerun gRPC server viewers connect to (default port 9876; "
+                         "after the run it keeps serving until Ctrl-C)")
+    lv.add_argument("--realtime", nargs="?", const=1.0, type=float, metavar="FACTOR",
+                    help="pace simulated time to the wall clock (1 real time, 0.5 half "
+                         "speed); metrics.json reports the lateness")
     r.set_defaults(func=cmd_run)
 
     rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")

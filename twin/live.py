@@ -19,6 +19,10 @@ state at the end, the last input repeated) is sent from the Result when the run 
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,7 +88,7 @@ def open_recording(sinks: Sinks, blueprint, recording_id=None):
 class LiveRun:
     """The observer of one live run (see the module docstring): ``rec`` the RecordingStream
     (or None: pacing only), ``pacer`` a ``twin.realtime.Pacer`` (or None), ``rrd`` the
-    RrdFile the stream also fills (pumped after every batch, so its bytes are not held)."""
+    RrdFile the stream also fills (finished by the caller)."""
 
     def __init__(self, prep, rec=None, pacer=None, rrd=None, batch_s: float = BATCH_S):
         self.prep, self.rec, self.pacer, self.rrd = prep, rec, pacer, rrd
@@ -92,12 +96,12 @@ class LiveRun:
         self.stop_requested = False
         self.recorder = None
         if rec is not None:
-            from twin.recording import Recorder, plots
+            from twin.recording import Recorder
             ctrl = prep.controller
             names = tuple(getattr(ctrl, "signals", ()) or ())
             units = dict(zip(names, getattr(ctrl, "units", ()) or ()))
             self.sig_names = names
-            self.ctrl_plots = plots(names, units, True)
+            self.ctrl_plots = plots_of(prep)
             der = prep.plant.derived
             self.recorder = Recorder(rec, prep.plant.full_model, der.i_b, der.i_wg,
                                      self.ctrl_plots, units)
@@ -105,10 +109,6 @@ class LiveRun:
         self._reset_batch()
         self.last_send = None
         self.started = False
-
-    def layout(self):
-        from twin.recording import layout
-        return layout(self.ctrl_plots)
 
     def _reset_batch(self):
         self.rows, self.tc, self.thm, self.cmd, self.sig = [], [], [], [], []
@@ -157,8 +157,6 @@ class LiveRun:
             values.update({nm: S[:, j] for j, nm in enumerate(self.sig_names)})
         self.recorder.control(np.asarray(self.tc), values)
         self._reset_batch()
-        if self.rrd is not None:
-            self.rrd.pump()
 
     def _derive(self, cols: dict) -> None:
         """The reference, load torque and mesh loss of the rows, as the Result has them."""
@@ -184,5 +182,164 @@ class LiveRun:
                     ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas",
                      "tau_m", "mode", "tau_load", "p_loss")}
             self.recorder.plant(last)
-        if self.rrd is not None:
-            self.rrd.pump()
+
+
+# --------------------------------------------------------------------------- stopping
+
+class Stop:
+    """An observer that only asks the run to stop once ``request`` has been called (by the
+    SIGINT/SIGTERM handler): what a plain run gets."""
+
+    def __init__(self):
+        self.requested = False
+
+    def request(self, *_):
+        self.requested = True
+
+    def __call__(self, twin, obs, tau, sig) -> bool:
+        return self.requested
+
+
+@contextlib.contextmanager
+def stopping(request=None):
+    """SIGINT and SIGTERM ask the run to stop after its current control period (instead of
+    killing it) while the block runs: ``request`` is called (default: a new ``Stop``'s,
+    which is yielded). Outside the main thread signals cannot be caught: nothing changes."""
+    stop = Stop() if request is None else None
+    handler = stop.request if stop is not None else request
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, handler)
+    try:
+        yield stop
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+# --------------------------------------------------------------------------- the command
+
+def _serve_until_stopped(uri: str) -> None:
+    """Keep the run's own server up (viewers may still connect) until SIGINT or SIGTERM."""
+    print(f"still serving the run at {uri}: Ctrl-C to stop", file=sys.stderr, flush=True)
+    done = threading.Event()
+    with stopping(lambda *_: done.set()):
+        while not done.wait(0.2):
+            pass
+
+
+@contextlib.contextmanager
+def _closing(rrd, rec, before=None):
+    """``writing_rrd``'s contract for a file filled while the run went: finished and renamed
+    on leaving the block (after ``before()``), removed if the block fails."""
+    try:
+        yield rrd.path
+        if before is not None:
+            before()
+    except BaseException:
+        rrd.discard()
+        rec.disconnect()
+        raise
+    rrd.close(rec)
+
+
+def plots_of(prep):
+    """The controller's plots (``twin.recording.plots``) of a prepared run."""
+    from twin.recording import plots
+    ctrl = prep.controller
+    names = tuple(getattr(ctrl, "signals", ()) or ())
+    units = dict(zip(names, getattr(ctrl, "units", ()) or ()))
+    return plots(names, units, True)
+
+
+def cli_run(sc, prep, out, rrd, writing_rrd, sinks: Sinks, realtime, progress,
+            write_outputs) -> int:
+    """``a-axis run`` with live sinks and/or ``--realtime``: the run streamed and paced, its
+    outputs written by ``write_outputs`` (the CLI's), with the lateness in metrics.json."""
+    from twin.realtime import Pacer
+    from twin.runner import run
+
+    pacer = Pacer(realtime) if realtime is not None else None
+    rec = rrd_file = uri = None
+    if sinks.live:
+        from twin.recording import blueprint, layout
+        try:
+            rec, rrd_file, uri = open_recording(sinks, blueprint(layout(plots_of(prep))))
+        except (RuntimeError, ValueError, OSError) as e:   # e.g. the port is taken
+            what = "--serve" if sinks.serve is not None else (
+                "--spawn" if sinks.spawn else "--connect")
+            print(f"error: {what}: cannot stream ({' '.join(str(e).split())})",
+                  file=sys.stderr)
+            return 2
+        if uri:
+            print(f"serving the run at {uri}", file=sys.stderr, flush=True)
+    observer = LiveRun(prep, rec, pacer, rrd_file)
+    if pacer is not None:
+        print(f"{sc.name}: running at {pacer.factor:g} × real time "
+              f"({sc.sim.duration:g} s simulated); Ctrl-C stops it", file=sys.stderr,
+              flush=True)
+    with stopping(observer.stop):
+        result = run(prep, progress=progress, observer=observer)
+    observer.finish(result)
+    extra = pacer.metrics() if pacer is not None else {}
+    serve = (lambda: _serve_until_stopped(uri)) if uri and not observer.stop_requested \
+        else None
+    if rrd_file is not None:   # finished once the other outputs are written (and served)
+        return write_outputs(sc, result, out, rrd,
+                             lambda r, p: _closing(rrd_file, rec, serve), extra)
+    code = write_outputs(sc, result, out, rrd, writing_rrd, extra)
+    if rec is not None:
+        from twin.recording import FLUSH_TIMEOUT_S, _disconnect
+        with contextlib.suppress(Exception):   # an unreachable viewer: nothing to do
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        if serve is not None:
+            serve()
+        _disconnect(rec, FLUSH_TIMEOUT_S)
+    return code
+
+
+def live_run(scenario, controller=None, *, spawn: bool = False, connect: str | None = None,
+             serve: int | None = None, rrd=None, realtime: float | None = None,
+             recording_id=None):
+    """Run a scenario (a Scenario, a dict or a path) streamed live and/or paced, from Python:
+    ``spawn`` a viewer, ``connect`` to a viewer or server (``True``: rerun's local address),
+    ``serve`` a gRPC server on this port (it stops when the run ends), ``rrd`` also write
+    the stream to this file; ``realtime`` the pacing factor. SIGINT/SIGTERM (in the main
+    thread) end it after the current control period (status "interrupted").
+
+    Returns (Result, lateness metrics of the pacing or None).
+    """
+    from twin.realtime import Pacer
+    from twin.recording import blueprint, layout
+    from twin.runner import prepare, run
+
+    prep = prepare(scenario, controller)
+    sinks = Sinks(spawn=spawn, connect=DEFAULT_URL if connect is True else connect,
+                  serve=serve, rrd=Path(rrd) if rrd is not None else None)
+    pacer = Pacer(realtime) if realtime is not None else None
+    rec = rrd_file = None
+    if sinks.live:
+        rec, rrd_file, _ = open_recording(sinks, blueprint(layout(plots_of(prep))),
+                                          recording_id)
+    observer = LiveRun(prep, rec, pacer, rrd_file)
+    try:
+        with stopping(observer.stop):
+            result = run(prep, observer=observer)
+        observer.finish(result)
+    except BaseException:
+        if rrd_file is not None:
+            rrd_file.discard()
+        raise
+    if rec is not None:
+        if rrd_file is not None:
+            rrd_file.close(rec)
+        else:
+            from twin.recording import FLUSH_TIMEOUT_S, _disconnect
+            with contextlib.suppress(Exception):
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            _disconnect(rec, FLUSH_TIMEOUT_S)
+    elif sinks.rrd is not None:
+        from twin.recording import write_rrd
+        write_rrd(result, sinks.rrd, recording_id=recording_id)
+    return result, (pacer.metrics() if pacer is not None else None)

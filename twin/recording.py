@@ -43,7 +43,7 @@ entity and batch; the static content (scene, view coordinates, series styles) wi
 ``log(..., static=True)``; the default layout as an ``rerun.blueprint.Blueprint``.
 
 The file: rerun encodes the stream into a ``BinaryStream`` and this module writes its bytes
-(``RrdFile``), to a temporary name beside the target, renamed into place once complete, so
+(``RrdFile``) to a temporary name beside the target, renamed into place once complete, so
 that a write error (a full disk, a file size limit) is an ordinary OSError raised here, at
 once, and never leaves a partial file; a target that exists and is not a regular file (a
 device, a directory) is refused and left alone.
@@ -614,38 +614,41 @@ def check_target(path: Path) -> None:
 
 
 class RrdFile:
-    """An .rrd file filled from a ``rerun.BinaryStream``: the bytes go to a temporary file
-    beside ``path`` (``pump`` appends what the encoder has produced so far; rows are not held
-    in memory), ``close`` flushes the stream (at most ``FLUSH_TIMEOUT_S``), disconnects the
-    recording (the footer), fsyncs and renames into place; ``discard`` removes it. Any write
-    error is an OSError from here; the temporary file is then gone, ``path`` untouched."""
+    """An .rrd file filled from a ``rerun.BinaryStream``: ``close`` flushes the recording,
+    disconnects it (the footer), writes the stream's bytes to a temporary file beside
+    ``path``, fsyncs and renames it into place; ``discard`` drops it. Any write error is an
+    OSError from here; the temporary file is then gone, ``path`` untouched.
+
+    The bytes are read from the stream once, at the end: rerun's binary sink writes the
+    footer's chunk offsets relative to what is still unread, so a file read in pieces while
+    chunks are still coming gets a corrupt footer (seen with rerun-sdk 0.41). Until then
+    rerun holds the encoded stream in memory (~0.07 MB per simulated second here)."""
 
     def __init__(self, path, stream: rr.BinaryStream):
         self.path = Path(path)
         check_target(self.path)
+        self.stream = stream
+        self.tmp = self.f = None
+
+    def _open(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp",
                                    dir=self.path.parent)
-        self.tmp, self.f, self.stream = Path(tmp), os.fdopen(fd, "wb"), stream
-
-    def pump(self) -> None:
-        """Append what the encoder has produced so far (does not wait for it)."""
-        data = self.stream.read(flush=False)
-        if data:
-            self.f.write(data)
+        self.tmp, self.f = Path(tmp), os.fdopen(fd, "wb")
 
     def close(self, rec: rr.RecordingStream) -> Path:
-        """Finish the file (everything sent to ``rec`` so far, the footer) and rename it."""
+        """Finish the file (everything sent to ``rec`` so far, the footer) and rename it.
+        ``rec`` is flushed (a failing other sink, e.g. an unreachable viewer, does not cost
+        the file) and disconnected, each waited for at most ``FLUSH_TIMEOUT_S``."""
         try:
-            try:
-                data = self.stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S)
-            except Exception as e:   # rerun raises RuntimeError on a timeout
-                raise OSError(errno.ETIMEDOUT, f"recording not flushed: {e}",
-                              str(self.path)) from None
-            if data:
-                self.f.write(data)
-            rec.disconnect()              # ends the stream: the footer
+            with contextlib.suppress(Exception):   # rerun: RuntimeError (timeout, gRPC)
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            if not _disconnect(rec, FLUSH_TIMEOUT_S):      # ends the stream: the footer
+                raise OSError(errno.ETIMEDOUT, "the recording was not finished within "
+                              f"{FLUSH_TIMEOUT_S:g} s", str(self.path))
             data = self.stream.read(flush=False)
+            check_target(self.path)
+            self._open()
             if data:
                 self.f.write(data)
             self.f.flush()
@@ -660,10 +663,22 @@ class RrdFile:
         return self.path
 
     def discard(self) -> None:
-        with contextlib.suppress(OSError):
-            self.f.close()
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.tmp)
+        if self.f is not None:
+            with contextlib.suppress(OSError):
+                self.f.close()
+        if self.tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.tmp)
+
+
+def _disconnect(rec: rr.RecordingStream, timeout: float) -> bool:
+    """``rec.disconnect()`` (flushes and closes every sink), waited for at most ``timeout``
+    s (in a thread of its own: rerun's disconnect has no timeout); whether it finished."""
+    import threading
+    th = threading.Thread(target=rec.disconnect, name="rerun-disconnect", daemon=True)
+    th.start()
+    th.join(timeout)
+    return not th.is_alive()
 
 
 def new_recording(recording_id=None) -> rr.RecordingStream:

@@ -1,0 +1,263 @@
+"""Live runs: a run streamed to rerun's own server holds the same numbers as its file and its
+timeseries.csv; --realtime paces a run to the wall clock and reports its lateness; SIGINT ends
+a run cleanly (outputs complete up to the last control period, status "interrupted", exit 5).
+
+These start processes (rerun's server, ``python -m twin.cli``) on the loopback interface
+only. The pacing test checks a behaviour (a 2 s real-time run takes about 2 s of wall time),
+with a wide margin; speed itself is measured by ``a-axis bench``."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rerun")
+# rerun's server saves what it receives without a footer (a file it never closes cleanly)
+pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")
+
+try:
+    from tests.test_recording import Recording, _csv_column
+except ImportError:  # run from inside tests/
+    from test_recording import Recording, _csv_column
+
+from twin import recording  # noqa: E402
+
+# entity -> the Result attributes of its columns (the layout docs/recording.md describes)
+PLANT_SERIES_ATTRS = {path: [a for a, _, _ in series]
+                      for path, _, series in recording.PLANT_SERIES}
+
+ROOT = Path(__file__).resolve().parents[1]
+SINE_FSMC = ROOT / "scenarios" / "paper" / "sine_fsmc.toml"
+RERUN = str(Path(sys.executable).with_name("rerun"))
+SETTLE = ("--set", "metrics.settle_time=0.1")    # short runs: the error window in them
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RERUN_ANALYTICS": "0", "MPLBACKEND": "Agg"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cli(*args):
+    return [sys.executable, "-m", "twin.cli", *map(str, args)]
+
+
+def _wait_listening(port: int, proc, timeout: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"rerun exited with {proc.returncode}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"rerun's server did not listen on port {port}")
+
+
+@pytest.fixture
+def rerun_server(tmp_path):
+    """rerun's own headless server, saving what it receives; stopped with SIGINT (it
+    ignores SIGTERM)."""
+    port = _free_port()
+    saved = tmp_path / "live.rrd"
+    proc = subprocess.Popen([RERUN, "--bind", "127.0.0.1", "--port", str(port), "--save",
+                             str(saved)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, env=ENV)
+    try:
+        _wait_listening(port, proc)
+        yield f"rerun+http://127.0.0.1:{port}/proxy", saved, proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _stop(proc) -> None:
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=30)
+
+
+def _same_series(a: Recording, b: Recording, exact: bool = True) -> None:
+    """Every time-varying column of every entity of ``a`` equals ``b``'s (times and values)."""
+    ents = sorted(e for e in a.chunks if e.startswith(("signals/", "controller/", "world/")))
+    assert ents == sorted(e for e in b.chunks if e.startswith(("signals/", "controller/",
+                                                               "world/")))
+    n = 0
+    for e in ents:
+        comps = ["Scalars:scalars"] if not e.startswith("world/") else [
+            "Transform3D:translation", "Transform3D:quaternion"]
+        for c in comps:
+            if not [ch for ch in a.chunks[e] if not ch.is_static]:
+                continue          # world/frame: no transform
+            ta, va = a.temporal(e, c)
+            tb, vb = b.temporal(e, c)
+            np.testing.assert_array_equal(ta, tb)
+            np.testing.assert_array_equal(va, vb)
+            n += 1
+    assert n >= 5 + 3 + 3 * 2      # plant, FSMC's controller plots, the moving groups
+
+
+def test_a_streamed_run_reaches_rerun_with_the_numbers_of_its_file_and_csv(
+        rerun_server, tmp_path):
+    url, saved, server = rerun_server
+    out, rrd = tmp_path / "out", tmp_path / "file.rrd"
+    proc = subprocess.run(_cli("run", SINE_FSMC, "--set", "sim.duration=3", "--out", out,
+                               "--connect", url, "--rrd", rrd),
+                          capture_output=True, text=True, timeout=300, env=ENV, cwd=tmp_path)
+    assert proc.returncode in (0, 4), proc.stderr      # [expect] is for the full 10 s
+    _stop(server)
+    live, file = Recording(saved), Recording(rrd)
+    _same_series(live, file)
+    # and both hold the run's own numbers, as timeseries.csv has them
+    csv = out / "timeseries.csv"
+    t_csv = _csv_column(csv, "t")
+    for path, attrs in PLANT_SERIES_ATTRS.items():
+        t, v = live.temporal(path, "Scalars:scalars")
+        np.testing.assert_array_equal(t, np.rint(t_csv * 1e9).astype(np.int64))
+        for k, attr in enumerate(attrs):
+            if attr == "error":
+                want = _csv_column(csv, "theta") - _csv_column(csv, "theta_ref")
+                np.testing.assert_allclose(v[:, k], want, rtol=0, atol=1e-12)
+            elif attr == "mode":
+                modes = {"stuck": 0, "fwd": 1, "back": 2}
+                import csv as csv_mod
+                with open(csv, newline="") as f:
+                    want = [modes[r["mode"]] for r in csv_mod.DictReader(f)]
+                np.testing.assert_array_equal(v[:, k], want)
+            else:
+                np.testing.assert_array_equal(v[:, k], _csv_column(csv, attr))
+    assert len(t_csv) == 601
+    # controller signals at the control instants: the csv holds them held over each period
+    t, v = live.temporal("controller/estimates", "Scalars:scalars")
+    rows = np.searchsorted(np.rint(t_csv * 1e9).astype(np.int64), t)
+    np.testing.assert_array_equal(v[:, 0], _csv_column(csv, "ctrl_s")[rows])
+    # the live stream came with the default layout (a blueprint) and the scene
+    assert live.static("world/a_axis")
+    assert len(live.reader.blueprints()) >= 1
+
+
+def test_a_streamed_run_without_a_file_and_the_python_api(rerun_server, tmp_path):
+    """``twin.live.live_run`` from Python: the stream holds the Result's rows exactly."""
+    from twin.live import live_run
+    url, saved, server = rerun_server
+    result, lateness = live_run(_scenario(1.0), connect=url)
+    assert lateness is None and result.status == "ok"
+    _stop(server)
+    live = Recording(saved)
+    t, v = live.temporal("signals/position", "Scalars:scalars")
+    np.testing.assert_array_equal(t, np.rint(result.t * 1e9).astype(np.int64))
+    np.testing.assert_array_equal(v, np.column_stack([result.theta, result.theta_ref,
+                                                      result.theta_meas]))
+    t, v = live.temporal("signals/mesh", "Scalars:scalars")
+    np.testing.assert_array_equal(v, np.column_stack([result.p_loss, result.mode]))
+    t, v = live.temporal("signals/torque", "Scalars:scalars")
+    np.testing.assert_array_equal(v, np.column_stack([result.tau_m, result.tau_load]))
+    t, v = live.temporal("controller/output", "Scalars:scalars")
+    np.testing.assert_array_equal(v[:, 0], result.tau_cmd)
+    np.testing.assert_array_equal(v[:, 1], result.signals["u"])
+    np.testing.assert_array_equal(t, np.rint(result.t_control * 1e9).astype(np.int64))
+
+
+def _scenario(duration):
+    from twin.scenario import load_scenario
+    return load_scenario(SINE_FSMC, {"sim.duration": duration,
+                                     "metrics.settle_time": duration / 4})
+
+
+def test_a_real_time_run_takes_its_simulated_time_and_reports_lateness(tmp_path):
+    out = tmp_path / "out"
+    t0 = time.perf_counter()
+    proc = subprocess.run(_cli("run", SINE_FSMC, "--set", "sim.duration=2", *SETTLE,
+                               "--out", out, "--realtime", "1"),
+                          capture_output=True, text=True, timeout=300, env=ENV)
+    wall = time.perf_counter() - t0
+    assert proc.returncode in (0, 4), proc.stderr
+    met = json.loads((out / "metrics.json").read_text())
+    # the run itself (the loop) took 2 s of wall time, within 15 %; the process longer
+    assert 1.7 <= met["wall_time_s"] <= 2.3, met["wall_time_s"]
+    assert wall >= 2.0
+    assert met["realtime_factor_target"] == 1.0
+    assert 0.95 <= met["realtime_factor_achieved"] <= 1.05
+    assert met["paced_periods"] == 2.0 / _scenario(2.0).sim.dt_control
+    assert 0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
+    assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= met["paced_periods"]
+
+
+def test_half_speed_takes_twice_as_long(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run(_cli("run", SINE_FSMC, "--set", "sim.duration=0.5", *SETTLE,
+                               "--out", out, "--realtime", "0.5"),
+                          capture_output=True, text=True, timeout=300, env=ENV)
+    assert proc.returncode in (0, 4), proc.stderr
+    met = json.loads((out / "metrics.json").read_text())
+    assert 0.85 <= met["wall_time_s"] <= 1.15, met["wall_time_s"]
+    assert 0.45 <= met["realtime_factor_achieved"] <= 0.55
+
+
+def test_sigint_ends_a_run_cleanly_with_complete_outputs(tmp_path):
+    out, rrd = tmp_path / "out", tmp_path / "run.rrd"
+    proc = subprocess.Popen(_cli("run", SINE_FSMC, "--out", out, "--realtime", "1", "--rrd",
+                                 rrd), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=ENV)
+    line = proc.stderr.readline()             # the run has started (handlers installed)
+    assert "Ctrl-C stops it" in line, line
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 5, stderr
+    assert "interrupted" in stderr
+    met = json.loads((out / "metrics.json").read_text())
+    assert met["status"] == "interrupted"
+    t = _csv_column(out / "timeseries.csv", "t")
+    assert 0.5 <= t[-1] <= 5.0           # stopped about 1 s in, long before the 10 s end
+    dt = _scenario(1.0).sim
+    n_sub = dt.n_sub
+    assert (len(t) - 1) % n_sub == 0     # whole control periods
+    np.testing.assert_allclose(np.diff(t), dt.dt_physics, rtol=1e-9)
+    theta = _csv_column(out / "timeseries.csv", "theta")
+    assert np.isfinite(theta).all()
+    got = Recording(rrd)
+    tr, v = got.temporal("signals/position", "Scalars:scalars")
+    np.testing.assert_array_equal(tr, np.rint(t * 1e9).astype(np.int64))
+    np.testing.assert_array_equal(v[:, 0], theta)
+    assert 0 < met["paced_periods"] == (len(t) - 1) // n_sub
+
+
+def test_bad_live_options_exit_2_before_running(tmp_path, capsys):
+    from twin import cli
+    for opts, what in ((["--realtime", "0"], "--realtime"),
+                       (["--realtime", "-1"], "--realtime"),
+                       (["--realtime", "nan"], "--realtime"),
+                       (["--connect", "http://127.0.0.1:1/"], "--connect"),
+                       (["--serve", "70000"], "--serve")):
+        out = tmp_path / "out"
+        assert cli.main(["run", str(SINE_FSMC), "--out", str(out), *opts]) == 2, opts
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and what in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()
+
+
+def test_a_plain_run_has_no_logging_observer(monkeypatch, tmp_path):
+    """Without live sinks or pacing the run gets only the stop check: no rows are kept,
+    nothing is sent (LiveRun is never built)."""
+    from twin import cli, live
+    built = []
+    monkeypatch.setattr(live.LiveRun, "__init__",
+                        lambda self, *a, **k: built.append(1) or None)
+    code = cli.main(["run", str(SINE_FSMC), "--set", "sim.duration=0.5", *SETTLE, "--out",
+                     str(tmp_path / "o")])
+    assert code in (0, 4) and not built
