@@ -16,6 +16,10 @@
   best wall time against the run's (``runner.run``) and against ``runner.simulate`` (compile
   + run); and from the command line, the median wall time of ``a-axis run`` of that scenario
   with and without ``--rrd`` (fresh processes, interleaved: start-up and imports included).
+- streaming (``twin.live``): that run streamed to rerun's own server (started here, loopback)
+  and also to an .rrd, best wall time (run, batches, final flush) against the plain run.
+- real time: a ``--realtime 1`` run of that scenario (10 s; 2 s with --quick): lateness of
+  its control periods (max, p99), overruns, the factor achieved.
 - sweep throughput (runs per wall s) of a small sweep of short runs on a LocalCluster with 1
   worker and with one per core, cluster start-up excluded (reported apart); skipped in --quick.
 """
@@ -186,6 +190,98 @@ def recording(reps: int, cli_reps: int) -> dict:
     return out
 
 
+def _rerun_server(port: int, save: Path):
+    """rerun's own headless gRPC server on the loopback interface, saving what it gets."""
+    import socket
+    import subprocess
+    proc = subprocess.Popen([str(Path(sys.executable).with_name("rerun")), "--bind",
+                             "127.0.0.1", "--port", str(port), "--save", str(save)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "RERUN_ANALYTICS": "0"})
+    t_end = time.monotonic() + 30
+    while time.monotonic() < t_end and proc.poll() is None:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return proc
+        time.sleep(0.05)
+    proc.kill()
+    raise RuntimeError("rerun's server did not start")
+
+
+def streaming(reps: int) -> dict:
+    """The 10 s run streamed live to rerun's own server (another process on this machine),
+    in this process: the run's wall time with the streaming observer (rows kept per control
+    period, sent in batches) and the final flush, against the plain run; also with --rrd."""
+    import signal
+    import socket
+
+    from twin.live import LiveRun, Sinks, open_recording, plots_of
+    from twin.recording import FLUSH_TIMEOUT_S, _disconnect, blueprint, layout
+    from twin.runner import prepare, run
+    from twin.scenario import load_scenario
+
+    prep = prepare(load_scenario(FSMC_SINE))
+    bp = blueprint(layout(plots_of(prep)))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="a-axis-bench-") as tmp:
+        server = _rerun_server(port, Path(tmp, "live.rrd"))
+        try:
+            url = f"rerun+http://127.0.0.1:{port}/proxy"
+
+            def streamed(rrd=None):
+                rec, rrd_file, _ = open_recording(Sinks(connect=url, rrd=rrd), bp)
+                obs = LiveRun(prep, rec, None, rrd_file)
+                t = time.perf_counter()
+                result = run(prep, observer=obs)
+                obs.finish(result)
+                rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                wall = time.perf_counter() - t
+                if rrd_file is not None:
+                    t = time.perf_counter()
+                    rrd_file.close(rec)
+                    wall += time.perf_counter() - t
+                else:
+                    _disconnect(rec, FLUSH_TIMEOUT_S)
+                return wall
+
+            streamed()                                  # warm-up
+            plain = _best(lambda: run(prep), reps)
+            live = min(streamed() for _ in range(reps))
+            live_rrd = min(streamed(Path(tmp, "run.rrd")) for _ in range(reps))
+        finally:
+            server.send_signal(signal.SIGINT)          # it ignores SIGTERM
+            try:
+                server.wait(timeout=30)
+            except Exception:
+                server.kill()
+    out.update(streaming_run_wall_time_s=live, streaming_rrd_run_wall_time_s=live_rrd,
+               streaming_plain_run_wall_time_s=plain, streaming_added_s=live - plain,
+               streaming_rrd_added_s=live_rrd - plain)
+    return out
+
+
+def realtime(duration: float) -> dict:
+    """A --realtime 1 run of the FSMC sine of ``duration`` s (this process): the lateness of
+    its control periods (max, p99), overruns and the factor achieved."""
+    from twin.live import LiveRun
+    from twin.realtime import Pacer
+    from twin.runner import prepare, run
+    from twin.scenario import load_scenario
+
+    prep = prepare(load_scenario(FSMC_SINE, {"sim.duration": duration,
+                                             "metrics.settle_time": min(2.0, duration / 4)}))
+    pacer = Pacer(1.0)
+    run(prep, observer=LiveRun(prep, None, pacer))
+    m = pacer.metrics()
+    return {"realtime_duration_s": duration, "realtime_lateness_max_s": m["lateness_max_s"],
+            "realtime_lateness_p99_s": m["lateness_p99_s"], "realtime_overruns": m["overruns"],
+            "realtime_periods": m["paced_periods"],
+            "realtime_factor_achieved": m["realtime_factor_achieved"]}
+
+
 def sweep_throughput(workers_all: int) -> dict:
     from twin.scenario import read_toml, to_toml
     from twin.sweep import dask_client, execute, load_sweep
@@ -227,6 +323,8 @@ def measure(quick: bool = False) -> dict:
     res.update(open_loop(reps))
     res.update(per_controller(reps))
     res.update(recording(reps, 2 if quick else 7))
+    res.update(streaming(reps))
+    res.update(realtime(2.0 if quick else 10.0))
     if quick:
         res.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None)
     else:
@@ -267,6 +365,18 @@ def report(r: dict) -> str:
           f"  a-axis run, --rrd      {r['cli_recording_overhead']:+10.1%} wall time "
           f"({r['cli_run_wall_time_s']:.2f} s -> {r['cli_run_rrd_wall_time_s']:.2f} s, "
           f"median of {r['cli_repetitions']}, fresh processes)"]
+    L += ["streaming the closed-loop run live (to rerun's own server, loopback, this process):",
+          f"  run, streamed          {r['streaming_run_wall_time_s'] * 1e3:10.1f} ms "
+          f"(plain run {r['streaming_plain_run_wall_time_s'] * 1e3:.1f} ms, "
+          f"+{r['streaming_added_s'] * 1e3:.1f} ms)",
+          f"  streamed + .rrd        {r['streaming_rrd_run_wall_time_s'] * 1e3:10.1f} ms "
+          f"(+{r['streaming_rrd_added_s'] * 1e3:.1f} ms)",
+          f"real time (--realtime 1, {r['realtime_duration_s']:g} s run, "
+          f"{r['realtime_periods']} control periods):",
+          f"  lateness p99           {r['realtime_lateness_p99_s'] * 1e3:10.2f} ms "
+          f"(max {r['realtime_lateness_max_s'] * 1e3:.2f} ms, "
+          f"{r['realtime_overruns']} overruns)",
+          f"  factor achieved        {r['realtime_factor_achieved']:10.4f} simulated s / wall s"]
     if r.get("sweep_runs_per_second_1_worker") is None:
         L.append("sweep throughput: skipped (--quick)")
     else:
