@@ -261,3 +261,48 @@ def test_a_plain_run_has_no_logging_observer(monkeypatch, tmp_path):
     code = cli.main(["run", str(SINE_FSMC), "--set", "sim.duration=0.5", *SETTLE, "--out",
                      str(tmp_path / "o")])
     assert code in (0, 4) and not built
+
+
+def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
+    """--serve: the run hosts its own server; once the run is over it keeps serving until
+    SIGINT, so a viewer connecting late (rerun's client, saving what it gets) receives the
+    whole run; the .rrd given too holds the same numbers; exit 0."""
+    port, client_port = _free_port(), _free_port()
+    out, rrd = tmp_path / "out", tmp_path / "run.rrd"
+    run = subprocess.Popen(_cli("run", SINE_FSMC, "--set", "sim.duration=2", *SETTLE,
+                                "--out", out, "--serve", port, "--rrd", rrd),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=ENV)
+    try:
+        lines = []
+        for line in run.stderr:
+            lines.append(line)
+            if "still serving" in line:
+                break
+        assert any(f"rerun+http://127.0.0.1:{port}/proxy" in ln for ln in lines), lines
+        assert (out / "timeseries.csv").exists() and not rrd.exists()   # served, unfinished
+        client = subprocess.Popen([RERUN, "--bind", "127.0.0.1", "--port", str(client_port),
+                                   f"rerun+http://127.0.0.1:{port}/proxy", "--save",
+                                   str(tmp_path / "late.rrd")], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL, env=ENV)
+        t_end = time.monotonic() + 60
+        want = 2 / _scenario(2.0).sim.dt_physics + 1
+        while time.monotonic() < t_end:          # until the late viewer has every row
+            time.sleep(0.5)
+            try:
+                got = Recording(tmp_path / "late.rrd")
+                if len(got.temporal("signals/position", "Scalars:scalars")[0]) == want:
+                    break
+            except Exception:   # not written yet
+                pass
+        _stop(client)
+    finally:
+        if run.poll() is None:
+            run.send_signal(signal.SIGINT)
+        _, err = run.communicate(timeout=60)
+    assert run.returncode in (0, 4), err
+    late = Recording(tmp_path / "late.rrd")
+    _same_series(late, Recording(rrd))
+    t = _csv_column(out / "timeseries.csv", "theta")
+    np.testing.assert_array_equal(late.temporal("signals/position", "Scalars:scalars")[1][:, 0],
+                                  t)

@@ -67,8 +67,8 @@ def open_recording(sinks: Sinks, blueprint, recording_id=None):
         if not (sinks.spawn and url == f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"):
             out.append(rr.GrpcSink(url))
     if sinks.serve is not None:
-        server = rr.GrpcServerSink(port=int(sinks.serve))
-        uri = server.uri
+        server = rr.GrpcServerSink(port=int(sinks.serve))     # every interface, as rerun's
+        uri = server.uri.replace("//0.0.0.0:", "//127.0.0.1:")   # (the address to give)
         out.append(server)
     rrd = None
     if sinks.rrd is not None:
