@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -37,9 +38,11 @@ PLANT_SERIES_ATTRS = {path: [a for a, _, _ in series]
 
 ROOT = Path(__file__).resolve().parents[1]
 SINE_FSMC = ROOT / "scenarios" / "paper" / "sine_fsmc.toml"
-RERUN = str(Path(sys.executable).with_name("rerun"))
+RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
 SETTLE = ("--set", "metrics.settle_time=0.1")    # short runs: the error window in them
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RERUN_ANALYTICS": "0", "MPLBACKEND": "Agg"}
+ENV = {**os.environ, "RERUN_ANALYTICS": "0", "MPLBACKEND": "Agg",
+       "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH"))
+                                     if p)}
 
 
 def _free_port() -> int:
