@@ -95,7 +95,7 @@ def test_wheel_carries_the_model_and_every_scenario_unchanged(installed):
             assert hashlib.sha256(z.read(inside)).hexdigest() == _sha(p), inside
         meta = z.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     assert "License-Expression: MIT" in meta
-    assert "Requires-Dist: pyarrow" in meta
+    assert "Requires-Dist: rerun-sdk" in meta
 
 
 def test_installed_twin_runs_from_an_empty_directory(installed, tmp_path):
