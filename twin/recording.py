@@ -77,8 +77,8 @@ SHAFTS = (("world/worm_shaft", "i_wg", ("worm", "big_pulley")),
                                              "small_pulley")))
 
 # entity, zero-order hold, and per series: Result attribute, series name (with unit), colour.
-# Series drawn alike and plotted together share one entity (one chunk instead of several:
-# every chunk costs far more to send and encode than its bytes); one entity, one plot.
+# Series drawn alike and plotted together share one entity (one multi-series Scalars column,
+# one send_columns call per batch); one entity, one plot.
 PLANT_SERIES = (
     ("signals/position", False, (("theta", "θ (rad)", (31, 119, 180)),
                                  ("theta_ref", "θ_ref = x_d (rad)", (255, 127, 14)),
