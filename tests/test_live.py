@@ -309,3 +309,34 @@ def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
     t = _csv_column(out / "timeseries.csv", "theta")
     np.testing.assert_array_equal(late.temporal("signals/position", "Scalars:scalars")[1][:, 0],
                                   t)
+
+
+def test_a_stop_request_ends_the_run_after_whole_control_periods():
+    """In process: SIGINT inside ``stopping()`` only sets the flag; the run ends after the
+    period in which the flag is seen, its Result holding exactly the periods done, the same
+    numbers as the same run left to go on (up to there), status interrupted."""
+    from twin.live import Stop, stopping
+    from twin.runner import prepare, run
+    sc = _scenario(1.0)
+    full = run(prepare(sc))
+    prep = prepare(sc)
+    stop = Stop()
+    periods = []
+
+    def observer(twin, obs, tau, sig):
+        periods.append(obs.t)
+        if len(periods) == 37:
+            os.kill(os.getpid(), signal.SIGINT)      # delivered to the handler, at once
+            assert stop.requested
+        return stop(twin, obs, tau, sig)
+
+    with stopping(stop.request):
+        result = run(prep, observer=observer)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # restored
+    assert result.status == "interrupted" and "stopped at t = " in result.message
+    n = 37 * sc.sim.n_sub
+    assert len(result.t) == n + 1 and len(result.t_control) == 37
+    np.testing.assert_array_equal(result.theta[:n], full.theta[:n])
+    np.testing.assert_array_equal(result.tau_cmd, full.tau_cmd[:37])
+    for name, v in result.signals.items():
+        np.testing.assert_array_equal(v, full.signals[name][:37])
