@@ -247,10 +247,18 @@ def streaming(reps: int) -> dict:
                     _disconnect(rec, FLUSH_TIMEOUT_S)
                 return wall
 
+            def plain_run():
+                t = time.perf_counter()
+                run(prep)
+                return time.perf_counter() - t
+
             streamed()                                  # warm-up
-            plain = _best(lambda: run(prep), reps)
-            live = min(streamed() for _ in range(reps))
-            live_rrd = min(streamed(Path(tmp, "run.rrd")) for _ in range(reps))
+            walls = {"plain": [], "live": [], "live_rrd": []}
+            for _ in range(reps):        # interleaved: the machine's speed drifts
+                walls["plain"].append(plain_run())
+                walls["live"].append(streamed())
+                walls["live_rrd"].append(streamed(Path(tmp, "run.rrd")))
+            plain, live, live_rrd = (min(walls[k]) for k in ("plain", "live", "live_rrd"))
         finally:
             server.send_signal(signal.SIGINT)          # it ignores SIGTERM
             try:
@@ -368,9 +376,9 @@ def report(r: dict) -> str:
     L += ["streaming the closed-loop run live (to rerun's own server, loopback, this process):",
           f"  run, streamed          {r['streaming_run_wall_time_s'] * 1e3:10.1f} ms "
           f"(plain run {r['streaming_plain_run_wall_time_s'] * 1e3:.1f} ms, "
-          f"+{r['streaming_added_s'] * 1e3:.1f} ms)",
+          f"{r['streaming_added_s'] * 1e3:+.1f} ms)",
           f"  streamed + .rrd        {r['streaming_rrd_run_wall_time_s'] * 1e3:10.1f} ms "
-          f"(+{r['streaming_rrd_added_s'] * 1e3:.1f} ms)",
+          f"({r['streaming_rrd_added_s'] * 1e3:+.1f} ms)",
           f"real time (--realtime 1, {r['realtime_duration_s']:g} s run, "
           f"{r['realtime_periods']} control periods):",
           f"  lateness p99           {r['realtime_lateness_p99_s'] * 1e3:10.2f} ms "
