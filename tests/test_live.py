@@ -252,6 +252,15 @@ def test_bad_live_options_exit_2_before_running(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("error: ") and what in err and len(err.strip().splitlines()) == 1
         assert not out.exists()
+    with socket.socket() as busy:          # a port taken: said before running
+        busy.bind(("0.0.0.0", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        out = tmp_path / "out"
+        assert cli.main(["run", str(SINE_FSMC), "--out", str(out), "--serve", str(port)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and "--serve" in err and str(port) in err
+        assert not out.exists()
 
 
 def test_a_plain_run_has_no_logging_observer(monkeypatch, tmp_path):

@@ -190,8 +190,13 @@ def _sinks(args, rrd, src):
                                 and url.rstrip("/").endswith("/proxy")):
         raise ScenarioError("--connect", f"expected rerun+http://HOST:PORT/proxy (or rerun://, "
                                          f"rerun+https://), got {url!r}", src)
-    if args.serve is not None and not 0 < args.serve < 65536:
-        raise ScenarioError("--serve", f"port must be 1-65535, got {args.serve}", src)
+    if args.serve is not None:
+        if not 0 < args.serve < 65536:
+            raise ScenarioError("--serve", f"port must be 1-65535, got {args.serve}", src)
+        from twin.live import port_in_use
+        busy = port_in_use(args.serve)
+        if busy:
+            raise ScenarioError("--serve", f"cannot listen on port {args.serve} ({busy})", src)
     return Sinks(spawn=bool(args.spawn), connect=url, serve=args.serve, rrd=rrd)
 
 

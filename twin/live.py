@@ -49,6 +49,19 @@ class Sinks:
         return bool(self.spawn or self.connect or self.serve is not None)
 
 
+def port_in_use(port: int) -> str | None:
+    """Why a gRPC server could not listen on ``port`` (every interface), or None if it can:
+    rerun's server sink does not report it (it only logs), so ``--serve`` asks first."""
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)   # as servers do: not
+        try:                                                       # fooled by TIME_WAIT
+            s.bind(("0.0.0.0", int(port)))
+        except OSError as e:
+            return e.strerror or str(e)
+    return None
+
+
 def open_recording(sinks: Sinks, blueprint, recording_id=None):
     """A RecordingStream sending to every sink of ``sinks`` (``blueprint`` the default
     layout); (stream, RrdFile or None, URI of the own server or None)."""
