@@ -211,7 +211,8 @@ def test_half_speed_takes_twice_as_long(tmp_path):
     assert 0.45 <= met["realtime_factor_achieved"] <= 0.55
 
 
-def test_sigint_ends_a_run_cleanly_with_complete_outputs(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_sigint_ends_a_run_cleanly_with_complete_outputs(tmp_path, sig):
     out, rrd = tmp_path / "out", tmp_path / "run.rrd"
     proc = subprocess.Popen(_cli("run", SINE_FSMC, "--out", out, "--realtime", "1", "--rrd",
                                  rrd), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -219,7 +220,7 @@ def test_sigint_ends_a_run_cleanly_with_complete_outputs(tmp_path):
     line = proc.stderr.readline()             # the run has started (handlers installed)
     assert "Ctrl-C stops it" in line, line
     time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 5, stderr
     assert "interrupted" in stderr
