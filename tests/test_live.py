@@ -94,7 +94,7 @@ def _stop(proc) -> None:
     proc.wait(timeout=30)
 
 
-def _same_series(a: Recording, b: Recording, exact: bool = True) -> None:
+def _same_series(a: Recording, b: Recording) -> None:
     """Every time-varying column of every entity of ``a`` equals ``b``'s (times and values)."""
     ents = sorted(e for e in a.chunks if e.startswith(("signals/", "controller/", "world/")))
     assert ents == sorted(e for e in b.chunks if e.startswith(("signals/", "controller/",

@@ -54,6 +54,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import stat
 import tempfile
 import uuid
 from pathlib import Path
@@ -607,7 +608,6 @@ def check_target(path: Path) -> None:
         st = os.stat(path)
     except FileNotFoundError:
         return
-    import stat
     if not stat.S_ISREG(st.st_mode):
         raise OSError(errno.EEXIST if not stat.S_ISDIR(st.st_mode) else errno.EISDIR,
                       "exists and is not a regular file", str(path))
