@@ -153,12 +153,18 @@ def test_a_streamed_run_reaches_rerun_with_the_numbers_of_its_file_and_csv(
     assert len(live.reader.blueprints()) >= 1
 
 
-def test_a_streamed_run_without_a_file_and_the_python_api(rerun_server, tmp_path):
-    """``twin.live.live_run`` from Python: the stream holds the Result's rows exactly."""
+def test_a_streamed_run_without_a_file_and_the_python_api(rerun_server, monkeypatch):
+    """``twin.live.live_run`` from Python, paced at 4 × real time (so that the rows go in
+    many batches): the stream holds the Result's rows exactly, batch boundaries included."""
     from twin.live import live_run
     url, saved, server = rerun_server
-    result, lateness = live_run(_scenario(1.0), connect=url)
-    assert lateness is None and result.status == "ok"
+    batches = []
+    plant = recording.Recorder.plant
+    monkeypatch.setattr(recording.Recorder, "plant",
+                        lambda self, rows: batches.append(len(rows["t"])) or plant(self, rows))
+    result, lateness = live_run(_scenario(1.0), connect=url, realtime=4.0)
+    assert result.status == "ok" and lateness["realtime_factor_target"] == 4.0
+    assert len(batches) >= 4 and sum(batches) == len(result.t)   # the last row: alone
     _stop(server)
     live = Recording(saved)
     t, v = live.temporal("signals/position", "Scalars:scalars")
