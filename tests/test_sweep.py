@@ -18,7 +18,8 @@ import pytest
 
 from twin import cli
 from twin.scenario import read_toml, to_toml
-from twin.sweep import Progress, load_sweep
+from twin.sweep_dask import Progress
+from twin.sweep_file import load_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper"

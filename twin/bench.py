@@ -292,7 +292,8 @@ def realtime(duration: float) -> dict:
 
 def sweep_throughput(workers_all: int) -> dict:
     from twin.scenario import read_toml, to_toml
-    from twin.sweep import dask_client, execute, load_sweep
+    from twin.sweep_dask import dask_client, execute
+    from twin.sweep_file import load_sweep
 
     out = {}
     with tempfile.TemporaryDirectory(prefix="a-axis-bench-") as tmp:

@@ -17,12 +17,12 @@ import importlib
 import math
 import os
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
 
 from twin.errors import ScenarioError
+from twin.io import check_writable
 
 EXIT_OK, EXIT_WRITE, EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_EXPECT = 0, 1, 2, 3, 4
 EXIT_INTERRUPTED = 5  # SIGINT/SIGTERM ended the run (outputs up to the last period written)
@@ -41,30 +41,6 @@ def _fail(err: ScenarioError) -> int:
 
 def _warning_line(message, category, filename, lineno, line=None):
     return f"warning: {message}\n"
-
-
-def check_writable(path: Path, what: str, source: str) -> None:
-    """Raise ScenarioError unless ``path`` (a file to create) could be written."""
-    parent = path.parent if str(path.parent) else Path(".")
-    probe = parent
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
-        raise ScenarioError(what, f"cannot write {path} ({probe} is not a writable directory)",
-                            source)
-    # os.access says yes to root everywhere (even /proc): try for real, leaving nothing
-    # (a file where it will be written, or a folder where folders must be made)
-    try:
-        with (tempfile.TemporaryFile(dir=probe) if probe == parent
-              else tempfile.TemporaryDirectory(dir=probe)):
-            pass
-    except OSError as e:
-        raise ScenarioError(what, f"cannot write {path} ({probe}: {e.strerror})",
-                            source) from None
-    if path.exists() and not path.is_file():   # a device node or a FIFO is never replaced
-        raise ScenarioError(what, f"cannot write {path} (not a regular file)", source)
-    if path.exists() and not os.access(path, os.W_OK):
-        raise ScenarioError(what, f"cannot write {path}", source)
 
 
 def _user_controller(cls, spec: str, sc):

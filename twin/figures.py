@@ -102,3 +102,67 @@ def comparison_figure(rows: list[dict]):
                  fontsize=11)
     fig.tight_layout()
     return fig
+
+
+def sweep_figures(name: str, groups: dict, metrics: tuple, params: list, units: dict,
+                  fig_dir: str | Path) -> list[tuple[str, str]]:
+    """A sweep's figures: ``box_metrics.png`` (the distribution of each metric per controller)
+    and ``scatter_<key>.png`` (each metric against each numeric varied key, coloured by
+    controller). ``groups[controller][column]`` holds one value per run with status ok, the
+    columns of a controller aligned (NaN where missing). Returns (title, path relative to the
+    sweep's directory) of each figure written."""
+    fig_dir = Path(fig_dir)
+    names = list(groups)
+    colors = {k: plt.cm.tab10(i % 10) for i, k in enumerate(names)}
+    made = []
+
+    def col(k, c):
+        return np.asarray(groups[k].get(c, np.zeros(0)), dtype=float)
+
+    def logscale(ax, arrays):
+        allv = np.concatenate([a for a in arrays if len(a)] or [np.zeros(0)])
+        if len(allv) and np.all(allv > 0) and allv.max() / allv.min() > 30:
+            ax.set_yscale("log")
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    for ax, m in zip(axes.flat, metrics):
+        data = [col(k, m)[np.isfinite(col(k, m))] for k in names]
+        keep = [i for i, d in enumerate(data) if len(d)]
+        if keep:
+            bp = ax.boxplot([data[i] for i in keep], patch_artist=True)
+            ax.set_xticks(range(1, len(keep) + 1), [names[i] for i in keep])
+            for patch, i in zip(bp["boxes"], keep):
+                patch.set_facecolor(colors[names[i]])
+                patch.set_alpha(0.6)
+            logscale(ax, data)
+        ax.set_title(m)
+        ax.set_ylabel(f"{m} ({units.get(m, '')})")
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(f"{name}: distribution per controller (runs with status ok)")
+    fig.tight_layout()
+    save(fig, fig_dir / "box_metrics.png", dpi=90)
+    made.append(("Distribution of each metric per controller", "figures/box_metrics.png"))
+
+    for p in params:
+        fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+        for ax, m in zip(axes.flat, metrics):
+            arrays = []
+            for k in names:
+                x, y = col(k, p), col(k, m)
+                ok = np.isfinite(x) & np.isfinite(y)
+                if ok.any():
+                    ax.scatter(x[ok], y[ok], s=10, color=colors[k], label=k, alpha=0.7)
+                    arrays.append(y[ok])
+            logscale(ax, arrays)
+            ax.set_xlabel(p)
+            ax.set_ylabel(f"{m} ({units.get(m, '')})")
+            ax.grid(True, which="both", alpha=0.3)
+        handles, labels = axes.flat[0].get_legend_handles_labels()
+        if handles:
+            fig.legend(handles, labels, loc="lower center", ncol=len(labels), frameon=False)
+        fig.suptitle(f"{name}: metrics against {p} (runs with status ok)")
+        fig.tight_layout(rect=(0, 0.04, 1, 1))
+        fname = "scatter_" + "".join(c if c.isalnum() or c in "_-" else "_" for c in p) + ".png"
+        save(fig, fig_dir / fname, dpi=90)
+        made.append((f"Metrics against {p}", f"figures/{fname}"))
+    return made

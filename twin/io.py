@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.errors import ScenarioError
 from twin.result import COLUMNS, EXTRA_COLUMNS
 from twin.wormgear import MODE_NAMES
 
@@ -50,6 +51,30 @@ def atomic_path(path: str | Path):
         except FileNotFoundError:
             pass
         raise
+
+
+def check_writable(path: Path, what: str, source: str) -> None:
+    """Raise ScenarioError unless ``path`` (a file to create) could be written."""
+    parent = path.parent if str(path.parent) else Path(".")
+    probe = parent
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise ScenarioError(what, f"cannot write {path} ({probe} is not a writable directory)",
+                            source)
+    # os.access says yes to root everywhere (even /proc): try for real, leaving nothing
+    # (a file where it will be written, or a folder where folders must be made)
+    try:
+        with (tempfile.TemporaryFile(dir=probe) if probe == parent
+              else tempfile.TemporaryDirectory(dir=probe)):
+            pass
+    except OSError as e:
+        raise ScenarioError(what, f"cannot write {path} ({probe}: {e.strerror})",
+                            source) from None
+    if path.exists() and not path.is_file():   # a device node or a FIFO is never replaced
+        raise ScenarioError(what, f"cannot write {path} (not a regular file)", source)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ScenarioError(what, f"cannot write {path}", source)
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> Path:

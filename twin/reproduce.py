@@ -1,4 +1,6 @@
-"""``a-axis reproduce``: the paper's experiments on the twin, beside the paper's figures.
+"""``a-axis reproduce``: the paper's experiments on the twin, beside the paper's figures, and
+the paper's claims judged on the twin's numbers (its ranking here, its robustness claim on a
+sweep's distributions for the sweep summary).
 
 Every scenario in ``scenarios/paper/`` runs as written (the machine: encoder 0.0001°,
 velocity from the encoder at the control rate, ±50 Nm); the sine scenarios run a second
@@ -18,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import math
 import sys
 import time
 from dataclasses import replace
@@ -227,3 +230,67 @@ def table_csv(rows) -> str:
     buf.write("# units: *_disp, *_sim, twin_rms, twin_static, twin_overshoot, paper_step: rad; "
               "*_speed: rad/s; *_chat: Nm/s; twin_max_torque: Nm. errors: max |e| on t >= 2 s\n")
     return buf.getvalue()
+
+
+def _g(v: float) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v:.4g}"
+
+
+def robustness_claim(stats: dict, fails: dict) -> list[str]:
+    """The paper's claim (FSMC robust to parameter perturbation, more precise than both TSMCs,
+    less chattering), checked on a sweep's distributions for every FSMC kind it runs (the
+    literal ``fsmc`` and named variants such as ``fsmc_worm_layer``): markdown lines, none when
+    the sweep lacks an FSMC or a TSMC. ``stats[kind][metric]`` holds the median, p95, min, max
+    and count n over the runs with status ok (max_abs_error in rad, chattering in Nm/s);
+    ``fails[kind]`` the runs that failed."""
+    fsmcs = [k for k in stats if k.startswith("fsmc")]
+    tsmcs = [k for k in ("tsmc_sign", "tsmc_sat") if k in stats]
+    if not fsmcs or not tsmcs:
+        return []
+    st = stats
+    L = ["## The paper's robustness claim on the twin", "",
+         "The paper (Sec. 4-5) claims the FSMC with PI control is robust to the uncertain load "
+         "and parameter perturbation, tracks better than both TSMCs (simulation: 6.76e-5 rad "
+         "against 8.93e-5 and 1.16e-4 rad) and chatters less (Table 5: FSMC \"smaller\", "
+         "TSMC-sat \"moderate\", TSMC-sign \"larger\"). Over these draws (precision compared "
+         "on the p95 of max_abs_error, chattering on the median):", ""]
+    L += ["| controller | max_abs_error median (rad) | p95 | max | chattering median (Nm/s) | "
+          "failures |", "|---|---|---|---|---|---|"]
+    for k in stats:
+        s = st[k]
+        L.append(f"| {k} | {_g(s['max_abs_error']['median'])} | {_g(s['max_abs_error']['p95'])} |"
+                 f" {_g(s['max_abs_error']['max'])} | {_g(s['chattering']['median'])} | "
+                 f"{fails[k]} |")
+    L.append("")
+    best_p95 = min(stats, key=lambda k: st[k]["max_abs_error"]["p95"]
+                   if math.isfinite(st[k]["max_abs_error"]["p95"]) else math.inf)
+    L.append(f"- The most precise controller over the draws is {best_p95}.")
+    for k in stats:
+        s = st[k]["max_abs_error"]
+        if s["n"]:
+            L.append(f"- Spread of max_abs_error over the draws, {k}: {_g(s['min'])} to "
+                     f"{_g(s['max'])} rad (max/median {s['max'] / s['median']:.3g}).")
+    L.append("")
+    for k in fsmcs:
+        f = st[k]
+        better = all(f["max_abs_error"]["p95"] < st[t]["max_abs_error"]["p95"] for t in tsmcs)
+        calmer = {t: f["chattering"]["median"] < st[t]["chattering"]["median"] for t in tsmcs}
+        what = "the literal reading of the paper's parameters" if k == "fsmc" else \
+            "a named variant, docs/fsmc.md"
+        parts = [f"{'more' if better else 'not more'} precise than both TSMCs (p95 "
+                 f"{_g(f['max_abs_error']['p95'])} rad against "
+                 + ", ".join(f"{t} {_g(st[t]['max_abs_error']['p95'])}" for t in tsmcs) + ")"]
+        parts += [f"{'less' if calmer[t] else 'not less'} chattering than {t} "
+                  f"({_g(f['chattering']['median'])} against {_g(st[t]['chattering']['median'])}"
+                  " Nm/s)" for t in tsmcs]
+        if fails[k]:
+            parts.append(f"{fails[k]} runs failed")
+        holds = better and all(calmer.values()) and not fails[k]
+        ranking = better and calmer.get("tsmc_sign", True) and not fails[k]
+        verdict = ("holds" if holds else
+                   "holds in part (the ranking: more precise than both TSMCs, less chattering "
+                   "than TSMC-sign)" if ranking else "does not hold")
+        L.append(f"**{k}** ({what}): the claim **{verdict}** on the twin: " + "; ".join(parts)
+                 + ".")
+        L.append("")
+    return L
