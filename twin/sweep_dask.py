@@ -51,13 +51,14 @@ def error_metrics(e: BaseException) -> dict:
 def _quiet_distributed():
     """distributed logs (to stderr) what the sweep itself reports in one line, e.g. a lost
     scheduler, with tracebacks: silence it while the sweep's client lives."""
-    log = logging.getLogger("distributed")
-    old = log.level
-    log.setLevel(logging.CRITICAL + 1)
+    # its loggers carry their own levels (distributed.client, ...): switch logging off as a
+    # whole (the twin logs nothing itself) rather than one logger
+    old = logging.root.manager.disable
+    logging.disable(logging.CRITICAL)
     try:
         yield
     finally:
-        log.setLevel(old)
+        logging.disable(old)
 
 
 @contextlib.contextmanager
@@ -71,7 +72,8 @@ def dask_client(scheduler: str | None = None, workers: int | None = None,
             try:
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError, ValueError, TypeError) as e:
-                raise ScenarioError("--scheduler", f"cannot connect to {scheduler!r}: {e}",
+                raise ScenarioError("--scheduler", f"cannot connect to {scheduler!r} (a Dask "
+                                    f"scheduler's address, e.g. tcp://host:8786): {e}",
                                     source) from None
             try:
                 yield client
@@ -85,8 +87,11 @@ def dask_client(scheduler: str | None = None, workers: int | None = None,
         # and closes the cluster.
         old = _ignore_sigint()
         try:
+            # no dashboard; the scheduler's HTTP server (always started) on a free loopback
+            # port, not 8787: another cluster there would cost a warning on stderr
             cluster = LocalCluster(n_workers=n, processes=True, threads_per_worker=1,
-                                   dashboard_address=None, silence_logs=logging.CRITICAL)
+                                   dashboard_address=None, silence_logs=logging.CRITICAL,
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         finally:
             _restore_sigint(old)
         client = Client(cluster)
@@ -151,7 +156,9 @@ def execute(client, tasks: Mapping[int, dict] | Iterable[tuple[int, dict]],
             except BaseException as e:   # cancelled, lost, killed worker: not this run's result
                 if isinstance(e, (KeyboardInterrupt, SystemExit)):
                     raise
-                raise ClusterFailure(f"run {r}: {type(e).__name__}: {e}") from None
+                reason = getattr(e, "reason", None)   # distributed's FutureCancelledError
+                raise ClusterFailure(f"run {r} cancelled: {reason}" if reason else
+                                     f"run {r}: {type(e).__name__}: {e}") from None
             fut.release()
             on_result(r, met)
             nxt = submit_next()

@@ -30,6 +30,7 @@ from twin.metrics import METRIC_NAMES
 from twin.sweep_file import Sweep
 
 STATUSES = ("ok", "diverged", "error")
+_write = os.write   # the one call that appends a row (a test makes it fail like a full disk)
 
 
 def columns(sw: Sweep) -> list[str]:
@@ -145,12 +146,12 @@ class ResultsFile:
         view = memoryview(data)
         try:
             while view:                       # one write() for a whole line in practice
-                view = view[os.write(self._fd, view):]
+                view = view[_write(self._fd, view):]
             os.fsync(self._fd)
-        except OSError:
+        except OSError as e:
             with contextlib.suppress(OSError):
                 os.ftruncate(self._fd, self._size)
-            raise
+            raise OSError(e.errno, e.strerror, str(self.path)) from e
         self._size += len(data)
         self.done.add(int(row[0]))
 
