@@ -174,6 +174,36 @@ def test_losing_the_scheduler_stops_the_sweep_and_resume_reruns_the_rest(tmp_pat
     assert all(r in done for r in kept)                # the rows kept are kept as they were
 
 
+def test_a_worker_killed_beyond_dasks_retries_stops_the_sweep_and_resume_reruns_it(tmp_path):
+    import psutil
+    base_file(tmp_path)
+    total = 3000
+    f = sweep_file(tmp_path, f'runs = {total}\n[vary]\n'
+                   '"plant.mu" = {dist = "uniform", low = 0.10, high = 0.20}\n')
+    out = tmp_path / "out"
+    env = dict(os.environ, DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="0")   # no retry
+    sw = subprocess.Popen([str(A_AXIS), "sweep", str(f), "--workers", "1", "--out", str(out)],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        _wait_for(lambda: _row_count(out / "results.csv") >= 5, "the first rows")
+        workers = [c for c in psutil.Process(sw.pid).children(recursive=True)
+                   if "spawn_main" in " ".join(c.cmdline())]
+        assert len(workers) == 1
+        workers[0].kill()
+        _, err = sw.communicate(timeout=60)
+    finally:
+        sw.kill()
+        sw.wait()
+    assert sw.returncode == 1, err
+    lines = error_lines(err)
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"error: {f}: sweep stopped, the cluster failed (run ")
+    assert "KilledWorker" in lines[0]
+    kept = rows(out / "results.csv")
+    assert 5 <= len(kept) < total and {r["status"] for r in kept} == {"ok"}
+    assert (out / "results.csv").read_bytes().endswith(b"\n")
+
+
 @pytest.mark.parametrize("address", ["notaurl", "inproc://x", "http://localhost:8786",
                                      "tcp://localhost:port", "tcp://", ""])
 def test_a_scheduler_that_is_not_an_address_is_bad_input(tmp_path, capsys, address):
