@@ -154,7 +154,7 @@ def sweep_figures(name: str, groups: dict, metrics: tuple, params: list, units: 
                     ax.scatter(x[ok], y[ok], s=10, color=colors[k], label=k, alpha=0.7)
                     arrays.append(y[ok])
             logscale(ax, arrays)
-            ax.set_xlabel(p)
+            ax.set_xlabel(f"{p} ({units[p]})" if units.get(p) else p)
             ax.set_ylabel(f"{m} ({units.get(m, '')})")
             ax.grid(True, which="both", alpha=0.3)
         handles, labels = axes.flat[0].get_legend_handles_labels()

@@ -47,6 +47,19 @@ def _num(s: str) -> float:
         return math.nan
 
 
+def key_unit(key: str) -> str:
+    """The unit of a varied key, where the scenario's dataclasses give one (plant.*)."""
+    from dataclasses import fields
+
+    from twin.params import PlantParams
+    sec, _, name = key.partition(".")
+    if sec == "plant":
+        for f in fields(PlantParams):
+            if f.name == name:
+                return f.metadata.get("unit", "")
+    return ""
+
+
 def numeric_keys(sw: Sweep) -> list[str]:
     """The varied keys other than the controller that take numbers (the scatter plots' x)."""
     return [k for k in sw.keys if k != "controller.kind" and
@@ -95,8 +108,9 @@ def write_summary(sw: Sweep, csv_path: Path, out: Path, wall_time_s: float | Non
     from twin.reproduce import robustness_claim
     groups = collect(sw, iter_rows(csv_path))
     n_rows = sum(g.runs for g in groups.values())
+    units = {**UNITS, **{k: key_unit(k) for k in sw.keys}}
     figs = sweep_figures(sw.name, {k: {c: g.column(c) for c in g.ok} for k, g in groups.items()},
-                         MAIN_METRICS, numeric_keys(sw), UNITS, out / "figures")
+                         MAIN_METRICS, numeric_keys(sw), units, out / "figures")
     L = [f"# Sweep {sw.name}", ""]
     if sw.description:
         L += [sw.description, ""]
@@ -106,7 +120,7 @@ def write_summary(sw: Sweep, csv_path: Path, out: Path, wall_time_s: float | Non
              and ran is not None else ""),
           "- varied: " + (", ".join(f"`{k}` = {_describe(sw, k)}" for k in sw.keys) or "nothing"),
           f"- statistics over the runs with status ok; errors on t >= settle_time "
-          f"({_settle(sw)} s); max_abs_error is the largest |θ − x_d| there", ""]
+          f"({_settle(sw)}); max_abs_error is the largest |θ − x_d| there", ""]
     L += ["## Controller parameters", "", _params_rule(sw), ""]
     for name, g in groups.items():
         L += [f"## {name}", "", f"{g.runs} runs, {g.failures} failures ({g.diverged} diverged, "
@@ -134,15 +148,19 @@ def write_summary(sw: Sweep, csv_path: Path, out: Path, wall_time_s: float | Non
 
 
 def _settle(sw: Sweep) -> str:
-    return f"{sw.base_raw.get('metrics', {}).get('settle_time', 0.0):g}"
+    if "metrics.settle_time" in sw.keys:
+        return "as varied"
+    return f"{sw.base_raw.get('metrics', {}).get('settle_time', 0.0):g} s"
 
 
 def _describe(sw: Sweep, k: str) -> str:
+    u = key_unit(k)
+    u = f" {u}" if u and u != "-" else ""
     if k in sw.random:
         d = sw.random[k]
-        return (f"uniform({d.a:g}, {d.b:g})" if d.kind == "uniform"
-                else f"normal(mean {d.a:g}, std {d.b:g})")
-    return "[" + ", ".join(str(v) for v in sw.grid[k]) + "]"
+        return (f"uniform({d.a:g}, {d.b:g}){u}" if d.kind == "uniform"
+                else f"normal(mean {d.a:g}, std {d.b:g}){u}")
+    return "[" + ", ".join(str(v) for v in sw.grid[k]) + "]" + u
 
 
 def _params_rule(sw: Sweep) -> str:
