@@ -395,6 +395,9 @@ def test_draws_that_break_the_model_are_error_rows_and_the_sweep_goes_on(tmp_pat
             assert r["max_abs_error"] == ""
         else:
             assert r["status"] == "ok", r
+    k = sum(_uniform(seed, i, "plant.mu", lo, hi) > 12 for i in range(n))
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert f"{n} runs, {k} failures ({k} errors)" in summary
 
 
 def test_a_grid_point_whose_plant_breaks_the_model_is_an_error_row(tmp_path):

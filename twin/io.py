@@ -1,6 +1,6 @@
 """Run outputs, written atomically: each file goes to a temporary name beside it and is
 renamed into place, so a reader never sees half a file and an interrupted write loses
-nothing that was there before."""
+nothing that was there before; and the check, before a run, that an output can be written."""
 
 from __future__ import annotations
 

@@ -27,9 +27,10 @@ from pathlib import Path
 from twin.errors import ScenarioError
 from twin.io import write_atomic
 from twin.metrics import METRIC_NAMES
+from twin.runner import CONTROLLER_FAILED
 from twin.sweep_file import Sweep
 
-STATUSES = ("ok", "diverged", "error")
+STATUSES = ("ok", "diverged", CONTROLLER_FAILED, "error")   # a run's, then a failed run's
 _write = os.write   # the one call that appends a row (a test makes it fail like a full disk)
 
 

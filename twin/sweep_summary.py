@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from array import array
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +28,7 @@ class Group:
     (aligned: index j of every column is the same run; NaN where a value is missing)."""
     runs: int = 0
     failures: int = 0
-    diverged: int = 0
+    statuses: Counter = field(default_factory=Counter)   # of the failed runs
     messages: set = field(default_factory=set)
     more_messages: bool = False
     ok: dict = field(default_factory=dict)     # column -> array('d')
@@ -78,7 +79,7 @@ def collect(sw: Sweep, rows) -> dict[str, Group]:
         g.runs += 1
         if r["status"] != "ok":
             g.failures += 1
-            g.diverged += r["status"] == "diverged"
+            g.statuses[r["status"]] += 1
             if len(g.messages) < MAX_MESSAGES:
                 g.messages.add(r["error"])
             elif r["error"] not in g.messages:
@@ -123,8 +124,10 @@ def write_summary(sw: Sweep, csv_path: Path, out: Path, wall_time_s: float | Non
           f"({_settle(sw)}); max_abs_error is the largest |θ − x_d| there", ""]
     L += ["## Controller parameters", "", _params_rule(sw), ""]
     for name, g in groups.items():
-        L += [f"## {name}", "", f"{g.runs} runs, {g.failures} failures ({g.diverged} diverged, "
-              f"{g.failures - g.diverged} errors)", "",
+        kinds = ", ".join(f"{n} {'errors' if s == 'error' else s}"
+                          for s, n in sorted(g.statuses.items()))
+        L += [f"## {name}", "", f"{g.runs} runs, {g.failures} failures"
+              + (f" ({kinds})" if kinds else ""), "",
               "| metric | unit | median | p95 | max | failures |", "|---|---|---|---|---|---|"]
         for m in TABLE_METRICS:
             s = stats(g.finite(m))
