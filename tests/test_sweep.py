@@ -227,3 +227,20 @@ def test_robustness_sweep_file_is_valid():
     assert sw.random["plant.J_s"].a == pytest.approx(0.8 * 6.60)
     assert sw.random["plant.J_s"].b == pytest.approx(1.2 * 6.60)
     load_sweep(ROOT / "scenarios" / "sweeps" / "example_small.toml")
+
+
+def test_grid_points_are_the_cartesian_product_in_file_order(tmp_path):
+    import itertools
+    base_file(tmp_path)
+    grid = {"controller.kind": ["tsmc_sat", "fsmc"], "plant.mu": [0.1, 0.15, 0.2],
+            "plant.load_mass": [10.0, 20.0, 25.0, 30.0]}
+    body = "runs = 2\n[vary]\n" + "".join(f'"{k}" = {v!r}\n'.replace("'", '"')
+                                          for k, v in grid.items())
+    sw = load_sweep(sweep_file(tmp_path, body))
+    product = list(itertools.product(*grid.values()))   # the first key varying slowest
+    assert sw.n_points == len(product) == 24 and sw.n_runs == 48
+    for p, combo in enumerate(product):
+        assert sw.point(p) == dict(zip(grid, combo))
+        assert sw.values(2 * p + 1) == dict(zip(grid, combo))
+    with pytest.raises(IndexError):
+        sw.values(48)
