@@ -59,8 +59,8 @@ def default_scenario():
 
 
 def _sweep_api():
-    """The sweep module's public draw API (the one place twin.gym imports it)."""
-    from twin.sweep import DISTS, Dist, load_sweep
+    """The sweep file module's public draw API (the one place twin.gym imports it)."""
+    from twin.sweep_file import DISTS, Dist, load_sweep
     return load_sweep, Dist, DISTS
 
 
