@@ -5,6 +5,7 @@ the one error line and what is on disk. Short runs (0.3 s), 1-2 workers, loopbac
 
 from __future__ import annotations
 
+import csv
 import errno
 import json
 import os
@@ -19,9 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from twin import cli
 from twin import sweep_results
+from twin.errors import ScenarioError
 from twin.sweep_dask import execute, run_one
 from twin.sweep_file import Sweep, load_sweep
 from twin.sweep_results import cell
@@ -88,6 +92,29 @@ def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
     monkeypatch.setattr(sweep_results, "_write", real)
     assert sweep(f, out, "--workers", "1", "--resume") == 0
     assert rows(out / "results.csv") == rows(whole[1] / "results.csv")
+
+
+def test_a_full_disk_when_the_summary_is_written_is_exit_1_and_resume_writes_it(
+        tmp_path, capsys, monkeypatch, whole):
+    from twin import io as twin_io
+    from twin import sweep_summary
+    f = small(tmp_path)
+    out = tmp_path / "out"
+    real = twin_io.write_atomic
+
+    def full(path, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(sweep_summary, "write_atomic", full)
+    assert sweep(f, out, "--workers", "1") == 1
+    err = error_lines(capsys.readouterr().err)
+    assert len(err) == 1 and "cannot write (No space left on device)" in err[0], err
+    assert not (out / "summary.md").exists() and not temporaries(out)
+    assert rows(out / "results.csv") == rows(whole[1] / "results.csv")   # every run has its row
+
+    monkeypatch.setattr(sweep_summary, "write_atomic", real)
+    assert sweep(f, out, "--resume") == 0                                # nothing left to run
+    assert "## fsmc" in (out / "summary.md").read_text()
 
 
 def test_a_file_size_limit_is_a_clean_exit_1_and_resume_finishes(tmp_path, whole):
@@ -265,6 +292,38 @@ def test_resume_refuses_a_line_that_is_not_a_row_of_this_sweep(tmp_path, capsys,
     assert err[0].startswith(f"error: {csv_path}: line {n}: "), err[0]
     assert why in err[0], err[0]
     assert csv_path.read_bytes() == before and (out / "summary.md").read_bytes() == summary
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_resume_takes_a_damaged_line_only_if_it_is_still_a_row_of_this_run(tmp_path, whole, data):
+    # any one byte of a data line replaced by any byte: --resume's check either refuses that
+    # line by number, or the line still names the run, values and status the sweep has there
+    f, src = whole
+    lines = (src / "results.csv").read_bytes().split(b"\n")[:-1]
+    n = data.draw(st.integers(2, len(lines)), label="line")
+    old = lines[n - 1]
+    at = data.draw(st.integers(0, len(old) - 1), label="byte")
+    new = data.draw(st.integers(0, 255).filter(lambda b: b != old[at]), label="value")
+    lines[n - 1] = old[:at] + bytes([new]) + old[at + 1:]
+    path = tmp_path / "results.csv"
+    path.write_bytes(b"\n".join(lines) + b"\n")
+    sw = load_sweep(f)
+    results = sweep_results.ResultsFile(sw, path)
+    try:
+        results.load()
+    except ScenarioError as e:
+        if n == 1:
+            assert e.where == "--resume" and "columns" in e.why
+        else:
+            assert e.file == str(path) and e.where.startswith("line ")
+            assert e.where in (f"line {n}", f"line {n + 1}"), e.where   # a newline byte splits it
+        return
+    assert n > 1 and len(results.done) == N
+    row = next(csv.reader([lines[n - 1].decode("utf-8")]))
+    r = int(row[0])
+    assert row[1:1 + len(sw.keys)] == [cell(v) for v in sw.values(r).values()]
+    assert row[1 + len(sw.keys)] in sweep_results.STATUSES
 
 
 def test_resume_reruns_a_last_line_cut_mid_row(tmp_path, whole):
