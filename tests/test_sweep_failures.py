@@ -326,6 +326,24 @@ def test_resume_takes_a_damaged_line_only_if_it_is_still_a_row_of_this_run(tmp_p
     assert row[1 + len(sw.keys)] in sweep_results.STATUSES
 
 
+def test_resume_reruns_the_cluster_failure_rows_of_earlier_versions(tmp_path, capsys, whole):
+    f, src = whole
+    out = tmp_path / "out"
+    shutil.copytree(src, out)
+    csv_path = out / "results.csv"
+    lines = csv_path.read_text().splitlines(keepends=True)
+    sw = load_sweep(f)
+    for r, msg in ((3, "FutureCancelledError: a-axis-run-3 cancelled for reason: "
+                       "scheduler-connection-lost."), (8, "KilledWorker: Attempted to run task")):
+        lines[1 + r] = sweep_results.line(sweep_results.make_row(
+            sw, r, sw.values(r), {"status": "error", "error": msg}))
+    csv_path.write_text("".join(lines))
+    assert sweep(f, out, "--workers", "1", "--resume") == 0
+    err = capsys.readouterr().err
+    assert "note: 2 rows of" in err and "run again" in err
+    assert rows(csv_path) == rows(src / "results.csv")
+
+
 def test_resume_reruns_a_last_line_cut_mid_row(tmp_path, whole):
     f, src = whole
     out = tmp_path / "out"

@@ -37,6 +37,10 @@ def run_sweep(sw: Sweep, out: Path, *, workers=None, scheduler=None, resume=Fals
     if resume and csv_path.exists():
         check_same_sweep(sw, meta_path, csv_path)
         results.load()
+        if results.stale:
+            print(f"note: {len(results.stale)} rows of {csv_path} record a failure of the "
+                  "cluster, not of their runs (an earlier version wrote them): those runs run "
+                  "again", file=sys.stderr)
     n_pending = sw.n_runs - len(results.done)
     ran = 0
     with contextlib.ExitStack() as stack:

@@ -31,6 +31,10 @@ from twin.runner import CONTROLLER_FAILED
 from twin.sweep_file import Sweep
 
 STATUSES = ("ok", "diverged", CONTROLLER_FAILED, "error")   # a run's, then a failed run's
+# Messages of error rows that earlier versions wrote when the cluster, not the run, failed
+# (distributed's exceptions, as "<type>: <message>"): not results, so --resume reruns them.
+CLUSTER_ERRORS = ("FutureCancelledError:", "CancelledError:", "KilledWorker:",
+                  "CommClosedError:")
 _write = os.write   # the one call that appends a row (a test makes it fail like a full disk)
 
 
@@ -69,6 +73,7 @@ class ResultsFile:
         self.sw, self.path = sw, Path(path)
         self.header = columns(sw)
         self.done: set[int] = set()   # the runs with a row in the file
+        self.stale: list[int] = []    # line numbers of rows that record a cluster failure
         self._keep = 0                # bytes of the file that are complete, checked lines
         self._fd: int | None = None
         self._size = 0
@@ -92,11 +97,16 @@ class ResultsFile:
             for n, raw in enumerate(f, start=2):
                 if not raw.endswith(b"\n"):
                     break                           # the line a crash cut: rerun that run
-                self.done.add(self._check(raw, n))
+                r, row = self._check(raw, n)
+                if row[1 + len(self.sw.keys)] == "error" and \
+                        row[2 + len(self.sw.keys)].startswith(CLUSTER_ERRORS):
+                    self.stale.append(n)
+                else:
+                    self.done.add(r)
                 keep += len(raw)
         self._keep = keep
 
-    def _check(self, raw: bytes, n: int) -> int:
+    def _check(self, raw: bytes, n: int) -> tuple[int, list[str]]:
         def bad(why):
             return ScenarioError(f"line {n}", f"{why}; fix or delete the line, or rerun without "
                                  "--resume to start over", str(self.path))
@@ -126,12 +136,18 @@ class ResultsFile:
         status = row[1 + len(self.sw.keys)]
         if status not in STATUSES:
             raise bad(f"status {status!r} (expected one of {', '.join(STATUSES)})")
-        return r
+        return r, row
 
     def start(self, resume: bool) -> None:
         """Keep the checked rows (with ``resume``) or start a new file with the header, then
         keep it open for appending."""
-        if resume and self.path.exists():
+        if resume and self.path.exists() and self.stale:
+            with open(self.path, "rb") as f:
+                lines = [b + b"\n" for b in f.read(self._keep).split(b"\n")[:-1]]
+            drop = set(self.stale)
+            write_atomic(self.path, b"".join(b for n, b in enumerate(lines, start=1)
+                                             if n not in drop))
+        elif resume and self.path.exists():
             if os.path.getsize(self.path) != self._keep:
                 os.truncate(self.path, self._keep)   # the torn last line
         else:
