@@ -143,12 +143,12 @@ def execute(client, tasks: Mapping[int, dict] | Iterable[tuple[int, dict]],
     if on_start is not None:
         on_start()
     done = as_completed()
-    for _ in range(in_flight):
-        fut = submit_next()
-        if fut is None:
-            break
-        done.add(fut)
     try:
+        for _ in range(in_flight):
+            fut = submit_next()
+            if fut is None:
+                break
+            done.add(fut)
         for fut in done:
             r = running.pop(fut)
             try:
