@@ -1,0 +1,138 @@
+"""A machine's log for identification: read a CSV, check it, put it on the twin's control grid.
+
+The log has a header and at least ``t`` (s, strictly increasing, any rate, not necessarily
+uniform), ``tau_m`` (motor torque applied, Nm, held until the next row) and ``theta``
+(measured A-axis angle, rad); ``theta_dot`` (rad/s) is optional. Every problem is a
+:class:`twin.errors.ScenarioError` naming the file, the column or row, and why.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twin.errors import ScenarioError
+
+REQUIRED = ("t", "tau_m", "theta")
+OPTIONAL = ("theta_dot",)
+UNIFORM_TOL = 1e-6      # relative spread of the sample periods below which a log is uniform
+MAX_SUBDIVIDE = 20      # a non-uniform log's grid: at most this many steps per median period
+
+
+@dataclass(frozen=True)
+class Log:
+    """A checked log; ``t`` starts at 0 (``t_offset`` s was subtracted)."""
+
+    t: np.ndarray            # s
+    tau_m: np.ndarray        # Nm, held from each row to the next
+    theta: np.ndarray        # rad, measured
+    theta_dot: np.ndarray | None   # rad/s, if logged
+    t_offset: float          # s
+    source: str
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+
+def read_log(path: str | Path) -> Log:
+    """Read and check a log CSV; ScenarioError (bad input) names the problem."""
+    src = str(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except FileNotFoundError:
+        raise ScenarioError("file", "not found", src) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError("file", f"cannot be read ({e})", src) from None
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise ScenarioError("header", "the file is empty (expected a header with t, tau_m, theta)",
+                            src)
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in REQUIRED if c not in header]
+    if missing:
+        raise ScenarioError("header", f"missing column{'s' if len(missing) > 1 else ''} "
+                            f"{', '.join(missing)} (have: {', '.join(header) or 'none'})", src)
+    dup = sorted({c for c in header if header.count(c) > 1 and c in REQUIRED + OPTIONAL})
+    if dup:
+        raise ScenarioError("header", f"column {dup[0]} appears twice", src)
+    want = [c for c in REQUIRED + OPTIONAL if c in header]
+    idx = {c: header.index(c) for c in want}
+    cols = {c: np.empty(len(rows) - 1) for c in want}
+    for i, row in enumerate(rows[1:]):
+        line = i + 2
+        for c in want:
+            j = idx[c]
+            if j >= len(row):
+                raise ScenarioError(f"line {line}", f"has no value for {c}", src)
+            try:
+                v = float(row[j])
+            except ValueError:
+                raise ScenarioError(f"line {line}", f"{c} = {row[j].strip()!r} is not a number",
+                                    src) from None
+            if not math.isfinite(v):
+                raise ScenarioError(f"line {line}", f"{c} = {row[j].strip()} is not finite",
+                                    src)
+            cols[c][i] = v
+    t = cols["t"]
+    if len(t) < 2:
+        raise ScenarioError("rows", f"{len(t)} data row{'s' if len(t) != 1 else ''}: at least 2 "
+                            "are needed", src)
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0.0)
+    if len(bad):
+        k = int(bad[0])
+        raise ScenarioError(f"line {k + 3}", f"time does not increase (t = {t[k + 1]:.9g} s "
+                            f"after {t[k]:.9g} s)", src)
+    return Log(t - t[0], cols["tau_m"].copy(), cols["theta"].copy(),
+               cols["theta_dot"].copy() if "theta_dot" in cols else None, float(t[0]), src)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The twin's control grid for a log: period ``dt`` (s), torque held per period, and where
+    the log's samples fall on it (``k``: the period index, ``s``: the fraction into it)."""
+
+    dt: float
+    tau: np.ndarray          # Nm per control period (len K)
+    k: np.ndarray            # per log row: index of the grid instant at or before it
+    s: np.ndarray            # per log row: (t − k·dt)/dt in [0, 1)
+    uniform: bool
+
+    @property
+    def n_periods(self) -> int:
+        return len(self.tau)
+
+
+def control_grid(log: Log) -> Grid:
+    """The grid the twin runs the log on.
+
+    A uniform log (sample periods equal to 1e-6 relative) runs at its own period: the rows
+    are the control instants and the torque of each row is held for exactly one period. A
+    non-uniform log runs at its median period divided by n (n = ceil(median / shortest),
+    at most 20): each period holds the torque of the last row at or before its start (a
+    torque change is thus applied up to one grid period late), and the twin's θ is compared
+    with the log's at the log's own times by cubic Hermite interpolation between grid states.
+    """
+    t = log.t
+    d = np.diff(t)
+    med = float(np.median(d))
+    uniform = bool(np.max(np.abs(d - med)) <= UNIFORM_TOL * med)
+    if uniform:
+        dt = float(t[-1] / (len(t) - 1))
+        k = np.arange(len(t))
+        return Grid(dt, log.tau_m[:-1].copy(), k, np.zeros(len(t)), True)
+    n = min(MAX_SUBDIVIDE, max(1, math.ceil(med / float(np.min(d)) - 1e-9)))
+    dt = med / n
+    K = math.ceil(t[-1] / dt - 1e-9)
+    tg = np.arange(K) * dt
+    row = np.searchsorted(t, tg + 1e-9 * dt, side="right") - 1
+    tau = log.tau_m[np.clip(row, 0, None)]
+    k = np.minimum(np.floor(t / dt + 1e-9).astype(int), K)
+    s = np.clip(t / dt - k, 0.0, 1.0)
+    return Grid(dt, tau, k, s, False)
