@@ -248,6 +248,71 @@ def cmd_bench(args) -> int:
     return bench_main(args)
 
 
+def cmd_identify(args) -> int:
+    from twin.identify import WINDOW_S, identify, parse_fit
+    from twin.identify_log import read_log
+    from twin.identify_report import OUTPUTS, summary_lines, write_outputs
+    from twin.scenario import Scenario, load_scenario
+
+    log = read_log(args.log)
+    names = parse_fit(args.fit, log.source)
+    base = load_scenario(args.base) if args.base else Scenario("identify")
+    window = WINDOW_S if args.window is None else args.window
+    if not (window > 0 and window < float("inf")):
+        raise ScenarioError("--window", f"must be a positive number of seconds, got {window!r}",
+                            log.source)
+    out = Path(args.out) if args.out else Path("runs") / "identify" / Path(args.log).stem
+    for name in OUTPUTS:
+        check_writable(out / name, "--out", log.source)
+    ident = identify(log, names, base, window)
+    try:
+        write_outputs(ident, out)
+    except OSError as e:
+        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
+              file=sys.stderr)
+        return EXIT_WRITE
+    print(f"{log.source}: identified {', '.join(names)}")
+    for line in summary_lines(ident):
+        print(line)
+    print(f"  outputs in {out}/")
+    return EXIT_OK
+
+
+def cmd_excite(args) -> int:
+    from twin.excite import MIN_DURATION_S, check, design
+    from twin.io import write_atomic
+    from twin.scenario import Scenario, from_dict, load_scenario, to_toml
+    from twin.twin import build_plant
+
+    src = args.out
+    if not (MIN_DURATION_S <= args.duration <= 3600.0):
+        raise ScenarioError("--duration", f"must be between {MIN_DURATION_S:g} and 3600 s, got "
+                            f"{args.duration:g}", src)
+    base = load_scenario(args.base) if args.base else Scenario("excite")
+    out = Path(args.out)
+    check_writable(out, "--out", src)
+    plant = build_plant(base)
+    sc = design(args.duration, plant=plant)
+    if base.plant.overrides():
+        sc["plant"] = dict(base.plant.overrides())
+    from_dict(sc, src)      # the scenario it writes loads cleanly
+    try:
+        write_atomic(out, to_toml(sc))
+    except OSError as e:
+        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
+              file=sys.stderr)
+        return EXIT_WRITE
+    n = len(sc["controller"]["torque"])
+    print(f"{out}: {args.duration:g} s open-loop experiment, {n} torque steps; simulated:")
+    for c in check(sc):
+        what = ", ".join(f"{k} x{v:g}" if k != "viscous" else f"viscous {v:g} Nm*s/rad"
+                         for k, v in c["perturbation"].items()) or "this plant"
+        print(f"  {what:22s} theta [{c['theta_min_deg']:7.1f}, {c['theta_max_deg']:6.1f}] deg, "
+              f"|theta_dot| <= {c['max_abs_speed_rad_s']:.2f} rad/s, modes "
+              f"{'/'.join(c['modes'])}: {'in range' if c['in_range'] else 'LEAVES THE RANGE'}")
+    return EXIT_OK
+
+
 class _Parser(argparse.ArgumentParser):
     """Command-line mistakes are bad input too: one line, exit 2 (not argparse's usage block)."""
 
@@ -309,6 +374,24 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="one JSON object on stdout")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
     b.set_defaults(func=cmd_bench)
+
+    i = sub.add_parser("identify", help="fit plant parameters to a machine's log")
+    i.add_argument("log", help="CSV with a header: t (s), tau_m (Nm), theta (rad) [, theta_dot]")
+    i.add_argument("--fit", metavar="NAMES",
+                   help="comma-separated parameters to fit (default mu,J_s,load_mass,viscous)")
+    i.add_argument("--base", metavar="SCENARIO.toml",
+                   help="scenario whose [plant] gives the values not fitted (default: the model)")
+    i.add_argument("--out", help="output directory (default runs/identify/<log name>/)")
+    i.add_argument("--window", type=float, metavar="S",
+                   help="multiple-shooting window length in s (default 1)")
+    i.set_defaults(func=cmd_identify)
+
+    e = sub.add_parser("excite", help="write an identification experiment (open-loop torque)")
+    e.add_argument("--duration", type=float, default=20.0, help="s (default 20)")
+    e.add_argument("--out", required=True, metavar="FILE.toml", help="scenario file to write")
+    e.add_argument("--base", metavar="SCENARIO.toml",
+                   help="design with this scenario's [plant] (default: the model)")
+    e.set_defaults(func=cmd_excite)
     return p
 
 

@@ -3,10 +3,10 @@
 ``design(duration)`` returns a scenario (controller ``open_loop``) whose schedule moves the
 axis from rest to rest between targets inside the A-axis range: fast moves (45 Nm: strong
 acceleration for the inertia, high speed for the viscous term), slow moves (a torque just
-outside the self-locking band: the mesh friction and the load), on both sides of θ = −90°
-(both signs of the load torque m g d cos θ), each accelerated in the worm-driven mode (fwd)
-and braked in the back-driven one (back), with self-locked holds between them, at zero torque
-and under a torque inside the band. Each move is aimed with the model's plant (bisection on
+outside the self-locking band: the mesh friction and the load), bounces past θ = −90° (the
+other sign of the load torque m g d cos θ), each accelerated in the worm-driven mode (fwd)
+and braked in the back-driven one (back), with self-locked holds between them, under a torque
+inside the band and at zero torque. Each move is aimed with the model's plant (bisection on
 the acceleration time, simulated on the twin); the result is checked by simulating it on the
 model and on perturbed plants (:func:`check`).
 """
@@ -29,15 +29,21 @@ CATCH_FRACTION = 0.4  # the hold after a brake: a torque this fraction of the wa
 # band edge on the braking side. At rest it is self-locked; if the axis (on a plant unlike the
 # model) still moves, it keeps braking instead of letting it coast.
 MIN_HOLD_S = 0.25
+MIN_DURATION_S = 3.0       # s: room for the first move and its holds
 # (target deg, "fast" | "slow", hold kind after it): visits both sides of −90°
-# (targets avoid θ ≈ −90°, where the load and the self-locking band vanish: there nothing
-# brakes an axis that still moves)
+# (stop target deg, "fast" | "slow" | "bounce", hold kind after it, bounce turning point deg).
+# The axis stops only where |cos θ| >= 0.5: the self-locking band is then wide and catches an
+# axis that a plant unlike the model leaves still moving. Near −90° the load, and with it the
+# band, vanishes: the far side (both load signs) is visited by "bounce" moves that turn there
+# without stopping and come back.
 MOVES = (
-    (-105.0, "fast", "zero"), (-60.0, "slow", "band"), (15.0, "fast", "zero"),
-    (-30.0, "slow", "band"), (-110.0, "fast", "zero"), (-70.0, "slow", "zero"),
-    (10.0, "fast", "band"), (-45.0, "fast", "zero"), (-10.0, "slow", "band"),
-    (-105.0, "fast", "zero"), (-65.0, "slow", "zero"), (0.0, "fast", "band"),
-    (-40.0, "fast", "zero"),
+    (-45.0, "fast", "zero", None), (-20.0, "slow", "band", None),
+    (-55.0, "bounce", "zero", -102.0), (10.0, "fast", "band", None),
+    (-30.0, "slow", "zero", None), (-60.0, "bounce", "band", -98.0),
+    (-25.0, "slow", "zero", None), (8.0, "fast", "band", None),
+    (-50.0, "bounce", "zero", -104.0), (0.0, "slow", "zero", None),
+    (-40.0, "fast", "band", None), (-55.0, "bounce", "zero", -100.0),
+    (-10.0, "fast", "zero", None),
 )
 RANGE_MARGIN_DEG = 5.0     # the check: the axis stays this far inside [−120°, +30°]
 PERTURB = ({}, {"mu": 0.8}, {"mu": 1.2}, {"J_s": 0.8}, {"J_s": 1.2}, {"load_mass": 0.8},
@@ -60,51 +66,60 @@ class _Designer:
                    "sensors": {"encoder_step_deg": 0.0, "velocity": "ideal"}}
         self.tw = Twin(self.sc, plant)
 
-    def move(self, th0: float, n_acc: int, tau_a: float, tau_r: float):
-        """From rest at th0: tau_a for n_acc periods, then tau_r until the axis stops.
-        Returns (θ at the stop, braking periods) or None if it never stops in 6 s."""
+    def move(self, th0: float, phases, tau_end: float):
+        """From rest at th0: each (torque Nm, periods) of ``phases``, then tau_end until θ̇
+        passes zero. Returns (θ there, periods of tau_end), or None if it never does in 6 s."""
         tw = self.tw
         obs = tw.reset((th0, 0.0))
-        for _ in range(n_acc):
-            obs = tw.step(tau_a)
+        for tau, n in phases:
+            for _ in range(n):
+                obs = tw.step(tau)
         if obs.theta_dot == 0.0:
             return obs.theta, 0
         sgn = 1.0 if obs.theta_dot > 0 else -1.0
         n = 0
         while not tw.done:
-            obs = tw.step(tau_r)
+            obs = tw.step(tau_end)
             n += 1
             if obs.theta_dot * sgn <= 0.0:
                 return obs.theta, n
         return None
 
-    def aim(self, th0: float, target: float, speed: str):
-        """(tau_a, n_acc, tau_r, n_brake, θ reached) of a move from th0 towards target."""
-        d = 1.0 if target > th0 else -1.0
-        if speed == "fast":
-            tau_a, tau_r = d * FAST_NM, -d * FAST_NM
-        else:
-            lo, hi = _band(self.plant, th0)
-            tau_a = (hi if d > 0 else lo) + d * SLOW_OVER_NM
-            tau_r = -d * SLOW_BRAKE_NM
-        a, b = 1, 1
-        while True:       # grow until the move reaches the target
-            r = self.move(th0, b, tau_a, tau_r)
-            if r is None or (r[0] - target) * d >= 0.0 or b > 5000:
-                break
+    def _search(self, reach, target: float, d: float):
+        """The largest n whose ``reach(n)`` = (θ, m) stays short of target (direction d)."""
+        def short(r):
+            return r is not None and (r[0] - target) * d < 0.0
+        a, b = 0, 1
+        while short(reach(b)) and b < 8000:    # grow until the target is passed
             a, b = b, 2 * b
-        best = None
         while b - a > 1:
             m = (a + b) // 2
-            r = self.move(th0, m, tau_a, tau_r)
-            if r is not None and (r[0] - target) * d < 0.0:
-                a, best = m, (m, r)
+            if short(reach(m)):
+                a = m
             else:
                 b = m
-        if best is None:
-            best = (a, self.move(th0, a, tau_a, tau_r))
-        n_acc, (th, n_br) = best
-        return tau_a, n_acc, tau_r, n_br, th
+        n = max(a, 1)
+        return n, reach(n)
+
+    def aim(self, th0: float, target: float, speed: str, turn: float | None = None):
+        """The phases [(torque Nm, periods), ...] of a move from rest at th0 to rest near
+        target, and the θ (rad) reached."""
+        d = 1.0 if target > th0 else -1.0
+        if speed == "bounce":   # away past the turning point and back, without a stop there
+            e = 1.0 if turn > th0 else -1.0
+            ta, tr = e * FAST_NM, -e * FAST_NM
+            n1, (_, n_turn) = self._search(lambda n: self.move(th0, [(ta, n)], tr), turn, e)
+            n2, (th, n3) = self._search(
+                lambda n: self.move(th0, [(ta, n1), (tr, n_turn + n)], ta), target, -e)
+            return [(ta, n1), (tr, n_turn + n2), (ta, n3)], th
+        if speed == "fast":
+            ta, tr = d * FAST_NM, -d * FAST_NM
+        else:
+            lo, hi = _band(self.plant, th0)
+            ta = (hi if d > 0 else lo) + d * SLOW_OVER_NM
+            tr = -d * SLOW_BRAKE_NM
+        n1, (th, n2) = self._search(lambda n: self.move(th0, [(ta, n)], tr), target, d)
+        return [(ta, n1), (tr, n2)], th
 
 
 def design(duration: float = 20.0, theta0: float = 0.0, plant: Plant | None = None) -> dict:
@@ -112,26 +127,26 @@ def design(duration: float = 20.0, theta0: float = 0.0, plant: Plant | None = No
     plant = plant if plant is not None else Plant(PlantParams())
     des = _Designer(plant)
     moves, th, used = [], theta0, 0.0
-    for target_deg, speed, hold in MOVES:
-        tau_a, n_acc, tau_r, n_br, th1 = des.aim(th, math.radians(target_deg), speed)
-        t_move = (n_acc + n_br) * DT
+    for target_deg, speed, hold, turn_deg in MOVES:
+        phases, th1 = des.aim(th, math.radians(target_deg), speed,
+                              None if turn_deg is None else math.radians(turn_deg))
+        t_move = sum(n for _, n in phases) * DT
         if used + t_move + MIN_HOLD_S * (len(moves) + 2) > duration:
             break
         lo, hi = _band(plant, th1)
-        tau_h = CATCH_FRACTION * (lo if tau_r < 0 else hi)
-        moves.append((tau_a, n_acc, tau_r, n_br, tau_h, hold == "zero"))
+        tau_h = CATCH_FRACTION * (lo if phases[-1][0] < 0 else hi)
+        moves.append((phases, tau_h, hold == "zero"))
         used += t_move
         th = th1
     hold = (duration - used) / (len(moves) + 1)
     sched = [[0.0, 0.0]]
     t = _grid(hold)
-    for tau_a, n_acc, tau_r, n_br, tau_h, zero in moves:
-        sched.append([t, tau_a])
-        t = _grid(t + n_acc * DT)
-        sched.append([t, tau_r])
-        t = _grid(t + n_br * DT)
-        sched.append([t, tau_h])   # self-locked under a torque inside the band
-        if zero:                   # then self-locked with no torque
+    for phases, tau_h, zero in moves:
+        for tau, n in phases:
+            sched.append([t, round(tau, 4)])
+            t = _grid(t + n * DT)
+        sched.append([t, round(tau_h, 4)])   # self-locked under a torque inside the band
+        if zero:                             # then self-locked with no torque
             sched.append([_grid(t + hold / 2), 0.0])
         t = _grid(t + hold)
     return {
@@ -151,20 +166,24 @@ def design(duration: float = 20.0, theta0: float = 0.0, plant: Plant | None = No
 
 
 def _grid(t: float) -> float:
-    return round(t / DT) * DT
+    return round(round(t / DT) * DT, 9)
 
 
-def check(scenario: dict, perturb=PERTURB) -> list[dict]:
-    """Simulate the experiment on the model's plant and on perturbed ones (factors on the
-    model's values; viscous in Nm·s/rad): θ range (deg), modes visited, load signs, in range."""
-    from twin.plant import model_defaults
+def check(scenario: dict, perturb=PERTURB, base_plant: dict | None = None) -> list[dict]:
+    """Simulate the experiment on its plant and on perturbed ones (factors on that plant's
+    values; viscous in Nm·s/rad): θ range (deg), modes visited, load signs, in range."""
     from twin.runner import simulate
+    from twin.scenario import from_dict
+    from twin.twin import build_plant
     from twin.wormgear import MODE_NAMES
-    base = model_defaults()
-    lo, hi = (math.degrees(x) for x in base["joint_range"])
+    plant0 = dict(base_plant or scenario.get("plant", {}))
+    p0 = build_plant(from_dict({**scenario, "plant": plant0}))
+    values = p0.values
+    lo, hi = (math.degrees(x) for x in p0.joint_range)
     out = []
     for p in perturb:
-        plant = {k: (v if k == "viscous" else v * base[k]) for k, v in p.items()}
+        plant = dict(plant0)
+        plant.update({k: (v if k == "viscous" else v * values[k]) for k, v in p.items()})
         r = simulate({**scenario, "plant": plant})
         deg = np.degrees(r.theta)
         moving = r.theta_dot != 0.0
@@ -174,7 +193,7 @@ def check(scenario: dict, perturb=PERTURB) -> list[dict]:
             "modes": sorted({MODE_NAMES[m] for m in np.unique(r.mode)}),
             "load_signs_moving": sorted({int(s) for s in np.sign(np.cos(r.theta[moving]))}),
             "max_abs_speed_rad_s": float(np.max(np.abs(r.theta_dot))),
-            "in_range": bool(deg.min() >= lo + RANGE_MARGIN_DEG
+            "in_range": bool(r.status == "ok" and deg.min() >= lo + RANGE_MARGIN_DEG
                              and deg.max() <= hi - RANGE_MARGIN_DEG),
         })
     return out

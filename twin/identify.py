@@ -220,7 +220,7 @@ class Replay:
         tw = Twin(self.sc, self.plant(values))
         step, tau = tw.step, self.tau
         grid, out = self.grid, np.empty(self.log.n)
-        dt = grid.dt
+        dt, on_grid = grid.dt, grid.on_grid
         for w, win in enumerate(self.windows):
             obs = tw.reset((theta0[w], omega0[w]))
             TH, W = [obs.theta], [obs.theta_dot]
@@ -233,7 +233,7 @@ class Replay:
             TH, W = np.asarray(TH), np.asarray(W)
             k = grid.k[win.rows] - win.g0
             s = grid.s[win.rows]
-            if grid.uniform:
+            if on_grid:
                 out[win.rows] = TH[k]
                 continue
             k1 = np.minimum(k + 1, len(TH) - 1)

@@ -101,8 +101,13 @@ class Grid:
     dt: float
     tau: np.ndarray          # Nm per control period (len K)
     k: np.ndarray            # per log row: index of the grid instant at or before it
-    s: np.ndarray            # per log row: (t − k·dt)/dt in [0, 1)
+    s: np.ndarray            # per log row: (t − k·dt)/dt in [0, 1] (0: the row is on the grid)
     uniform: bool
+
+    @property
+    def on_grid(self) -> bool:
+        """Every log row is a grid instant (no interpolation needed)."""
+        return not np.any(self.s)
 
     @property
     def n_periods(self) -> int:
@@ -112,22 +117,29 @@ class Grid:
 def control_grid(log: Log) -> Grid:
     """The grid the twin runs the log on.
 
-    A uniform log (sample periods equal to 1e-6 relative) runs at its own period: the rows
-    are the control instants and the torque of each row is held for exactly one period. A
-    non-uniform log runs at its median period divided by n (n = ceil(median / shortest),
-    at most 20): each period holds the torque of the last row at or before its start (a
-    torque change is thus applied up to one grid period late), and the twin's θ is compared
-    with the log's at the log's own times by cubic Hermite interpolation between grid states.
+    * A uniform log (sample periods equal to 1e-6 relative) runs at its own period: the rows
+      are the control instants and each row's torque is held for one period.
+    * A log whose times all lie on a common grid (dropped samples, mixed rates: every time a
+      whole multiple of the shortest period divided by n <= 20, to 1e-6 of it) runs on that
+      grid: the rows are still control instants, the torque is held until the next row.
+    * Otherwise (jittered time stamps) it runs at the median period divided by
+      n = ceil(median / shortest) (at most 20): each period holds the torque of the last
+      row at or before its start, so a torque change is applied up to one grid period late,
+      and θ is compared at the log's own times by cubic Hermite interpolation between the
+      twin's states (θ, θ̇) at the grid instants.
     """
     t = log.t
     d = np.diff(t)
     med = float(np.median(d))
-    uniform = bool(np.max(np.abs(d - med)) <= UNIFORM_TOL * med)
-    if uniform:
-        dt = float(t[-1] / (len(t) - 1))
-        k = np.arange(len(t))
-        return Grid(dt, log.tau_m[:-1].copy(), k, np.zeros(len(t)), True)
-    n = min(MAX_SUBDIVIDE, max(1, math.ceil(med / float(np.min(d)) - 1e-9)))
+    dmin = float(np.min(d))
+    if float(np.max(np.abs(d - med))) <= UNIFORM_TOL * med:
+        return _on_grid(log, float(t[-1] / (len(t) - 1)), True)
+    for n in range(1, MAX_SUBDIVIDE + 1):
+        dt = dmin / n
+        k = np.round(t / dt)
+        if float(np.max(np.abs(t - k * dt))) <= UNIFORM_TOL * dt:
+            return _on_grid(log, dt, False)
+    n = min(MAX_SUBDIVIDE, max(1, math.ceil(med / dmin - 1e-9)))
     dt = med / n
     K = math.ceil(t[-1] / dt - 1e-9)
     tg = np.arange(K) * dt
@@ -136,3 +148,10 @@ def control_grid(log: Log) -> Grid:
     k = np.minimum(np.floor(t / dt + 1e-9).astype(int), K)
     s = np.clip(t / dt - k, 0.0, 1.0)
     return Grid(dt, tau, k, s, False)
+
+
+def _on_grid(log: Log, dt: float, uniform: bool) -> Grid:
+    """Every row is a grid instant: row i at k_i·dt holds its torque until row i + 1."""
+    k = np.round(log.t / dt).astype(int)
+    tau = np.repeat(log.tau_m[:-1], np.diff(k))
+    return Grid(dt, tau, k, np.zeros(len(k)), uniform)
