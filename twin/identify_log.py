@@ -21,6 +21,7 @@ REQUIRED = ("t", "tau_m", "theta")
 OPTIONAL = ("theta_dot",)
 UNIFORM_TOL = 1e-6      # relative spread of the sample periods below which a log is uniform
 MAX_SUBDIVIDE = 20      # a non-uniform log's grid: at most this many steps per median period
+JITTER_SUBDIVIDE = 10   # a jittered log's grid: at least this many steps per median period
 
 
 @dataclass(frozen=True)
@@ -123,9 +124,9 @@ def control_grid(log: Log) -> Grid:
       whole multiple of the shortest period divided by n <= 20, to 1e-6 of it) runs on that
       grid: the rows are still control instants, the torque is held until the next row.
     * Otherwise (jittered time stamps) it runs at the median period divided by
-      n = ceil(median / shortest) (at most 20): each period holds the torque of the last
-      row at or before its start, so a torque change is applied up to one grid period late,
-      and θ is compared at the log's own times by cubic Hermite interpolation between the
+      n = ceil(median / shortest) (at least 10, at most 20): each period holds the mean of the row-held
+      torque over it (a torque change inside a period is spread over that period), and θ is
+      compared at the log's own times by cubic Hermite interpolation between the
       twin's states (θ, θ̇) at the grid instants.
     """
     t = log.t
@@ -139,12 +140,16 @@ def control_grid(log: Log) -> Grid:
         k = np.round(t / dt)
         if float(np.max(np.abs(t - k * dt))) <= UNIFORM_TOL * dt:
             return _on_grid(log, dt, False)
-    n = min(MAX_SUBDIVIDE, max(1, math.ceil(med / dmin - 1e-9)))
+    n = min(MAX_SUBDIVIDE, max(JITTER_SUBDIVIDE, math.ceil(med / dmin - 1e-9)))
     dt = med / n
     K = math.ceil(t[-1] / dt - 1e-9)
-    tg = np.arange(K) * dt
-    row = np.searchsorted(t, tg + 1e-9 * dt, side="right") - 1
-    tau = log.tau_m[np.clip(row, 0, None)]
+    # the torque held over each grid period: the mean of the row-held torque over it (its
+    # impulse, so that a change inside the period moves the speed by the right amount)
+    impulse = np.concatenate([[0.0], np.cumsum(log.tau_m[:-1] * d)])    # ∫τ dt at the rows
+    tg = np.minimum(np.arange(K + 1) * dt, t[-1])
+    row = np.clip(np.searchsorted(t, tg, side="right") - 1, 0, len(t) - 1)
+    at = impulse[row] + log.tau_m[row] * (tg - t[row])
+    tau = np.diff(at) / np.maximum(np.diff(tg), 1e-300)
     k = np.minimum(np.floor(t / dt + 1e-9).astype(int), K)
     s = np.clip(t / dt - k, 0.0, 1.0)
     return Grid(dt, tau, k, s, False)

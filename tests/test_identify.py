@@ -1,0 +1,224 @@
+"""a-axis identify and a-axis excite: parameters recovered from logs made by the independent
+oracle (tests/oracle.py, not the twin), quantised to the encoder step and noisy; honest
+intervals; unexcited parameters flagged; a closed-loop log; bad logs are exit 2."""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from twin import cli
+from twin.excite import design
+from twin.runner import simulate
+from twin.scenario import from_dict, load_scenario
+
+try:
+    from tests import oracle
+except ImportError:                    # pragma: no cover
+    import oracle
+
+Q = math.radians(1e-4)         # rad, the encoder step (RCN228: 0.0001°)
+NOISE = 1e-5                   # rad, measurement noise (one standard deviation)
+# the oracle takes the gear-side inertia J_g = J_g0 + J_s + J_c + J_f (Table 4 values of the others)
+J_G_REST = 0.07908 + 0.525368 + 0.189
+TRUTH = {"mu": 0.13, "J_s": 7.5, "load_mass": 23.0, "viscous": 4.0}
+TOL = {"mu": 0.02, "J_s": 0.05, "load_mass": 0.03, "viscous": 0.10}
+
+
+def oracle_theta(schedule, t, truth, x0=(0.0, 0.0)):
+    th, _, modes = oracle.exact_solution(schedule, t, x0, mu=truth["mu"],
+                                         J_g=truth["J_s"] + J_G_REST,
+                                         load_mass=truth["load_mass"], viscous=truth["viscous"])
+    return th, modes
+
+
+def measured(theta, seed=1):
+    rng = np.random.default_rng(seed)
+    return np.round((theta + rng.normal(0.0, NOISE, len(theta))) / Q) * Q
+
+
+def write_log(path, t, tau, theta, theta_dot=None):
+    cols = [t, tau, theta] + ([theta_dot] if theta_dot is not None else [])
+    head = "t,tau_m,theta" + (",theta_dot" if theta_dot is not None else "")
+    lines = [head] + [",".join(repr(float(v)) for v in row) for row in zip(*cols)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def run_identify(tmp_path, log, *extra):
+    out = tmp_path / "out"
+    code = cli.main(["identify", str(log), "--out", str(out), *extra])
+    assert code == 0
+    return json.loads((out / "identify.json").read_text()), out
+
+
+@pytest.fixture(scope="module")
+def experiment():
+    """The excite experiment of 6 s (its schedule is the input of the oracle logs)."""
+    return design(6.0)
+
+
+def schedule_on(experiment, dt):
+    """The experiment's torque schedule with its times on a log grid of period dt."""
+    return [(round(t / dt) * dt, v) for t, v in experiment["controller"]["torque"]]
+
+
+def check_recovered(got, truth=TRUTH):
+    for name, v in truth.items():
+        p = got["params"][name]
+        assert p["identifiable"], name
+        assert abs(p["value"] - v) <= TOL[name] * v, (name, p["value"], v)
+        lo, hi = p["ci95"]
+        assert lo <= v <= hi, (name, lo, v, hi)
+
+
+def test_identify_recovers_the_parameters_of_an_independent_integration(tmp_path, experiment):
+    dt = 0.005                                          # a 200 Hz log
+    sched = schedule_on(experiment, dt)
+    t = np.arange(round(6.0 / dt) + 1) * dt
+    th, modes = oracle_theta(sched, t, TRUTH)
+    assert {"fwd", "back", "stuck"} <= set(modes)
+    log = write_log(tmp_path / "log.csv", t + 100.0, oracle.torque_at(sched, t + 1e-12),
+                    measured(th))                       # time need not start at 0
+    got, out = run_identify(tmp_path, log)
+    check_recovered(got)
+    assert got["n_samples"] == len(t)
+    # the residual is the noise (plus the encoder step), not model error
+    assert got["rms_residual_rad"] < 1.3 * math.hypot(NOISE, Q / math.sqrt(12))
+    # plant.toml is a [plant] table a scenario accepts, holding the fitted values
+    plant = tomllib.loads((out / "plant.toml").read_text())["plant"]
+    sc = from_dict({"name": "calibrated", "plant": plant})
+    assert sc.plant.mu == pytest.approx(got["params"]["mu"]["value"])
+    assert (out / "fit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "95 % interval" in (out / "report.md").read_text()
+
+
+def test_a_log_with_dropped_samples_and_a_logged_speed_is_fitted_on_its_common_grid(
+        tmp_path, experiment):
+    dt = 0.005
+    sched = schedule_on(experiment, dt)
+    t_all = np.arange(round(6.0 / dt) + 1) * dt
+    keep = np.ones(len(t_all), bool)
+    keep[np.random.default_rng(3).choice(np.arange(1, len(t_all) - 1), 120, replace=False)] = False
+    t = t_all[keep]
+    # the torque of a row is held until the next row: a dropped row keeps the previous torque
+    tau = oracle.torque_at(sched, t + 1e-12)
+    th, w, _ = oracle.exact_solution(list(zip(t.tolist(), tau.tolist())), t, (0.0, 0.0),
+                                     mu=TRUTH["mu"], J_g=TRUTH["J_s"] + J_G_REST,
+                                     load_mass=TRUTH["load_mass"], viscous=TRUTH["viscous"])
+    log = write_log(tmp_path / "log.csv", t, tau, measured(th, seed=4), w)
+    got, _ = run_identify(tmp_path, log)
+    check_recovered(got)
+    assert got["uniform_log"] is False
+
+
+def test_a_jittered_log_is_resampled_and_still_close(tmp_path, experiment):
+    # time stamps 4–6 ms apart: no common grid; the torque is resampled onto a grid of a tenth
+    # of the median period (a change inside a period is averaged over it: an O(dt) error)
+    rng = np.random.default_rng(5)
+    t = np.cumsum(np.r_[0.0, rng.uniform(0.004, 0.006, 599)])
+    tau = oracle.torque_at(experiment["controller"]["torque"], t + 1e-12)
+    th, _ = oracle_theta(list(zip(t.tolist(), tau.tolist())), t, TRUTH)
+    log = write_log(tmp_path / "log.csv", t, tau, measured(th, seed=6))
+    base = tmp_path / "base.toml"   # the parameters not fitted come from --base
+    base.write_text('name = "b"\n[plant]\nJ_s = 7.5\nviscous = 4.0\n')
+    got, out = run_identify(tmp_path, log, "--fit", "mu,load_mass", "--base", str(base))
+    assert got["dt_control_s"] < 0.0006
+    plant = tomllib.loads((out / "plant.toml").read_text())["plant"]
+    assert plant["J_s"] == 7.5 and plant["viscous"] == 4.0     # kept from --base
+    for name in ("mu", "load_mass"):
+        assert got["params"][name]["value"] == pytest.approx(TRUTH[name], rel=0.05), name
+
+
+def test_a_log_without_acceleration_flags_j_s_not_identifiable(tmp_path):
+    # self-locked holds only: torques inside the band, the axis never moves
+    dt = 0.01
+    sched = [(0.0, 0.0), (1.0, -1.0), (2.0, 0.5), (3.0, -0.5)]
+    t = np.arange(401) * dt
+    th, modes = oracle_theta(sched, t, TRUTH, x0=(0.3, 0.0))
+    assert set(modes) == {"stuck"}
+    log = write_log(tmp_path / "log.csv", t, oracle.torque_at(sched, t + 1e-12), measured(th))
+    got, out = run_identify(tmp_path, log, "--fit", "J_s,mu")
+    for name in ("J_s", "mu"):
+        p = got["params"][name]
+        assert p["identifiable"] is False and p["value"] is None and p["ci95"] is None
+    # nothing is claimed in plant.toml for them
+    assert tomllib.loads((out / "plant.toml").read_text()).get("plant", {}) == {}
+
+
+def test_a_closed_loop_log_is_fitted_as_well_as_an_open_loop_one(tmp_path):
+    # TSMC-sat tracking the paper's sine on a perturbed plant (this log comes from the twin)
+    sc = load_scenario("scenarios/paper/sine_tsmc_sat.toml")
+    raw = sc.to_dict()
+    raw["sim"]["duration"] = 6.0
+    raw["metrics"]["settle_time"] = 0.0
+    raw.pop("expect", None)
+    raw["plant"] = dict(TRUTH)
+    r = simulate(from_dict(raw))
+    assert r.status == "ok"
+    n = r.scenario.sim.n_sub
+    t, tau, th = r.t[::n], r.tau_m[::n], r.theta[::n]
+    assert {1, 2} <= set(np.unique(r.mode).tolist())      # both mesh modes
+    log = write_log(tmp_path / "log.csv", t, tau, measured(th, seed=3))
+    got, _ = run_identify(tmp_path, log)
+    check_recovered(got)
+    assert got["rms_residual_rad"] < 1.3 * math.hypot(NOISE, Q / math.sqrt(12))
+
+
+def test_excite_writes_an_experiment_inside_the_range_that_visits_every_regime(tmp_path):
+    out = tmp_path / "excite.toml"
+    assert cli.main(["excite", "--duration", "6", "--out", str(out)]) == 0
+    sc = load_scenario(out)
+    assert sc.controller.kind == "open_loop"
+    sched = sc.controller.params["torque"]
+    assert max(abs(v) for _, v in sched) <= 50.0
+    r = simulate(sc)
+    lo, hi = math.radians(-120.0), math.radians(30.0)
+    assert r.status == "ok" and lo < r.theta.min() and r.theta.max() < hi
+    moving = r.theta_dot != 0.0
+    assert set(np.sign(np.cos(r.theta[moving])).tolist()) == {-1.0, 1.0}   # both load signs
+    assert set(np.unique(r.mode).tolist()) == {0, 1, 2}          # stuck, fwd, back
+    speed = np.abs(r.theta_dot[moving])
+    assert speed.max() > 2.0 and np.mean(speed < 0.5) > 0.1       # fast and slow motion
+    stuck = r.mode == 0
+    assert np.any(stuck & (r.tau_m == 0.0)) and np.any(stuck & (r.tau_m != 0.0))
+
+
+BAD = {
+    "missing column": ("t,theta\n0,0\n0.01,0\n", "tau_m"),
+    "nan": ("t,tau_m,theta\n0,0,0\n0.01,nan,0\n0.02,0,0\n", "not finite"),
+    "not a number": ("t,tau_m,theta\n0,0,0\n0.01,x,0\n", "not a number"),
+    "time not increasing": ("t,tau_m,theta\n0,0,0\n0.02,0,0\n0.01,0,0\n", "time does not increase"),
+    "too few rows": ("t,tau_m,theta\n0,0,0\n0.01,0,0\n0.02,0,0\n", "too few"),
+    "empty": ("", "empty"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_a_bad_log_is_exit_2_with_one_line_naming_the_problem(tmp_path, capsys, case):
+    text, words = BAD[case]
+    log = tmp_path / "log.csv"
+    log.write_text(text)
+    code = cli.main(["identify", str(log), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("error: ") and words in err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("fit, words", [("mu,friction", "unknown parameter 'friction'"),
+                                        ("mu,mu", "twice")])
+def test_an_unknown_or_repeated_parameter_is_exit_2(tmp_path, capsys, fit, words):
+    log = write_log(tmp_path / "log.csv", np.arange(50) * 0.01, np.zeros(50), np.zeros(50))
+    assert cli.main(["identify", str(log), "--fit", fit, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and words in err
+
+
+def test_excite_rejects_a_duration_too_short(tmp_path, capsys):
+    assert cli.main(["excite", "--duration", "0.5", "--out", str(tmp_path / "e.toml")]) == 2
+    assert "--duration" in capsys.readouterr().err
