@@ -327,11 +327,11 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     # Gauss-Newton from the base values first (from far away nearly every residual would
     # look like an outlier to the robust loss, which then crawls), then the robust loss from
     # there, so that a few bad samples (glitches, a missed torque change) do not pull the fit.
-    opts = dict(jac=jac, bounds=(lo, hi), method="trf", x_scale="jac", xtol=1e-9, ftol=1e-9,
-                gtol=1e-9)
-    first = optimize.least_squares(resid, x0, loss="linear", max_nfev=60, **opts)
+    opts = dict(jac=jac, bounds=(lo, hi), method="trf", x_scale="jac", gtol=1e-9)
+    first = optimize.least_squares(resid, x0, loss="linear", max_nfev=60, xtol=1e-7,
+                                   ftol=1e-7, **opts)
     res = optimize.least_squares(resid, first.x, loss="soft_l1", f_scale=SOFT_L1_SCALE,
-                                 max_nfev=40, **opts)
+                                 max_nfev=40, xtol=1e-9, ftol=1e-9, **opts)
     x = res.x
     r = resid(x)
     J = jac(x)
