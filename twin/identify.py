@@ -203,7 +203,6 @@ class Replay:
         self.sc = _identify_scenario(base, grid, max(w.g1 - w.g0 for w in windows))
         self.tau = grid.tau.tolist()
         self.moving = [i for i, w in enumerate(windows) if not w.rest]
-        self.n_params = len(names)
 
     def plant(self, values) -> Plant:
         p = dataclasses.replace(self.base.plant, **{n: float(v) for n, v in zip(self.names, values)})
@@ -224,12 +223,16 @@ class Replay:
         for w, win in enumerate(self.windows):
             obs = tw.reset((theta0[w], omega0[w]))
             TH, W = [obs.theta], [obs.theta_dot]
-            for u in tau[win.g0:win.g1]:
-                if tw.done:      # diverged: hold the last state (a large residual)
-                    TH.append(TH[-1]); W.append(0.0)
-                    continue
-                obs = step(u)
-                TH.append(obs.theta); W.append(obs.theta_dot)
+            push_th, push_w = TH.append, W.append
+            try:
+                for u in tau[win.g0:win.g1]:
+                    _, _, th, om, _ = step(u)
+                    push_th(th)
+                    push_w(om)
+            except RuntimeError:    # diverged, the twin stopped: hold its last state
+                pad = win.g1 - win.g0 + 1 - len(TH)
+                TH += [TH[-1]] * pad
+                W += [0.0] * pad
             TH, W = np.asarray(TH), np.asarray(W)
             k = grid.k[win.rows] - win.g0
             s = grid.s[win.rows]
