@@ -150,6 +150,30 @@ def test_a_log_without_acceleration_flags_j_s_not_identifiable(tmp_path):
     assert tomllib.loads((out / "plant.toml").read_text()).get("plant", {}) == {}
 
 
+def test_a_constant_speed_log_identifies_mu_but_flags_j_s(tmp_path):
+    # the torque of each row balances the load at the row's mid-angle (oracle's own mesh
+    # coefficients): the axis is lowered by the load at a constant 0.25 rad/s (back-driven),
+    # so μ shows in the balance but nothing accelerates the inertia
+    dt, w0, th0 = 0.01, 0.25, -0.6
+    t = np.arange(401) * dt
+    _, c2, _ = oracle.mesh_coefficients(mu=TRUTH["mu"])
+    mgd = TRUTH["load_mass"] * 9.80665 * 0.5
+    mid = th0 + w0 * (t + dt / 2)
+    tau = -c2 * (mgd * np.cos(mid) - TRUTH["viscous"] * w0) / 2.0       # τ_m = τ_b / i_b
+    th, w, modes = oracle.exact_solution(list(zip(t.tolist(), tau.tolist())), t, (th0, w0),
+                                         mu=TRUTH["mu"], J_g=TRUTH["J_s"] + J_G_REST,
+                                         load_mass=TRUTH["load_mass"], viscous=TRUTH["viscous"])
+    assert set(modes) == {"back"} and np.ptp(w) < 1e-3
+    log = write_log(tmp_path / "log.csv", t, tau, measured(th, seed=8))
+    base = tmp_path / "base.toml"
+    base.write_text('name = "b"\n[plant]\nload_mass = 23.0\nviscous = 4.0\n')
+    got, _ = run_identify(tmp_path, log, "--fit", "J_s,mu", "--base", str(base))
+    assert got["params"]["J_s"]["identifiable"] is False
+    mu = got["params"]["mu"]
+    assert mu["identifiable"] and abs(mu["value"] - TRUTH["mu"]) <= TOL["mu"] * TRUTH["mu"]
+    assert mu["ci95"][0] <= TRUTH["mu"] <= mu["ci95"][1]
+
+
 def test_a_closed_loop_log_is_fitted_as_well_as_an_open_loop_one(tmp_path):
     # TSMC-sat tracking the paper's sine on a perturbed plant (this log comes from the twin)
     sc = load_scenario("scenarios/paper/sine_tsmc_sat.toml")
