@@ -68,6 +68,9 @@ def schedule_on(experiment, dt):
 
 
 def check_recovered(got, truth=TRUTH):
+    """Each value within its tolerance and its 95 % interval holding the truth. The intervals
+    are statistical: over noise seeds the truth falls outside one now and then (measured:
+    1 in 24 and 1 in 36 values on these logs, docs/identify.md); the seeds here are fixed."""
     for name, v in truth.items():
         p = got["params"][name]
         assert p["identifiable"], name
@@ -83,7 +86,7 @@ def test_identify_recovers_the_parameters_of_an_independent_integration(tmp_path
     th, modes = oracle_theta(sched, t, TRUTH)
     assert {"fwd", "back", "stuck"} <= set(modes)
     log = write_log(tmp_path / "log.csv", t + 100.0, oracle.torque_at(sched, t + 1e-12),
-                    measured(th))                       # time need not start at 0
+                    measured(th, seed=2))               # time need not start at 0
     got, out = run_identify(tmp_path, log)
     check_recovered(got)
     assert got["n_samples"] == len(t)

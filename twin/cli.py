@@ -279,7 +279,7 @@ def cmd_identify(args) -> int:
 
 
 def cmd_excite(args) -> int:
-    from twin.excite import MIN_DURATION_S, check, design
+    from twin.excite import MIN_DURATION_S, RANGE_MARGIN_DEG, check, design
     from twin.io import write_atomic
     from twin.scenario import Scenario, from_dict, load_scenario, to_toml
     from twin.twin import build_plant
@@ -309,7 +309,8 @@ def cmd_excite(args) -> int:
                          for k, v in c["perturbation"].items()) or "this plant"
         print(f"  {what:22s} theta [{c['theta_min_deg']:7.1f}, {c['theta_max_deg']:6.1f}] deg, "
               f"|theta_dot| <= {c['max_abs_speed_rad_s']:.2f} rad/s, modes "
-              f"{'/'.join(c['modes'])}: {'in range' if c['in_range'] else 'LEAVES THE RANGE'}")
+              f"{'/'.join(c['modes'])}: "
+              f"{'inside' if c['in_range'] else 'NOT inside'} the range less {RANGE_MARGIN_DEG:g} deg")
     return EXIT_OK
 
 

@@ -23,7 +23,7 @@ from twin.twin import Twin
 
 DT = 0.001          # s, the schedule's time resolution (and the design simulation's step)
 FAST_NM = 45.0      # Nm, motor torque of a fast move (the limit is 50 Nm)
-SLOW_OVER_NM = 3.0  # Nm beyond the self-locking band edge: a slow move
+SLOW_OVER_NM = 6.0  # Nm beyond the self-locking band edge: a slow move
 SLOW_BRAKE_NM = 15.0
 CATCH_FRACTION = 0.4  # the hold after a brake: a torque this fraction of the way from 0 to the
 # band edge on the braking side. At rest it is self-locked; if the axis (on a plant unlike the
@@ -38,10 +38,10 @@ MIN_DURATION_S = 3.0       # s: room for the first move and its holds
 # without stopping and come back.
 MOVES = (
     (-45.0, "fast", "zero", None), (-20.0, "slow", "band", None),
-    (-55.0, "bounce", "zero", -102.0), (10.0, "fast", "band", None),
-    (-30.0, "slow", "zero", None), (-60.0, "bounce", "band", -98.0),
+    (-55.0, "bounce", "zero", -100.0), (10.0, "fast", "band", None),
+    (-30.0, "slow", "zero", None), (-60.0, "bounce", "band", -97.0),
     (-25.0, "slow", "zero", None), (8.0, "fast", "band", None),
-    (-50.0, "bounce", "zero", -104.0), (0.0, "slow", "zero", None),
+    (-50.0, "bounce", "zero", -100.0), (0.0, "slow", "zero", None),
     (-40.0, "fast", "band", None), (-55.0, "bounce", "zero", -100.0),
     (-10.0, "fast", "zero", None),
 )
