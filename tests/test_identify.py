@@ -246,6 +246,15 @@ def test_an_unknown_or_repeated_parameter_is_exit_2(tmp_path, capsys, fit, words
     assert err.count("\n") == 1 and words in err
 
 
+@pytest.mark.parametrize("args, words", [(["--base", "nope.toml"], "not found"),
+                                         (["--window", "0"], "--window")])
+def test_a_bad_base_or_window_is_exit_2(tmp_path, capsys, args, words):
+    log = write_log(tmp_path / "log.csv", np.arange(50) * 0.01, np.zeros(50), np.zeros(50))
+    assert cli.main(["identify", str(log), *args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and words in err
+
+
 def test_excite_rejects_a_duration_too_short(tmp_path, capsys):
     assert cli.main(["excite", "--duration", "0.5", "--out", str(tmp_path / "e.toml")]) == 2
     assert "--duration" in capsys.readouterr().err
