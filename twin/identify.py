@@ -145,11 +145,25 @@ def noise_level(theta: np.ndarray) -> float:
     return max(mad / 0.6745 / math.sqrt(70.0), 1e-9)
 
 
-def _local_speed(t: np.ndarray, th: np.ndarray, t0: float, half: float, sigma: float):
-    """(speed rad/s, its standard error) at t0 from a quadratic fit to θ over t0 ± half."""
-    sel = np.flatnonzero(np.abs(t - t0) <= half + 1e-12)
-    if len(sel) < 4:
-        sel = np.argsort(np.abs(t - t0))[:4]
+def _local_speed(log: Log, t0: float, half: float, sigma: float):
+    """(speed rad/s, its standard error) at t0 from a quadratic fit to θ over t0 ± half, not
+    reaching past a change of the logged torque (the acceleration jumps there: a quadratic
+    across it would be biased by about the jump times half/4)."""
+    t, th, tau = log.t, log.theta, log.tau_m
+    i = int(np.searchsorted(t, t0, side="right")) - 1          # the row in effect at t0
+    lo = i
+    while lo > 0 and tau[lo - 1] == tau[i] and t0 - t[lo - 1] <= half + 1e-12:
+        lo -= 1
+    hi = i
+    while hi + 1 < len(t) and t[hi + 1] - t0 <= half + 1e-12:
+        hi += 1
+        if tau[hi] != tau[i]:      # θ at the change row is still this segment's
+            break
+    sel = np.arange(lo, hi + 1)
+    if len(sel) < 4:               # a segment too short: the plain neighbourhood
+        sel = np.flatnonzero(np.abs(t - t0) <= half + 1e-12)
+        if len(sel) < 4:
+            sel = np.argsort(np.abs(t - t0))[:4]
     x = t[sel] - t0
     X = np.column_stack([np.ones_like(x), x, x * x])
     coef, *_ = np.linalg.lstsq(X, th[sel], rcond=None)
@@ -174,7 +188,7 @@ def make_windows(log: Log, grid: Grid, window_s: float, sigma: float) -> list[Wi
         r1 = len(t_row) if g1 == K else int(np.searchsorted(t_row, t1 - 1e-9 * grid.dt,
                                                              side="left"))
         th0 = float(np.interp(t0, t_row, log.theta))
-        w_fit, se = _local_speed(t_row, log.theta, t0, half, sigma)
+        w_fit, se = _local_speed(log, t0, half, sigma)
         rest = abs(w_fit) <= REST_SIGMAS * se
         w0 = float(np.interp(t0, t_row, log.theta_dot)) if log.theta_dot is not None else w_fit
         out.append(Window(g0, g1, slice(r0, r1), rest, th0, 0.0 if rest else w0))
@@ -249,6 +263,112 @@ class Replay:
         return out
 
 
+class Problem:
+    """The least-squares problem of one log: unknowns x = (parameters, each window's θ₀, each
+    moving window's θ̇₀), residuals (twin θ − measured θ)/σ at every row."""
+
+    def __init__(self, log: Log, names: tuple[str, ...], base: Scenario, window_s: float,
+                 sigma: float, grid: Grid | None = None):
+        self.log, self.sigma = log, sigma
+        self.grid = grid if grid is not None else control_grid(log)
+        self.windows = make_windows(log, self.grid, window_s, sigma)
+        self.rp = Replay(log, self.grid, self.windows, base, names)
+        self.specs = [FITTABLE[n] for n in names]
+        self.P, self.nW, self.moving = len(names), len(self.windows), self.rp.moving
+        self.n_free = self.P + self.nW + len(self.moving)
+        extra = self.nW + len(self.moving)
+        self.lo = np.array([f.lo for f in self.specs] + [-np.inf] * extra)
+        self.hi = np.array([f.hi for f in self.specs] + [np.inf] * extra)
+        self.row_window = np.empty(log.n, dtype=int)
+        for w, win in enumerate(self.windows):
+            self.row_window[win.rows] = w
+        self._cache: dict = {}   # least_squares asks for r, then J, at the same x
+
+    def x0(self, params) -> np.ndarray:
+        w = self.windows
+        x = np.array(list(params) + [v.theta0 for v in w] + [w[i].omega0 for i in self.moving])
+        return np.clip(x, self.lo, self.hi)
+
+    def _unpack(self, x):
+        P, nW = self.P, self.nW
+        om0 = np.zeros(nW)
+        om0[self.moving] = x[P + nW:]
+        return x[:P], x[P:P + nW], om0
+
+    def _r(self, x) -> np.ndarray:
+        return (self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma
+
+    def resid(self, x) -> np.ndarray:
+        key = x.tobytes()
+        if key not in self._cache:
+            self._cache.clear()
+            self._cache[key] = self._r(x)
+        return self._cache[key]
+
+    def jac(self, x) -> np.ndarray:
+        """Forward differences; the windows' start values act on their own rows only, so all
+        θ₀ are perturbed in one replay and all θ̇₀ in another: parameters + 2 replays."""
+        r = self.resid(x)
+        n, P, nW, moving = self.log.n, self.P, self.nW, self.moving
+        J = np.zeros((n, len(x)))
+        for j, f in enumerate(self.specs):
+            h = FD_REL * f.typical
+            if x[j] + h > self.hi[j]:
+                h = -h
+            xp = x.copy()
+            xp[j] += h
+            J[:, j] = (self._r(xp) - r) / h
+        xp = x.copy()
+        xp[P:P + nW] += FD_THETA
+        J[np.arange(n), P + self.row_window] = (self._r(xp) - r) / FD_THETA
+        if moving:
+            xp = x.copy()
+            xp[P + nW:] += FD_OMEGA
+            d = (self._r(xp) - r) / FD_OMEGA
+            col = np.full(nW, -1)
+            col[moving] = P + nW + np.arange(len(moving))
+            c = col[self.row_window]
+            m = c >= 0
+            J[np.flatnonzero(m), c[m]] = d[m]
+        return J
+
+    def solve(self, x0, loss: str, tol: float, max_nfev: int):
+        return optimize.least_squares(self.resid, x0, jac=self.jac, bounds=(self.lo, self.hi),
+                                      method="trf", x_scale="jac", loss=loss,
+                                      f_scale=SOFT_L1_SCALE, xtol=tol, ftol=tol, gtol=1e-9,
+                                      max_nfev=max_nfev)
+
+
+def coarse_log(log: Log, grid: Grid) -> Log | None:
+    """For a uniform log faster than the twin's physics step: every m-th row, m periods
+    merged into one holding their mean torque (a torque change inside is averaged: only a
+    starting point); None when that would not be m >= 2 times cheaper."""
+    m = int(MAX_DT_PHYSICS / grid.dt + 1e-9)
+    if not grid.uniform or m < 2 or log.n < 40 * m:
+        return None
+    n = (log.n - 1) // m
+    idx = np.arange(n + 1) * m
+    tau = np.append(log.tau_m[:n * m].reshape(n, m).mean(axis=1), log.tau_m[n * m])
+    return Log(log.t[idx], tau, log.theta[idx],
+               None if log.theta_dot is None else log.theta_dot[idx], log.t_offset, log.source)
+
+
+def _carry_starts(src: Problem, xs: np.ndarray, dst: Problem, x0: np.ndarray) -> None:
+    """Copy the fitted start values of src's windows into x0 for dst's windows that start at
+    the same time in the same state (at rest or moving)."""
+    P = dst.P
+    starts = {round(w.g0 * src.grid.dt, 9): k for k, w in enumerate(src.windows)}
+    smov = {k: j for j, k in enumerate(src.moving)}
+    dmov = {k: j for j, k in enumerate(dst.moving)}
+    for k, w in enumerate(dst.windows):
+        ks = starts.get(round(w.g0 * dst.grid.dt, 9))
+        if ks is None or src.windows[ks].rest != w.rest:
+            continue
+        x0[P + k] = xs[P + ks]
+        if not w.rest:
+            x0[P + dst.nW + dmov[k]] = xs[P + src.nW + smov[ks]]
+
+
 def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
              window_s: float = WINDOW_S) -> Identification:
     """Fit ``names`` (see :data:`FITTABLE`) to the log, the rest of the plant from ``base``."""
@@ -256,85 +376,39 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     names = tuple(names)
     base = base if base is not None else Scenario("identify")
     src = log.source
-    grid = control_grid(log)
     sigma = noise_level(log.theta)
-    windows = make_windows(log, grid, window_s, sigma)
-    rp = Replay(log, grid, windows, base, names)
+    prob = Problem(log, names, base, window_s, sigma)
+    grid, windows = prob.grid, prob.windows
+    if log.n <= prob.n_free:
+        raise ScenarioError("rows", f"{log.n} samples for {prob.n_free} unknowns ({len(names)} "
+                            f"parameters and {prob.n_free - len(names)} window start values): "
+                            "too few", src)
     defaults = model_defaults()
     start = []
     for n in names:
         v = getattr(base.plant, n)
         start.append(float(v if v is not None else defaults.get(n, 0.0)))
-    nW, moving = len(windows), rp.moving
-    n_free = len(names) + nW + len(moving)
-    if log.n <= n_free:
-        raise ScenarioError("rows", f"{log.n} samples for {n_free} unknowns ({len(names)} "
-                            f"parameters and {nW + len(moving)} window start values): too few",
-                            src)
-    specs = [FITTABLE[n] for n in names]
-    lo = np.array([f.lo for f in specs] + [-np.inf] * (nW + len(moving)))
-    hi = np.array([f.hi for f in specs] + [np.inf] * (nW + len(moving)))
-    x0 = np.array(start + [w.theta0 for w in windows] + [windows[i].omega0 for i in moving])
-    x0 = np.clip(x0, lo, hi)
-    meas = log.theta
-    P = len(names)
-
-    def unpack(x):
-        th0 = x[P:P + nW]
-        om0 = np.zeros(nW)
-        om0[moving] = x[P + nW:]
-        return x[:P], th0, om0
-
-    cache: dict = {}   # least_squares asks for the residual and then the Jacobian at one x
-
-    def resid(x):
-        key = x.tobytes()
-        if key not in cache:
-            cache.clear()
-            cache[key] = (rp.theta(*unpack(x)) - meas) / sigma
-        return cache[key]
-
-    row_window = np.empty(log.n, dtype=int)
-    for w, win in enumerate(windows):
-        row_window[win.rows] = w
-
-    def jac(x):
-        r = resid(x)
-        J = np.zeros((log.n, len(x)))
-        for j, f in enumerate(specs):
-            h = FD_REL * f.typical
-            if x[j] + h > hi[j]:
-                h = -h
-            xp = x.copy()
-            xp[j] += h
-            J[:, j] = (resid_nocache(xp) - r) / h
-        # each window's start values act on its own rows only: one replay per group
-        xp = x.copy()
-        xp[P:P + nW] += FD_THETA
-        d = (resid_nocache(xp) - r) / FD_THETA
-        J[np.arange(log.n), P + row_window] = d
-        if moving:
-            xp = x.copy()
-            xp[P + nW:] += FD_OMEGA
-            d = (resid_nocache(xp) - r) / FD_OMEGA
-            col = np.full(nW, -1)
-            col[moving] = P + nW + np.arange(len(moving))
-            c = col[row_window]
-            m = c >= 0
-            J[np.flatnonzero(m), c[m]] = d[m]
-        return J
-
-    def resid_nocache(x):
-        return (rp.theta(*unpack(x)) - meas) / sigma
-
-    # Gauss-Newton from the base values first (from far away nearly every residual would
-    # look like an outlier to the robust loss, which then crawls), then the robust loss from
-    # there, so that a few bad samples (glitches, a missed torque change) do not pull the fit.
-    opts = dict(jac=jac, bounds=(lo, hi), method="trf", x_scale="jac", gtol=1e-9)
-    first = optimize.least_squares(resid, x0, loss="linear", max_nfev=60, xtol=1e-7,
-                                   ftol=1e-7, **opts)
-    res = optimize.least_squares(resid, first.x, loss="soft_l1", f_scale=SOFT_L1_SCALE,
-                                 max_nfev=40, xtol=1e-9, ftol=1e-9, **opts)
+    P, specs, nfev, njev = len(names), prob.specs, 0, 0
+    params = start
+    # A fast log is first fitted on a coarse copy of itself (m times cheaper per replay) to
+    # get near the optimum, where the full-rate fit then needs only a few iterations.
+    clog = coarse_log(log, grid)
+    if clog is not None:
+        cp = Problem(clog, names, base, window_s, sigma)
+        if clog.n > cp.n_free:
+            pre = cp.solve(cp.x0(start), "linear", 1e-6, 60)
+            params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)
+    # Gauss-Newton first (from far away nearly every residual would look like an outlier to
+    # the robust loss, which then crawls), then the robust loss from there, so that a few bad
+    # samples (glitches, a missed torque change) do not pull the fit.
+    x0 = prob.x0(params)
+    if clog is not None and clog.n > cp.n_free:
+        _carry_starts(cp, pre.x, prob, x0)
+    first = prob.solve(x0, "linear", 1e-7, 60)
+    res = prob.solve(first.x, "soft_l1", 1e-9, 40)
+    nfev += first.nfev + res.nfev
+    njev += (first.njev or 0) + (res.njev or 0)
+    resid, jac, meas = prob.resid, prob.jac, log.theta
     x = res.x
     r = resid(x)
     J = jac(x)
@@ -355,8 +429,7 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
         rms_residual_rad=float(np.sqrt(np.mean((fit - meas) ** 2))), n_samples=log.n,
         noise_rad=sigma, windows=windows, grid=grid, log=log, theta_fit=fit,
         base_plant=base.plant.overrides(), wall_s=time.perf_counter() - t_wall,
-        nfev=int(first.nfev + res.nfev), njev=int((first.njev or 0) + (res.njev or 0)),
-        status=res.message)
+        nfev=int(nfev), njev=int(njev), status=res.message)
 
 
 def _covariance(J: np.ndarray) -> np.ndarray:
