@@ -69,8 +69,8 @@ def schedule_on(experiment, dt):
 
 def check_recovered(got, truth=TRUTH):
     """Each value within its tolerance and its 95 % interval holding the truth. The intervals
-    are statistical: over noise seeds the truth falls outside one now and then (measured:
-    1 in 24 and 1 in 36 values on these logs, docs/identify.md); the seeds here are fixed."""
+    are statistical: over noise seeds the truth falls outside one now and then (measured on
+    these logs: 1 in 24, 1 in 36, 5 in 56 values, docs/identify.md); the seeds are fixed."""
     for name, v in truth.items():
         p = got["params"][name]
         assert p["identifiable"], name
@@ -98,6 +98,20 @@ def test_identify_recovers_the_parameters_of_an_independent_integration(tmp_path
     assert sc.plant.mu == pytest.approx(got["params"]["mu"]["value"])
     assert (out / "fit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "95 % interval" in (out / "report.md").read_text()
+
+
+def test_a_1_khz_log_is_recovered_through_its_coarse_start(tmp_path, experiment):
+    # at 1 kHz the fit first runs on a 5 ms copy of the log (mean torque per 5 ms), then at
+    # the full rate from there: the result is that of the full-rate log
+    dt = 0.001
+    sched = schedule_on(experiment, dt)
+    t = np.arange(round(4.0 / dt) + 1) * dt
+    th, _ = oracle_theta(sched, t, TRUTH)
+    log = write_log(tmp_path / "log.csv", t, oracle.torque_at(sched, t + 1e-12),
+                    measured(th, seed=1))
+    got, _ = run_identify(tmp_path, log)
+    check_recovered(got)
+    assert got["dt_control_s"] == pytest.approx(dt)
 
 
 def test_a_log_with_dropped_samples_and_a_logged_speed_is_fitted_on_its_common_grid(
