@@ -6,8 +6,9 @@ with the logged θ at the log's times. The log is cut into windows (multiple sho
 starts from the measured state, so that a long or closed-loop log does not drift. A window's
 initial angle, and its initial speed when it starts moving, are fitted with the parameters
 (they start from the log: θ, and θ̇ logged or from a local quadratic fit); a window that
-starts inside a stuck phase starts at rest and stays so. ``scipy.optimize.least_squares``
-(trust-region reflective, bounds, soft-L1 loss at 3 noise levels) does the fit; 95 %
+starts inside a stuck phase starts at rest (θ̇₀ = 0, not fitted). ``scipy.optimize.
+least_squares`` (trust-region reflective, bounds; plain least squares, then a soft-L1 loss
+at 3 noise levels) does the fit, for a fast log after a first fit on a coarse copy; 95 %
 intervals come from the Jacobian at the optimum scaled by the residual variance, and a
 parameter whose interval is wider than :data:`IDENTIFIABLE_REL` of its size is reported as
 not identifiable by this log rather than with a number.
