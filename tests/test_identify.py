@@ -151,6 +151,27 @@ def test_a_jittered_log_is_resampled_and_still_close(tmp_path, experiment):
         assert got["params"][name]["value"] == pytest.approx(TRUTH[name], rel=0.05), name
 
 
+def test_windows_start_at_rest_exactly_where_the_axis_is_at_rest(experiment):
+    from twin.identify import make_windows, noise_level
+    from twin.identify_log import Log, control_grid
+    dt = 0.005
+    sched = schedule_on(experiment, dt)
+    t = np.arange(round(6.0 / dt) + 1) * dt
+    th, w, _ = oracle.exact_solution(sched, t, (0.0, 0.0), mu=TRUTH["mu"],
+                                     J_g=TRUTH["J_s"] + J_G_REST,
+                                     load_mass=TRUTH["load_mass"], viscous=TRUTH["viscous"])
+    log = Log(t, oracle.torque_at(sched, t + 1e-12), measured(th), None, 0.0, "log")
+    grid = control_grid(log)
+    wins = make_windows(log, grid, 0.25, noise_level(log.theta))   # 24 windows
+    starts = [round(win.g0 * grid.dt / dt) for win in wins]
+    truth_rest = [w[i] == 0.0 for i in starts]
+    assert [win.rest for win in wins] == truth_rest
+    assert 3 <= sum(truth_rest) <= len(wins) - 3                   # both kinds occur
+    for win, i in zip(wins, starts):
+        if not win.rest:    # the start speed estimate (refined by the fit later)
+            assert win.omega0 == pytest.approx(w[i], abs=5e-3)   # rad/s
+
+
 def test_a_log_without_acceleration_flags_j_s_not_identifiable(tmp_path):
     # self-locked holds only: torques inside the band, the axis never moves
     dt = 0.01
