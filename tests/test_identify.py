@@ -226,9 +226,26 @@ def test_a_closed_loop_log_is_fitted_as_well_as_an_open_loop_one(tmp_path):
     t, tau, th = r.t[::n], r.tau_m[::n], r.theta[::n]
     assert {1, 2} <= set(np.unique(r.mode).tolist())      # both mesh modes
     log = write_log(tmp_path / "log.csv", t, tau, measured(th, seed=3))
-    got, _ = run_identify(tmp_path, log)
+    got, out = run_identify(tmp_path, log)
     check_recovered(got)
     assert got["rms_residual_rad"] < 1.3 * math.hypot(NOISE, Q / math.sqrt(12))
+    assert "note" not in (out / "report.md").read_text()
+
+
+def test_a_log_the_model_cannot_explain_is_said_so(tmp_path, capsys):
+    # a torque offset the twin does not know: 2 Nm more than logged, on a fast sweep
+    dt = 0.005
+    sched = [(0.0, 30.0), (0.3, -30.0), (0.9, 30.0), (1.2, 0.0)]
+    t = np.arange(round(2.0 / dt) + 1) * dt
+    th, _ = oracle_theta([(a, v + 2.0) for a, v in sched], t, TRUTH, x0=(-0.5, 0.0))
+    log = write_log(tmp_path / "log.csv", t, oracle.torque_at(sched, t + 1e-12), measured(th))
+    out = tmp_path / "out"
+    base = tmp_path / "base.toml"
+    base.write_text('name = "b"\n[plant]\nJ_s = 7.5\nviscous = 4.0\n')
+    assert cli.main(["identify", str(log), "--fit", "mu", "--base", str(base),
+                     "--out", str(out)]) == 0
+    assert "note: the rms residual is" in capsys.readouterr().out
+    assert "**note**" in (out / "report.md").read_text()
 
 
 def test_excite_writes_an_experiment_inside_the_range_that_visits_every_regime(tmp_path):

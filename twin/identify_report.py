@@ -64,6 +64,7 @@ def report_md(ident: Identification) -> str:
             "it is left at its base value in plant.toml",
             "- the intervals assume white measurement noise and the twin's model structure; "
             "correlated errors (unmodelled friction, encoder eccentricity) make them too narrow",
+            *([f"- **note**: {misfit_note(ident)}"] if misfit_note(ident) else []),
             "", "![fit](fit.png)", ""]
     return "\n".join(out)
 
@@ -119,4 +120,20 @@ def summary_lines(ident: Identification) -> list[str]:
     lines.append(f"  rms residual {ident.rms_residual_rad:.3g} rad (noise "
                  f"{ident.noise_rad:.3g} rad), {ident.n_samples} samples, "
                  f"{len(ident.windows)} windows, {ident.wall_s:.2f} s")
+    note = misfit_note(ident)
+    if note:
+        lines.append(f"  note: {note}")
     return lines
+
+
+MISFIT_RATIO = 2.0   # rms residual / noise level above which the fit is said not to explain the log
+
+
+def misfit_note(ident: Identification) -> str:
+    """A warning when the residual is well above the log's noise level, else ""."""
+    ratio = ident.rms_residual_rad / ident.noise_rad if ident.noise_rad > 0 else math.inf
+    if ratio <= MISFIT_RATIO:
+        return ""
+    return (f"the rms residual is {ratio:.3g} times the noise level: the model does not "
+            "explain this log fully (unmodelled friction, a torque offset, a jittered time "
+            "base?) and the intervals are optimistic")
