@@ -29,7 +29,8 @@ class Encoder:
         return math.floor(theta / q + 0.5) * q if q > 0.0 else theta
 
     def __call__(self, theta: float, theta_dot: float) -> tuple[float, float]:
-        th = self.quantize(theta)
+        q = self.q   # quantize(), inlined: this runs every control period
+        th = math.floor(theta / q + 0.5) * q if q > 0.0 else theta
         if self.estimate:
             w = 0.0 if self.prev is None else (th - self.prev) / self.dt
         else:

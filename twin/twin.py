@@ -16,7 +16,7 @@ late would shift the whole trajectory.
 from __future__ import annotations
 
 import math
-from math import cos
+from math import cos, isfinite
 from typing import NamedTuple
 
 import mujoco
@@ -133,7 +133,9 @@ class Twin:
                       self.torque_limit, plant.gear.mode, self._rest_mode, mujoco.mj_step,
                       plant.set_mode, *self.range, self._has_cut, self._cutl, self._TH, self._W,
                       self._MODE, N, self.n_sub, self.dt, plant, d.warning.number,
-                      bytes(d.warning.number.nbytes))
+                      bytes(d.warning.number.nbytes), self._TAU.append, self._THM.append,
+                      self.encoder, self._Measurement, self._xd, self._xdd, self._xddd,
+                      self.dt_control)
         self._th, self._w = d.qpos.item(plant.qadr), d.qvel.item(plant.dof)
         self._cth = cos(self._th)
         self._ready = True
@@ -152,17 +154,17 @@ class Twin:
         tau = float(tau_m)
         k = self._k
         self._TCMD.append(tau)
-        if not math.isfinite(tau):
+        if not isfinite(tau):
             self.status = "diverged"
             self.message = f"controller returned {tau} at t = {k * self.dt_control:.4f} s"
             self.done = True
             return self._last_obs
         (m, d, qpos, qvel, ctrlv, qa, va, im, icut, mgd, visc, ib, lim, rule, rest, mj_step,
          set_mode, lo, hi, has_cut, cutl, TH, W, MODE, N, nsub, dt, plant, warned,
-         calm) = self._loop
+         calm, tau_append, thm_append, encoder, Measurement, XD, XDD, XDDD, dtc) = self._loop
         tau = lim if tau > lim else (-lim if tau < -lim else tau)
-        self._TAU.append(tau)
-        self._THM.append(self._thm)
+        tau_append(tau)
+        thm_append(self._thm)
         i = self._i
         self._i_last = i
         th, w, cth = self._th, self._w, self._cth
@@ -221,11 +223,10 @@ class Twin:
         if self.done and k * nsub != N:
             return self._observe_at_end()
         # the observation at the new control instant (_observe, inlined: it runs every step)
-        thm, wm = self.encoder(th, w)
+        thm, wm = encoder(th, w)
         self._thm = thm
-        self._last_obs = obs = Observation(
-            k * self.dt_control,
-            self._Measurement(thm, wm, self._xd[k], self._xdd[k], self._xddd[k]), th, w, cur)
+        self._last_obs = obs = Observation(k * dtc, Measurement(thm, wm, XD[k], XDD[k], XDDD[k]),
+                                           th, w, cur)
         return obs
 
     @property
