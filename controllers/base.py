@@ -139,6 +139,8 @@ class Param:
     `kind` is "float" (int or float accepted, finite), "bool", "vector" (a list of `length`
     finite numbers, returned as a tuple of floats) or "any" (passed to `check` unchanged:
     the controller validates it). `check` returns None when the value is fine, else the reason.
+    `search` is the range ``(low, high)`` that ``a-axis tune`` searches by default (log-scaled
+    when low > 0); None derives one from the declaration (see `search_range`).
     """
 
     name: str
@@ -147,6 +149,29 @@ class Param:
     check: Callable[[Any], str | None] | None = None
     length: int | None = None
     doc: str = ""
+    search: tuple[float, float] | None = None
+
+
+SEARCH_DECADES = 2.0  # a derived search range spans this many decades each side of the default
+
+
+def search_range(p: Param) -> tuple[float, float, bool] | None:
+    """The default tuning range of `p`: ``(low, high, log)``, or None when it has none.
+
+    The declared `search` if any; else, for a number that must be positive (or >= 0) with a
+    default > 0, log-scaled SEARCH_DECADES decades each side of the default. Parameters that
+    may take either sign, default to 0 or are not numbers have no default range.
+    """
+    if p.kind != "float":
+        return None
+    if p.search is not None:
+        lo, hi = (float(x) for x in p.search)
+        return lo, hi, lo > 0
+    if p.check in (positive, nonnegative) and isinstance(p.default, (int, float)) \
+            and not isinstance(p.default, bool) and p.default > 0:
+        f = 10.0 ** SEARCH_DECADES
+        return float(p.default) / f, float(p.default) * f, True
+    return None
 
 
 def parse_params(params: Mapping[str, Any] | None, spec: Iterable[Param], *,

@@ -22,10 +22,14 @@ class PID:
     """
 
     kind = "pid"
+    # Search ranges (a-axis tune) wider than the derived 2 decades around the defaults: through
+    # the self-locking gear the sine needs ~28 Nm of motor torque, so a PID that tracks it to a
+    # few mrad needs kp ~ 1e4 Nm/rad (50 Nm at 5 mrad), and kd to match.
     PARAMS = (
-        Param("kp", 60.0, check=nonnegative, doc="Nm/rad, proportional gain"),
-        Param("ki", 1.0, check=nonnegative, doc="Nm/(rad s), integral gain"),
-        Param("kd", 3.0, check=nonnegative, doc="Nm s/rad, derivative gain"),
+        Param("kp", 60.0, check=nonnegative, doc="Nm/rad, proportional gain", search=(1.0, 1e5)),
+        Param("ki", 1.0, check=nonnegative, doc="Nm/(rad s), integral gain",
+              search=(0.01, 1e4)),
+        Param("kd", 3.0, check=nonnegative, doc="Nm s/rad, derivative gain", search=(0.1, 1e4)),
     )
     signals = ("p", "i", "d", "integral")
     units = ("Nm", "Nm", "Nm", "rad s")

@@ -27,6 +27,7 @@ class TSMC:
                 Param("k", 5.0, check=nonnegative, doc="rad/s², switching gain")]
         if saturation:
             spec.append(Param("delta", 0.05, check=positive, doc="rad/s, boundary layer Δ"))
+        self.PARAMS = tuple(spec)  # the declarations (as PID.PARAMS; a-axis tune reads them)
         p = parse_params(params, spec, kind=self.kind)
         self.params = p  # every parameter, defaults filled in (for scenario.toml)
         self.c: float = p["c"]

@@ -243,6 +243,11 @@ def cmd_sweep(args) -> int:
     return sweep_main(args)
 
 
+def cmd_tune(args) -> int:
+    from twin.tune import main as tune_main
+    return tune_main(args)
+
+
 def cmd_bench(args) -> int:
     from twin.bench import main as bench_main
     return bench_main(args)
@@ -370,6 +375,33 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="output directory (default runs/sweeps/<name>/)")
     s.add_argument("--resume", action="store_true", help="run only the rows not yet in results.csv")
     s.set_defaults(func=cmd_sweep)
+
+    t = sub.add_parser("tune", help="search controller parameters (optuna TPE on Dask)")
+    t.add_argument("scenario", help="scenario TOML file")
+    t.add_argument("--params", required=True, metavar="NAME[,NAME...]",
+                   help="the [controller] parameters to tune, e.g. kp,ki,kd")
+    t.add_argument("--range", action="append", default=[], metavar="NAME=LO:HI[:log]",
+                   help="search range of a parameter (default: the controller's declaration, "
+                        "or decades around its default); repeatable")
+    t.add_argument("--robust", metavar="SWEEP.toml",
+                   help="score each trial on the sweep's perturbed plants (p95 of max |e|)")
+    t.add_argument("--draws", type=int, help="with --robust: use the sweep's first N draws")
+    t.add_argument("--trials", type=int, default=60, help="trials in the study (default 60)")
+    t.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
+    t.add_argument("--objective", default="pareto", choices=("pareto", "weighted"),
+                   help="pareto: error and chattering (default); weighted: log10(error) + "
+                        "WEIGHT*log10(chattering)")
+    t.add_argument("--weight", type=float, default=0.1,
+                   help="weight of log10(chattering) in the weighted objective (default 0.1)")
+    t.add_argument("--max-chattering", type=float, metavar="NM_PER_S",
+                   help="pick the best among trials with chattering <= this (Nm/s)")
+    t.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    t.add_argument("--scheduler", help="address of a running Dask scheduler")
+    t.add_argument("--out", help="output directory (default runs/tune/<name>/)")
+    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scenario value (repeatable)")
+    t.add_argument("--resume", action="store_true", help="continue the study in --out")
+    t.set_defaults(func=cmd_tune)
 
     b = sub.add_parser("bench", help="print the performance figures")
     b.add_argument("--json", action="store_true", help="one JSON object on stdout")
