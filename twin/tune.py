@@ -28,6 +28,7 @@ import numpy as np
 
 from twin.errors import ScenarioError
 from twin.scenario import apply_override, from_dict, parse_value, read_toml
+from twin.tune_report import evaluated, is_evaluated
 
 OBJECTIVES = ("pareto", "weighted")
 STUDY_NAME = "a-axis-tune"
@@ -339,16 +340,17 @@ def open_study(su: Setup, out: Path, resume: bool):
 
 
 def n_done(study) -> int:
-    """Trials evaluated (complete or failed by their runs; not those interrupted)."""
-    return sum(1 for t in study.get_trials(deepcopy=False) if "status" in t.user_attrs)
+    """Trials evaluated (complete, or failed by their runs), not those interrupted."""
+    return len(evaluated(study))
 
 
 def _requeue_unfinished(optuna, study) -> None:
     """Trials left running by a killed search: marked failed, their points queued again."""
     running = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,))
     for t in running:
-        study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-        study.enqueue_trial(dict(t.params))
+        if not is_evaluated(study.tell(t.number, state=optuna.trial.TrialState.FAIL,
+                                       skip_if_finished=True)):
+            study.enqueue_trial(dict(t.params))
 
 
 def distributions(optuna, su: Setup) -> dict:
@@ -390,8 +392,11 @@ class Progress:
 
 
 def _tell(optuna, study, su: Setup, trial, sc: dict) -> None:
+    # "status" last: a trial that has it has all its numbers (see tune_report.evaluated)
     for k, v in sc.items():
-        trial.set_user_attr(k, v)
+        if k != "status":
+            trial.set_user_attr(k, v)
+    trial.set_user_attr("status", sc["status"])
     if sc["status"] != "ok":
         study.tell(trial, state=optuna.trial.TrialState.FAIL)
     elif su.objective == "pareto":
@@ -405,7 +410,7 @@ def _tell(optuna, study, su: Setup, trial, sc: dict) -> None:
 
 def _best_text(study) -> str:
     errs = [(t.user_attrs["error"], t.user_attrs["chattering"])
-            for t in study.get_trials(deepcopy=False) if t.user_attrs.get("status") == "ok"]
+            for t in evaluated(study) if t.user_attrs["status"] == "ok"]
     if not errs:
         return "no trial ok yet"
     e, c = min(errs)
@@ -460,17 +465,17 @@ def search(su: Setup, study, optuna, client, n_parallel: int, run_one, progress=
             slot["mets"][i] = met
             slot["left"] -= 1
             if slot["left"] == 0:
-                del inflight[num]
                 _tell(optuna, study, su, slot["trial"], score(slot["mets"], bool(su.plants)))
+                del inflight[num]
                 told += 1
                 prog.update(_best_text(study))
                 ask_more()
     except KeyboardInterrupt:
         for slot in inflight.values():
             t = slot["trial"]
-            t.set_user_attr("interrupted", True)
-            study.tell(t, state=optuna.trial.TrialState.FAIL)
-            study.enqueue_trial(dict(t.params))
+            if not is_evaluated(study.tell(t, state=optuna.trial.TrialState.FAIL,
+                                           skip_if_finished=True)):
+                study.enqueue_trial(dict(t.params))
         for fut in owner:
             fut.cancel()
         raise

@@ -14,10 +14,23 @@ from twin.scenario import to_toml
 OUTPUTS = ("best.toml", "trials.csv", "pareto.png", "report.md")
 
 
+def is_evaluated(t) -> bool:
+    """Whether trial ``t`` was told after all its runs came back: complete with a score, or
+    failed by a run. (Interrupted trials fail without a status, or with "ok" if cut between
+    their numbers and the telling: they are evaluated again.)"""
+    st = t.user_attrs.get("status")
+    return (st == "ok" and t.state.name == "COMPLETE") or \
+        (st is not None and st != "ok" and t.state.name == "FAIL")
+
+
+def evaluated(study) -> list:
+    """The evaluated trials, in trial order."""
+    return [t for t in study.get_trials(deepcopy=False) if is_evaluated(t)]
+
+
 def _ok(study) -> list:
     """The trials whose runs all finished with a score, in trial order."""
-    return [t for t in study.get_trials(deepcopy=False)
-            if t.user_attrs.get("status") == "ok" and t.values is not None]
+    return [t for t in evaluated(study) if t.user_attrs["status"] == "ok"]
 
 
 def pareto(trials: list) -> list:
@@ -68,10 +81,8 @@ def trials_csv(su, study) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
-    for t in study.get_trials(deepcopy=False):
+    for t in evaluated(study):        # not the interrupted: they are evaluated again
         a = t.user_attrs
-        if "status" not in a:          # interrupted: it will be (or was) evaluated again
-            continue
         row = {"trial": t.number, "state": t.state.name, "status": a["status"],
                **{n: t.params.get(n) for n in su.params},
                "error": a.get("error"), "chattering": a.get("chattering"),
@@ -109,6 +120,7 @@ def pareto_figure(su, study, best, baseline):
     ax.scatter([t.user_attrs["chattering"] for t in ok], [t.user_attrs["error"] for t in ok],
                s=14, color="0.6", label=f"trials ({len(ok)} ok)")
     if front:
+        front = sorted(front, key=lambda t: t.user_attrs["chattering"])
         ax.plot([t.user_attrs["chattering"] for t in front], [t.user_attrs["error"] for t in front],
                 "o-", color="C0", ms=5, lw=1, drawstyle="steps-post", label="Pareto front")
     if best is not None:
@@ -146,7 +158,7 @@ def _row(label, params_text, ev) -> str:
 
 
 def report_md(su, study, best, baseline, best_eval, info) -> str:
-    trials = [t for t in study.get_trials(deepcopy=False) if "status" in t.user_attrs]
+    trials = evaluated(study)
     ok = _ok(study)
     L = [f"# Tuning `{su.name}` ({su.kind})", "",
          f"- scenario `{su.source}`; tuned: " + ", ".join(f"`{n}`" for n in su.params),
@@ -221,7 +233,7 @@ def write_all(out: Path, su, study, best, baseline, best_eval, info) -> list[Pat
 
 
 def summary_line(su, study, best, baseline, best_eval, out: Path) -> str:
-    n = sum(1 for t in study.get_trials(deepcopy=False) if "status" in t.user_attrs)
+    n = len(evaluated(study))
     if best is None:
         return f"{su.name}: {n} trials, none ok; trials in {out}/trials.csv"
     e = best_eval["nominal"]
