@@ -94,6 +94,7 @@ BAD = [
     (("--params", "kp", "--set", "sim.duration=-1"), "sim.duration", ""),
     (("--params", "kp", "--resume"), "--resume", "nothing to resume"),
     (("--params", "kp", "--robust", "nonexistent.toml"), "file", "not found"),
+    (("--params", "kp", "--draws", "3"), "--draws", "only with --robust"),
 ]
 
 
@@ -173,6 +174,15 @@ def test_same_seed_one_worker_gives_the_same_trials_and_best_twice(searched):
     assert [{k: r[k] for k in ("kp", "ki", "kd", "error")} for r in ra] == \
         [{k: r[k] for k in ("kp", "ki", "kd", "error")} for r in rb]
     assert len({(r["kp"], r["ki"], r["kd"]) for r in ra}) == 6    # six distinct points
+
+
+def test_the_first_trial_is_the_scenarios_own_gains(searched):
+    sc, (out, _) = searched
+    first = rows(out / "trials.csv")[0]
+    want = read_toml(sc)["controller"]
+    assert first["trial"] == "0"
+    assert {n: float(first[n]) for n in ("kp", "ki", "kd")} == \
+        {n: float(want[n]) for n in ("kp", "ki", "kd")}
 
 
 def test_trials_stay_in_the_declared_ranges(searched):

@@ -40,7 +40,11 @@ CHATTER_FLOOR = 1e-9  # Nm/s: a constant torque has chattering 0, whose log10 is
 # -- the sweep functions tuning uses: one place, since twin/sweep.py may move -------------------
 def _sweep_api():
     """(load_sweep, dask_client, run_one) of the sweeps (their public functions)."""
-    from twin.sweep import dask_client, load_sweep, run_one
+    try:                       # the sweeps split by concern
+        from twin.sweep_dask import dask_client, run_one
+        from twin.sweep_file import load_sweep
+    except ImportError:        # before the split: all in twin.sweep
+        from twin.sweep import dask_client, load_sweep, run_one
     return load_sweep, dask_client, run_one
 
 
@@ -204,6 +208,8 @@ def setup(path: str, params: str, *, sets=(), ranges=(), robust=None, draws=None
                objective, float(weight), seed, trials, max_chattering=max_chattering)
     if robust is not None:
         _robust_plants(su, robust, draws)
+    elif draws is not None:
+        raise bad("--draws", "only with --robust (the sweep's draws)")
     su.digest = _digest(su)
     return su
 
@@ -333,6 +339,10 @@ def open_study(su: Setup, out: Path, resume: bool):
         study = optuna.create_study(study_name=STUDY_NAME, storage=storage, directions=directions)
         study.set_user_attr("digest", su.digest)
         study.set_user_attr("params", list(su.params))
+        # the first trial is the scenario's own parameters (when the ranges hold them): the
+        # search starts from the known point, and its best is never worse than it
+        if all(r.low <= su.baseline[r.name] <= r.high for r in su.ranges):
+            study.enqueue_trial(dict(su.baseline))
     done = n_done(study)
     study.sampler = _sampler(optuna, su.seed, done)
     _requeue_unfinished(optuna, study)
@@ -496,9 +506,9 @@ def evaluate(client, run_one, su: Setup, params: dict) -> dict:
     return {k: score(client.gather(f), k == "robust") for k, f in futs.items()}
 
 
-def main(args) -> int:
-    """The ``a-axis tune`` command (twin/cli.py parses the arguments)."""
-    from twin.cli import check_writable
+def main(args, check_writable) -> int:
+    """The ``a-axis tune`` command. twin/cli.py parses the arguments and passes its check that
+    an output file can be written (so this module does not import the command line)."""
     from twin import tune_report
     su = setup(args.scenario, args.params, sets=args.set, ranges=args.range, robust=args.robust,
                draws=args.draws, objective=args.objective, weight=args.weight, seed=args.seed,
