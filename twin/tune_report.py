@@ -131,6 +131,9 @@ def pareto_figure(su, study, best, baseline):
     if b.get("status") == "ok":
         ax.scatter([b["chattering"]], [b["error"]], marker="X", s=120, color="C3", zorder=5,
                    label=f"scenario's gains ({_gains(su, su.baseline)})")
+    if su.max_chattering:
+        ax.axvline(su.max_chattering, color="C2", ls="--", lw=0.8,
+                   label=f"--max-chattering {su.max_chattering:g} Nm/s")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel(xlab)
