@@ -7,15 +7,17 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import signal
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from controllers import KINDS  # noqa: F401  (the controllers import before optuna)
 from controllers.base import Param, nonnegative, positive, search_range
 from controllers.fsmc import FSMC
 from controllers.pid import PID
@@ -28,6 +30,7 @@ optuna = pytest.importorskip("optuna")
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper"
+A_AXIS = Path(sys.executable).with_name("a-axis")
 
 
 def scenario_file(tmp: Path, name="sine_pid", duration=3.0) -> Path:
@@ -288,6 +291,53 @@ def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, 
     done = rows(out / "trials.csv")
     assert len(done) == 8
     assert any(float(r["kp"]) == cut[0].params["kp"] for r in done)   # evaluated on resume
+
+
+def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
+    sc = scenario_file(tmp_path)
+    out = tmp_path / "c"
+    argv = ["tune", str(sc), "--params", "kp,kd", "--seed", "4", "--workers", "1", "--out",
+            str(out)]
+
+    def sigint_default():          # a shell runs background jobs with SIGINT ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    proc = subprocess.Popen([str(A_AXIS), *argv, "--trials", "500"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=sigint_default)
+    done = 0
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "study.db").exists():
+                try:
+                    study = optuna.load_study(study_name="a-axis-tune",
+                                              storage=f"sqlite:///{out / 'study.db'}")
+                    done = len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
+                except Exception:     # the study is not created yet
+                    done = 0
+                if done >= 4:
+                    break
+            time.sleep(0.05)   # polling another process, not waiting on the simulation
+        os.killpg(proc.pid, signal.SIGINT)       # Ctrl-C: the whole process group
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert done >= 4, "the search ended before it could be interrupted"
+    assert proc.returncode == 130, err
+    assert "tune interrupted" in err and "--resume" in err
+    study = optuna.load_study(study_name="a-axis-tune", storage=f"sqlite:///{out / 'study.db'}")
+    kept = len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
+    assert 4 <= kept < 500
+    first = [t.params for t in study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))]
+    rc = cli.main([*argv, "--trials", str(kept + 2), "--resume"])
+    capsys.readouterr()
+    assert rc == 0
+    after = rows(out / "trials.csv")
+    assert len(after) == kept + 2
+    assert [{"kp": float(r["kp"]), "kd": float(r["kd"])} for r in after[:kept]] == first
 
 
 # -- objectives ---------------------------------------------------------------------------------
