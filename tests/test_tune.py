@@ -146,7 +146,7 @@ def test_without_optuna_twin_imports_and_tune_says_what_is_missing(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-# -- a search ---------------------------------------------------------------------------------------
+# -- a search ------------------------------------------------------------------------------------
 ARGS = ("--params", "kp,ki,kd", "--trials", "6", "--seed", "3", "--workers", "1")
 
 
@@ -338,6 +338,27 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
     after = rows(out / "trials.csv")
     assert len(after) == kept + 2
     assert [{"kp": float(r["kp"]), "kd": float(r["kd"])} for r in after[:kept]] == first
+
+
+def test_outputs_that_cannot_be_written_exit_1_and_resume_writes_them(tmp_path, capsys,
+                                                                      monkeypatch):
+    from twin import tune_report
+    sc = scenario_file(tmp_path)
+    out = tmp_path / "full"
+    argv = ("--params", "kp", "--trials", "3", "--workers", "1")
+    real = tune_report.write_atomic
+
+    def disk_full(path, data):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(tune_report, "write_atomic", disk_full)
+    rc, _, err = tune(capsys, sc, out, *argv)
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert rc == 1 and len(errors) == 1 and "No space left on device" in errors[0]
+    assert not (out / "best.toml").exists() and (out / "study.db").exists()
+    monkeypatch.setattr(tune_report, "write_atomic", real)
+    rc, _, _ = tune(capsys, sc, out, *argv, "--resume")
+    assert rc == 0 and len(rows(out / "trials.csv")) == 3 and (out / "best.toml").exists()
 
 
 # -- objectives ---------------------------------------------------------------------------------

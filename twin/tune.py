@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import itertools
 import json
 import math
 import sys
@@ -153,7 +154,8 @@ def setup(path: str, params: str, *, sets=(), ranges=(), robust=None, draws=None
         return ScenarioError(where, why, src)
 
     if objective not in OBJECTIVES:
-        raise bad("--objective", f"unknown objective {objective!r} (known: {', '.join(OBJECTIVES)})")
+        raise bad("--objective", f"unknown objective {objective!r} "
+                  f"(known: {', '.join(OBJECTIVES)})")
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise bad("--trials", f"must be an integer >= 1, got {trials!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -227,7 +229,6 @@ def _robust_plants(su: Setup, path: str, draws: int | None) -> None:
                             "no perturbed plants", su.source)
     grid = [k for k in keys if k in sw.grid]
     n = min(draws or sw.runs, sw.runs)
-    import itertools
     plants = []
     for combo in itertools.product(*(sw.grid[k] for k in grid)):
         point = dict(zip(grid, combo))
@@ -500,8 +501,9 @@ def evaluate(client, run_one, su: Setup, params: dict) -> dict:
     raws = {"nominal": [plant_raw(su.raw, params)]}
     if su.plants:
         raws["robust"] = [plant_raw(su.raw, params, v) for v in su.plants]
-    futs = {k: client.map(run_one, v, pure=False, key=[f"a-axis-tune-eval-{k}-{i}-"
-                                                         f"{time.time_ns()}" for i in range(len(v))])
+    stamp = time.time_ns()
+    futs = {k: client.map(run_one, v, pure=False,
+                          key=[f"a-axis-tune-eval-{k}-{i}-{stamp}" for i in range(len(v))])
             for k, v in raws.items()}
     return {k: score(client.gather(f), k == "robust") for k, f in futs.items()}
 
@@ -534,7 +536,14 @@ def main(args, check_writable) -> int:
         best = tune_report.pick(study, su)
         best_eval = evaluate(client, run_one, su, best.params) if best is not None else None
     wall = time.perf_counter() - t0
-    paths = tune_report.write_all(out, su, study, best, baseline, best_eval,
-                                  {"wall_time_s": wall, "ran": ran, "workers": n_parallel})
+    try:
+        tune_report.write_all(out, su, study, best, baseline, best_eval,
+                              {"wall_time_s": wall, "ran": ran, "workers": n_parallel})
+    except OSError as e:    # a full disk, say: the study is kept, the outputs can be redone
+        where = " ".join(str(e.filename or out).split())
+        print(f"error: {where}: cannot write ({' '.join(str(e.strerror or e).split())}); the "
+              f"trials are kept in {out / STUDY_FILE} (--resume writes the outputs again)",
+              file=sys.stderr)
+        return 1
     print(tune_report.summary_line(su, study, best, baseline, best_eval, out))
-    return 0 if paths else 1
+    return 0

@@ -192,7 +192,8 @@ def report_md(su, study, best, baseline, best_eval, info) -> str:
     cols = "| | parameters | max \\|e\\| (rad) | chattering (Nm/s) |"
     sep = "|---|---|---|---|"
     if su.plants:
-        cols += " p95 max \\|e\\| perturbed (rad) | median max \\|e\\| (rad) | median chattering (Nm/s) |"
+        cols += (" p95 max \\|e\\| perturbed (rad) | median max \\|e\\| (rad) |"
+                 " median chattering (Nm/s) |")
         sep += "---|---|---|"
     L += head + [cols, sep, _row("scenario's gains", _gains(su, su.baseline), baseline)]
     if best is not None:
@@ -245,6 +246,7 @@ def summary_line(su, study, best, baseline, best_eval, out: Path) -> str:
            f"max |e| {_g(e.get('error'))} rad (scenario's gains {_g(e0.get('error'))} rad), "
            f"chattering {_g(e.get('chattering'))} Nm/s")
     if "robust" in best_eval:
-        txt += (f"; p95 over {len(su.plants)} perturbed plants {_g(best_eval['robust'].get('error'))}"
+        txt += (f"; p95 over {len(su.plants)} perturbed plants "
+                f"{_g(best_eval['robust'].get('error'))}"
                 f" rad (scenario's gains {_g(baseline['robust'].get('error'))} rad)")
     return txt + f"\n  outputs in {out}/ (best.toml, trials.csv, pareto.png, report.md)"
