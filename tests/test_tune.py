@@ -310,22 +310,25 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
             if (out / "study.db").exists():
-                try:
-                    study = optuna.load_study(study_name="a-axis-tune",
-                                              storage=f"sqlite:///{out / 'study.db'}")
+                try:    # read only: creating the tables here would race the search's own
+                    storage = optuna.storages.RDBStorage(
+                        f"sqlite:///{out / 'study.db'}", skip_table_creation=True,
+                        skip_compatibility_check=True)
+                    study = optuna.load_study(study_name="a-axis-tune", storage=storage)
                     done = len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
                 except Exception:     # the study is not created yet
                     done = 0
                 if done >= 4:
                     break
             time.sleep(0.05)   # polling another process, not waiting on the simulation
-        os.killpg(proc.pid, signal.SIGINT)       # Ctrl-C: the whole process group
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)   # Ctrl-C: the whole process group
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert done >= 4, "the search ended before it could be interrupted"
+    assert done >= 4, f"the search ended before it could be interrupted: {err}"
     assert proc.returncode == 130, err
     assert "tune interrupted" in err and "--resume" in err
     study = optuna.load_study(study_name="a-axis-tune", storage=f"sqlite:///{out / 'study.db'}")
