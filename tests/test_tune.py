@@ -98,6 +98,7 @@ BAD = [
     (("--params", "kp", "--resume"), "--resume", "nothing to resume"),
     (("--params", "kp", "--robust", "nonexistent.toml"), "file", "not found"),
     (("--params", "kp", "--draws", "3"), "--draws", "only with --robust"),
+    (("--params", "kp", "--scheduler", "tcp://127.0.0.1:9"), "--scheduler", "cannot connect"),
 ]
 
 

@@ -520,10 +520,15 @@ def main(args, check_writable) -> int:
     out = Path(args.out) if args.out else Path("runs") / "tune" / su.name
     for name in (STUDY_FILE, *tune_report.OUTPUTS):
         check_writable(out / name, "--out", su.source)
-    optuna, study = open_study(su, out, args.resume)
+    _optuna()                                   # missing: bad input, before anything runs
+    if args.resume and not (out / STUDY_FILE).exists():
+        raise ScenarioError("--resume", f"{out / STUDY_FILE} does not exist: nothing to resume",
+                            su.source)
     _, dask_client, run_one = _sweep_api()
     t0 = time.perf_counter()
+    # the cluster first: a --scheduler that cannot be reached leaves no study behind
     with dask_client(args.scheduler, args.workers, su.source) as client:
+        optuna, study = open_study(su, out, args.resume)
         n_parallel = args.workers or max(1, sum(client.nthreads().values()))
         baseline = evaluate(client, run_one, su, su.baseline)
         try:
