@@ -69,7 +69,6 @@ def test_parameters_without_a_sign_or_with_default_zero_have_no_range():
     decl = {p.name: p for p in FSMC.PARAMS}
     assert search_range(decl["theta_f0"]) is None         # any sign
     assert search_range(decl["D"]) is None                # default 0: no decades around it
-    assert search_range(decl["u_is_worm_torque"]) is None  # not a number
     assert search_range(decl["theta_p0"]) is None         # a vector
 
 
@@ -119,7 +118,7 @@ def test_a_controller_without_those_parameters_exits_2(tmp_path, capsys):
     assert "'kp' is not a parameter of controller 'tsmc_sat'" in err
 
 
-@pytest.mark.parametrize("param,why", [("u_is_worm_torque", "only numbers"),
+@pytest.mark.parametrize("param,why", [("theta_p0", "a vector parameter; only numbers"),
                                        ("D", "--range D=lo:hi"), ("theta_f0", "no default")])
 def test_fsmc_parameters_that_cannot_be_searched_by_default_exit_2(tmp_path, capsys, param, why):
     sc = scenario_file(tmp_path, "sine_fsmc_worm_layer")

@@ -245,7 +245,7 @@ def cmd_sweep(args) -> int:
 
 def cmd_tune(args) -> int:
     from twin.tune import main as tune_main
-    return tune_main(args, check_writable)
+    return tune_main(args)
 
 
 def cmd_bench(args) -> int:

@@ -41,11 +41,8 @@ CHATTER_FLOOR = 1e-9  # Nm/s: a constant torque has chattering 0, whose log10 is
 # -- the sweep functions tuning uses: one place, since twin/sweep.py may move -------------------
 def _sweep_api():
     """(load_sweep, dask_client, run_one) of the sweeps (their public functions)."""
-    try:                       # the sweeps split by concern
-        from twin.sweep_dask import dask_client, run_one
-        from twin.sweep_file import load_sweep
-    except ImportError:        # before the split: all in twin.sweep
-        from twin.sweep import dask_client, load_sweep, run_one
+    from twin.sweep_dask import dask_client, run_one
+    from twin.sweep_file import load_sweep
     return load_sweep, dask_client, run_one
 
 
@@ -508,10 +505,10 @@ def evaluate(client, run_one, su: Setup, params: dict) -> dict:
     return {k: score(client.gather(f), k == "robust") for k, f in futs.items()}
 
 
-def main(args, check_writable) -> int:
-    """The ``a-axis tune`` command. twin/cli.py parses the arguments and passes its check that
-    an output file can be written (so this module does not import the command line)."""
+def main(args) -> int:
+    """The ``a-axis tune`` command (twin/cli.py parses the arguments)."""
     from twin import tune_report
+    from twin.io import check_writable
     su = setup(args.scenario, args.params, sets=args.set, ranges=args.range, robust=args.robust,
                draws=args.draws, objective=args.objective, weight=args.weight, seed=args.seed,
                trials=args.trials, max_chattering=args.max_chattering)
