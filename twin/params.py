@@ -20,42 +20,53 @@ INERTIA_BODIES = {
 MOTOR_SIDE = ("J_w0", "J_b2", "J_m", "J_e", "J_b1")
 
 
-def _f(unit: str, source: str, default=None, **kw):
-    return field(default=default, metadata={"unit": unit, "source": source, **kw})
+def param(unit: str, source: str, default=None, *, required: bool = False, **kw):
+    """A dataclass field that says how a scenario file gives it, in its metadata: ``unit``,
+    ``source`` (what it is, where the value comes from), ``kind`` of value ("number",
+    "integer", "bool", "string", "schedule", "pair"; by default "bool" for a bool default,
+    "string" with ``choices``, else "number"), bounds ``gt``, ``ge``, ``lt``, ``le``,
+    ``choices``. ``required``: no default, the file must give it. twin.scenario reads files
+    by these alone."""
+    if "kind" not in kw:
+        kw["kind"] = ("bool" if isinstance(default, bool) else
+                      "string" if "choices" in kw or isinstance(default, str) else "number")
+    meta = {"unit": unit, "source": source, **kw}
+    return field(metadata=meta) if required else field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
 class PlantParams:
     """Overrides of the model's parameters (``None``: take the MJCF's value)."""
 
-    mu: float | None = _f("-", "Table 4 μ_s = 0.15 (MJCF custom mu_s)", min=0.0)
-    load_mass: float | None = _f("kg", "20 kg block (MJCF body load_block)", min=0.0)
-    load_arm: float | None = _f("m", "d = 0.5 m (MJCF site load_site)", min=0.0)
-    alpha_deg: float | None = _f("deg", "Table 4 pressure angle 20°", gt=0.0, lt=90.0)
-    lambda_deg: float | None = _f("deg", "Table 4 lead angle 5°", gt=0.0, lt=90.0)
-    r_w: float | None = _f("m", "Table 4 worm pitch radius 0.04 m", gt=0.0)
-    r_g: float | None = _f("m", "Table 4 gear pitch radius 0.18 m", gt=0.0)
-    i_b: float | None = _f("-", "Table 4 belt ratio 2", gt=0.0)
-    i_wg: float | None = _f("-", "Table 4 worm-gear ratio 90", gt=0.0)
-    gravity: float | None = _f("m/s²", "9.80665 (MJCF option gravity)", min=0.0)
-    torque_limit: float | None = _f("Nm", "±50 Nm static torque, 1FT7105 (MJCF motor ctrlrange); "
-                                    "0 = unlimited", min=0.0)
-    viscous: float = _f("Nm·s/rad", "assumed 0: the paper has no bearing friction", 0.0, min=0.0)
-    mesh: str = _f("-", "docs/model.md: 'paper' keeps eq. 1 as printed, 'consistent' scales C "
-                   "by 1/(C0·i_wg)", "paper", choices=("paper", "consistent"))
-    load_inertia: bool = _f("-", "add the block's own inertia m·d² (the paper leaves it out)", False)
-    joint_limit: bool = _f("-", "A-axis range [-120°, +30°] (MJCF joint range) as a rigid end "
-                           "stop: the axis stops there (θ̇ := 0) and stays while pushed on it; "
-                           "off by default, the paper's model has none", False)
-    J_w0: float | None = _f("kg m²", "Table 4", gt=0.0)
-    J_b2: float | None = _f("kg m²", "Table 4", gt=0.0)
-    J_m: float | None = _f("kg m²", "Table 4 / 1FT7105 datasheet", gt=0.0)
-    J_e: float | None = _f("kg m²", "Table 4", gt=0.0)
-    J_b1: float | None = _f("kg m²", "Table 4", gt=0.0)
-    J_g0: float | None = _f("kg m²", "Table 4", gt=0.0)
-    J_s: float | None = _f("kg m²", "Table 4", gt=0.0)
-    J_c: float | None = _f("kg m²", "Table 4", gt=0.0)
-    J_f: float | None = _f("kg m²", "Table 4", gt=0.0)
+    mu: float | None = param("-", "Table 4 μ_s = 0.15 (MJCF custom mu_s)", ge=0.0)
+    load_mass: float | None = param("kg", "20 kg block (MJCF body load_block)", ge=0.0)
+    load_arm: float | None = param("m", "d = 0.5 m (MJCF site load_site)", ge=0.0)
+    alpha_deg: float | None = param("deg", "Table 4 pressure angle 20°", gt=0.0, lt=90.0)
+    lambda_deg: float | None = param("deg", "Table 4 lead angle 5°", gt=0.0, lt=90.0)
+    r_w: float | None = param("m", "Table 4 worm pitch radius 0.04 m", gt=0.0)
+    r_g: float | None = param("m", "Table 4 gear pitch radius 0.18 m", gt=0.0)
+    i_b: float | None = param("-", "Table 4 belt ratio 2", gt=0.0)
+    i_wg: float | None = param("-", "Table 4 worm-gear ratio 90", gt=0.0)
+    gravity: float | None = param("m/s²", "9.80665 (MJCF option gravity)", ge=0.0)
+    torque_limit: float | None = param("Nm", "±50 Nm static torque, 1FT7105 (MJCF motor "
+                                       "ctrlrange); 0 = unlimited", ge=0.0)
+    viscous: float = param("Nm·s/rad", "assumed 0: the paper has no bearing friction", 0.0, ge=0.0)
+    mesh: str = param("-", "docs/model.md: 'paper' keeps eq. 1 as printed, 'consistent' scales C "
+                       "by 1/(C0·i_wg)", "paper", choices=("paper", "consistent"))
+    load_inertia: bool = param("-", "add the block's own inertia m·d² (the paper leaves it "
+                               "out)", False)
+    joint_limit: bool = param("-", "A-axis range [-120°, +30°] (MJCF joint range) as a rigid end "
+                               "stop: the axis stops there (θ̇ := 0) and stays while pushed on it; "
+                               "off by default, the paper's model has none", False)
+    J_w0: float | None = param("kg m²", "Table 4", gt=0.0)
+    J_b2: float | None = param("kg m²", "Table 4", gt=0.0)
+    J_m: float | None = param("kg m²", "Table 4 / 1FT7105 datasheet", gt=0.0)
+    J_e: float | None = param("kg m²", "Table 4", gt=0.0)
+    J_b1: float | None = param("kg m²", "Table 4", gt=0.0)
+    J_g0: float | None = param("kg m²", "Table 4", gt=0.0)
+    J_s: float | None = param("kg m²", "Table 4", gt=0.0)
+    J_c: float | None = param("kg m²", "Table 4", gt=0.0)
+    J_f: float | None = param("kg m²", "Table 4", gt=0.0)
 
     def overrides(self) -> dict:
         """The fields that differ from the defaults."""

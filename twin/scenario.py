@@ -1,8 +1,13 @@
 """Scenario files (TOML): strict loading into typed dataclasses, overrides, and writing back.
 
-The format is docs/formats.md's. Loading is strict: an unknown section or key, a wrong type,
-a non-finite number or a value out of its range raises :class:`ScenarioError` naming the file,
-the key and why, before anything runs or is written.
+The format is docs/formats.md's. One reader, :func:`_read`, builds every section from its
+dataclass's own fields: each field's metadata (:func:`twin.params.param`) gives its kind of value,
+bounds and choices, and a field without a default is required. A section with several kinds
+(``[reference]``, ``[disturbance]``) has one class per kind. Loading is strict: an unknown
+section or key, a wrong type, a non-finite number or a value out of its range raises
+:class:`ScenarioError` naming the file, the key and why, before anything runs or is written.
+What relates keys of different sections (dt_control a multiple of dt_physics, the initial
+angle within the model's joint range, ...) is checked in :data:`RELATIONS`.
 """
 
 from __future__ import annotations
@@ -10,22 +15,27 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
+from twin.disturbances import DISTURBANCES, Disturbance, NoDisturbance
 from twin.errors import ScenarioError
-from twin.params import PlantParams
-from twin.references import Reference
+from twin.params import PlantParams, param
+from twin.references import REFERENCES, HoldReference, Reference
 
 NAME_RE = re.compile(r"\A[A-Za-z0-9_-]+\Z")  # \Z, not $: "$" lets "a\n" through
 EXPECT_OPS = ("lt", "le", "gt", "ge")
-# The A-axis range (docs/formats.md, the MJCF joint range): an initial angle outside it is bad input
-# whether or not the plant enforces the limit.
+EXPECT_STATUS = ("ok", "diverged", "controller_failed")
+MAX_STEPS = 10**8           # physics steps per run: beyond, the arrays alone would not fit
+INT64 = (-2**63, 2**63 - 1)  # TOML integers are 64-bit; larger ones do not convert to float
 
 
 def theta_range() -> tuple[float, float]:
-    """The A-axis range (rad), from the MJCF's joint range ([-120°, +30°])."""
+    """The A-axis range (rad): the MJCF's joint range. An initial angle outside it is bad input
+    whether or not the plant enforces the limit."""
     from twin.plant import model_defaults
     return model_defaults()["joint_range"]
 
@@ -34,11 +44,95 @@ def __getattr__(name):
     if name == "THETA_RANGE":
         return theta_range()
     raise AttributeError(name)
-MAX_STEPS = 10**8           # physics steps per run: beyond, the arrays alone would not fit
-INT64 = (-2**63, 2**63 - 1)  # TOML integers are 64-bit; larger ones do not convert to float
 
 
-# -- small typed readers ------------------------------------------------------------------------
+# -- sections -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SimConfig:
+    duration: float = param("s", "simulated time, a whole number of physics steps", 10.0, gt=0.0)
+    dt_physics: float = param("s", "RK4 step (meets the 1e-6 rad open-loop fidelity)", 0.005,
+                              gt=0.0, le=0.1)
+    dt_control: float = param("s", "control period, an integer multiple of dt_physics (paper: "
+                              "0.01 s); zero-order hold", 0.01, gt=0.0)
+    x0: tuple[float, float] = param("[rad, rad/s]", "initial [θ, θ̇]; θ within the joint range",
+                                    (0.0, 0.0), kind="pair", names=("theta", "theta_dot"))
+    seed: int = param("-", "random disturbances and sweep draws", 0, kind="integer", ge=0)
+
+    @property
+    def n_sub(self) -> int:
+        return round(self.dt_control / self.dt_physics)
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.duration / self.dt_physics)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    kind: str = param("-", "a controller kind (controllers.make checks it)", "open_loop")
+    params: dict = field(default_factory=dict, metadata={
+        "kind": "rest", "unit": "-", "source": "every other key: the controller's parameters, "
+        "any finite TOML value (controllers.make checks them)"})
+    nominal: str = param("-", '"model": controllers know the nominal plant; "plant": the true one',
+                         "model", choices=("model", "plant"), omit_default=True)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    encoder_step_deg: float = param("deg", "RCN228 measuring step; 0 = ideal angle", 1e-4,
+                                    ge=0.0, le=1.0)
+    velocity: str = param("-", '"estimate" (encoder difference) | "ideal"', "estimate",
+                          choices=("estimate", "ideal"))
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    settle_time: float = param("s", "errors are measured on t >= settle_time", 0.0, ge=0.0)
+
+
+def _section(cls, source: str, **kw):
+    """A field holding a whole section (a dataclass read by its own fields)."""
+    return field(default_factory=cls, metadata={"kind": "section", "cls": cls, "unit": "-",
+                                                "source": source, **kw})
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = param("-", "the default output folder", required=True, kind="string",
+                      pattern=NAME_RE)
+    description: str = param("-", "free text", "")
+    sim: SimConfig = _section(SimConfig, "time steps, initial state, seed")
+    reference: Reference = field(default_factory=HoldReference, metadata={
+        "kind": "tagged", "kinds": REFERENCES, "unit": "-", "source": "what the axis follows"})
+    controller: ControllerConfig = _section(ControllerConfig, "the control law and parameters")
+    plant: PlantParams = _section(PlantParams, "overrides of the model's values (None: the "
+                                  "model's)")
+    sensors: SensorConfig = _section(SensorConfig, "the encoder and the velocity estimate")
+    metrics: MetricsConfig = _section(MetricsConfig, "where errors are measured")
+    disturbance: Disturbance = field(default_factory=NoDisturbance, metadata={
+        "kind": "tagged", "kinds": DISTURBANCES, "unit": "-",
+        "source": "external cutting torque on the gear, added to τ_l"})
+    expect: dict = field(default_factory=dict, metadata={
+        "kind": "expect", "unit": "-", "source": "checks on metrics.json", "omit_default": True})
+    source: str | None = field(default=None, metadata={"file": False})  # for messages
+
+    def to_dict(self, plant_values: dict | None = None, controller_params: dict | None = None
+                ) -> dict:
+        """The scenario as a TOML-ready dict; with the resolved values, every default filled."""
+        sc = self
+        if controller_params is not None:
+            sc = replace(sc, controller=replace(sc.controller, params=dict(controller_params)))
+        if plant_values is not None:
+            sc = replace(sc, plant=replace(sc.plant, **{
+                f.name: plant_values[f.name] for f in fields(PlantParams)
+                if getattr(sc.plant, f.name) is None and plant_values.get(f.name) is not None}))
+        return _write(sc)
+
+
+SECTIONS = tuple(f.name for f in fields(Scenario) if f.metadata.get("file", True))
+
+
+# -- the reader ---------------------------------------------------------------------------------
 def _number(v, where, *, integer=False, gt=None, ge=None, lt=None, le=None):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ScenarioError(where, f"expected a number, got {type(v).__name__} {v!r}")
@@ -101,148 +195,121 @@ def schedule(v, where) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
-# -- sections -----------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SimConfig:
-    duration: float = 10.0       # s
-    dt_physics: float = 0.005    # s, RK4 step (meets the 1e-6 rad open-loop fidelity)
-    dt_control: float = 0.01     # s, an integer multiple of dt_physics (paper: 0.01 s)
-    x0: tuple[float, float] = (0.0, 0.0)  # [θ rad, θ̇ rad/s]
-    seed: int = 0                # random disturbances and sweep draws
-
-    @property
-    def n_sub(self) -> int:
-        return round(self.dt_control / self.dt_physics)
-
-    @property
-    def n_steps(self) -> int:
-        return round(self.duration / self.dt_physics)
+def _pair(v, where, meta) -> tuple[float, float]:
+    """[a, b]: two numbers, in the units of the field."""
+    names = [f"{n} {u}" for n, u in zip(meta["names"], meta["unit"].strip("[]").split(", "))]
+    if not isinstance(v, list) or len(v) != 2:
+        raise ScenarioError(where, f"expected [{', '.join(names)}], got {v!r}")
+    return (_number(v[0], where + "[0]"), _number(v[1], where + "[1]"))
 
 
-@dataclass(frozen=True)
-class ControllerConfig:
-    kind: str = "open_loop"
-    params: dict = field(default_factory=dict)   # checked by controllers.make
-    nominal: str = "model"  # "model": controllers know the nominal plant; "plant": the true one
-
-
-@dataclass(frozen=True)
-class SensorConfig:
-    encoder_step_deg: float = 1e-4   # deg, RCN228 measuring step; 0 = ideal angle
-    velocity: str = "estimate"       # "estimate" (encoder difference) | "ideal"
-
-
-@dataclass(frozen=True)
-class MetricsConfig:
-    settle_time: float = 0.0   # s: errors are measured on t >= settle_time
-
-
-@dataclass(frozen=True)
-class DisturbanceConfig:
-    """External cutting torque on the gear (Nm), added to τ_l; held per physics step.
-
-    kind "none"; "steps": torque = [[t, Nm], ...] held from each t on; "sine":
-    offset + amplitude·sin(omega·(t − start)) from ``start`` on; "random": a normal torque of
-    standard deviation ``std`` around ``offset``, redrawn every ``hold`` s from ``start`` on
-    (seeded by sim.seed)."""
-
-    kind: str = "none"
-    torque: tuple = ()
-    amplitude: float = 0.0   # Nm
-    omega: float = 0.0       # rad/s
-    offset: float = 0.0      # Nm
-    start: float = 0.0       # s
-    std: float = 0.0         # Nm
-    hold: float = 0.01       # s
-
-
-@dataclass(frozen=True)
-class Scenario:
-    name: str
-    description: str = ""
-    sim: SimConfig = field(default_factory=SimConfig)
-    reference: Reference = field(default_factory=lambda: Reference("hold"))
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
-    plant: PlantParams = field(default_factory=PlantParams)
-    sensors: SensorConfig = field(default_factory=SensorConfig)
-    metrics: MetricsConfig = field(default_factory=MetricsConfig)
-    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
-    expect: dict = field(default_factory=dict)
-    source: str | None = None   # the file it came from, for messages
-
-    def to_dict(self, plant_values: dict | None = None, controller_params: dict | None = None
-                ) -> dict:
-        """The scenario as a TOML-ready dict; with the resolved values, every default filled."""
-        out: dict[str, Any] = {"name": self.name, "description": self.description}
-        out["sim"] = {f.name: _plain(getattr(self.sim, f.name)) for f in fields(SimConfig)}
-        r = self.reference
-        ref = {"kind": r.kind}
-        if r.kind == "sine":
-            ref.update(amplitude=r.amplitude, omega=r.omega, phase=r.phase)
-        elif r.kind == "step":
-            ref.update(value=r.value, at=r.at)
-        out["reference"] = ref
-        ctrl = {"kind": self.controller.kind}
-        ctrl.update(controller_params if controller_params is not None else self.controller.params)
-        if self.controller.nominal != "model":
-            ctrl["nominal"] = self.controller.nominal
-        out["controller"] = _plain(ctrl)
-        plant = {}
-        for f in fields(PlantParams):
-            v = getattr(self.plant, f.name)
-            if v is None and plant_values is not None:
-                v = plant_values.get(f.name)
-            if v is not None:
-                plant[f.name] = v
-        out["plant"] = plant
-        out["sensors"] = {f.name: getattr(self.sensors, f.name) for f in fields(SensorConfig)}
-        out["metrics"] = {f.name: getattr(self.metrics, f.name) for f in fields(MetricsConfig)}
-        d = self.disturbance
-        dist = {"kind": d.kind}
-        keys = {"none": (), "steps": ("torque",), "sine": ("amplitude", "omega", "offset", "start"),
-                "random": ("std", "offset", "hold", "start")}[d.kind]
-        dist.update({k: _plain(getattr(d, k)) for k in keys})
-        out["disturbance"] = dist
-        if self.expect:
-            out["expect"] = dict(self.expect)
-        return out
-
-
-def _plain(v):
-    if isinstance(v, tuple):
-        return [_plain(x) for x in v]
+def _any_value(v, where):
+    """A controller parameter: any TOML value (the controller checks its meaning), finite."""
+    if not isinstance(v, (bool, int, float, str, list, dict)):
+        raise ScenarioError(where, f"expected a TOML value, got {type(v).__name__} {v!r}")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ScenarioError(where, f"must be finite, got {v!r}")
+    if isinstance(v, int) and not isinstance(v, bool) and not INT64[0] <= v <= INT64[1]:
+        raise ScenarioError(where, f"out of range (a 64-bit integer), got {v!r}")
+    if isinstance(v, list):
+        for i, x in enumerate(v):
+            _any_value(x, f"{where}[{i}]")
     if isinstance(v, dict):
-        return {k: _plain(x) for k, x in v.items()}
+        for k, x in v.items():
+            _any_value(x, f"{where}.{k}")
     return v
 
 
-SECTIONS = ("name", "description", "sim", "reference", "controller", "plant", "sensors",
-            "metrics", "disturbance", "expect")
+def _expect(v, where) -> dict:
+    """{status = "ok", <metric> = {lt = ..., ...}, ...}: checks on metrics.json."""
+    from twin.metrics import METRIC_NAMES  # late: metrics imports numpy only
+    expect = {}
+    for k, bounds in _table(v, where).items():
+        w = f"{where}.{k}"
+        if k == "status":
+            expect[k] = _string(bounds, w, EXPECT_STATUS)
+            continue
+        if k not in METRIC_NAMES:
+            raise ScenarioError(w, f"unknown metric (known: {', '.join(METRIC_NAMES)})")
+        bounds = _table(bounds, w)
+        if not bounds:
+            raise ScenarioError(w, "expected a bound like {lt = 1e-3}")
+        for op, bound in bounds.items():
+            if op not in EXPECT_OPS:
+                raise ScenarioError(f"{w}.{op}", f"unknown comparison (use {', '.join(EXPECT_OPS)})")
+            _number(bound, f"{w}.{op}")
+        expect[k] = dict(bounds)
+    return expect
 
 
-def from_dict(raw: dict, source: str | None = None) -> Scenario:
-    """Validate a parsed scenario; raises ScenarioError (with ``source`` as the file)."""
-    try:
-        return _from_dict(raw, source)
-    except ScenarioError as e:
-        raise e.in_file(source) if source else e
+def _tagged(v, where, kinds: dict, default: str):
+    """A section with a ``kind`` key: the class of that kind, read from the other keys."""
+    t = dict(_table(v, where))
+    kind = _string(t.pop("kind", default), f"{where}.kind", tuple(kinds))
+    return _read(kinds[kind], t, where, tag=kind)
 
 
-def _from_dict(raw: dict, source) -> Scenario:
-    _check_keys(raw, SECTIONS, "")
-    if "name" not in raw:
-        raise ScenarioError("name", "required key missing")
-    name = _string(raw["name"], "name")
-    if not NAME_RE.fullmatch(name):
-        raise ScenarioError("name", f"must match [A-Za-z0-9_-]+, got {name!r}")
-    desc = _string(raw.get("description", ""), "description")
+def _value(f, v, where):
+    """One key's value, checked by its field's metadata."""
+    m = f.metadata
+    kind = m["kind"]
+    if kind == "number" or kind == "integer":
+        return _number(v, where, integer=kind == "integer", gt=m.get("gt"), ge=m.get("ge"),
+                       lt=m.get("lt"), le=m.get("le"))
+    if kind == "string":
+        s = _string(v, where, m.get("choices"))
+        pattern = m.get("pattern")
+        if pattern is not None and not pattern.fullmatch(s):
+            raise ScenarioError(where, f"must match {pattern.pattern[2:-2]}, got {s!r}")
+        return s
+    if kind == "bool":
+        return _bool(v, where)
+    if kind == "schedule":
+        return schedule(v, where)
+    if kind == "pair":
+        return _pair(v, where, m)
+    if kind == "section":
+        return _read(m["cls"], _table(v, where), where)
+    if kind == "tagged":
+        return _tagged(v, where, m["kinds"], f.default_factory().kind)
+    if kind == "expect":
+        return _expect(v, where)
+    raise TypeError(f"{where}: no reader for kind {kind!r}")   # a field declared wrong
 
-    s = _table(raw.get("sim", {}), "sim")
-    _check_keys(s, [f.name for f in fields(SimConfig)], "sim")
-    dflt = SimConfig()
-    duration = _number(s.get("duration", dflt.duration), "sim.duration", gt=0.0)
-    dtp = _number(s.get("dt_physics", dflt.dt_physics), "sim.dt_physics", gt=0.0, le=0.1)
-    dtc = _number(s.get("dt_control", dflt.dt_control), "sim.dt_control", gt=0.0)
+
+def _read(cls, table: dict, where: str, tag: str | None = None, relations=None):
+    """An instance of the dataclass ``cls`` from a TOML table, by its fields' metadata.
+
+    A missing key takes the field's default (a missing section: read from an empty table, so
+    that its checks run); a field without a default is required. ``relations`` (name -> check
+    of the values read so far) run after that field is read."""
+    keyed = [f for f in fields(cls) if f.metadata.get("file", True)]
+    rest = next((f for f in keyed if f.metadata["kind"] == "rest"), None)
+    named = [f.name for f in keyed if f is not rest]
+    if rest is None:
+        _check_keys(table, named + ["kind"] if tag else named, where)
+    values: dict[str, Any] = {}
+    for f in keyed:
+        w = f"{where}.{f.name}" if where else f.name
+        if f is rest:
+            values[f.name] = {k: _any_value(v, f"{where}.{k}") for k, v in table.items()
+                              if k not in named}
+        elif f.name in table:
+            values[f.name] = _value(f, table[f.name], w)
+        elif f.metadata["kind"] in ("section", "tagged"):
+            values[f.name] = _value(f, {}, w)
+        elif f.default is MISSING and f.default_factory is MISSING:
+            raise ScenarioError(w, f'required for kind = "{tag}"' if tag else
+                                "required key missing")
+        if relations and f.name in relations:
+            relations[f.name](values)
+    return cls(**values)
+
+
+# -- what relates sections ----------------------------------------------------------------------
+def _check_sim(v: dict) -> None:
+    sim: SimConfig = v["sim"]
+    duration, dtp, dtc = sim.duration, sim.dt_physics, sim.dt_control
     n = dtc / dtp
     if not math.isfinite(n) or round(n) < 1 or abs(n - round(n)) > 1e-9 * max(1.0, n):
         raise ScenarioError("sim.dt_control", f"must be an integer multiple of dt_physics "
@@ -254,135 +321,74 @@ def _from_dict(raw: dict, source) -> Scenario:
     if round(nsteps) < 1 or abs(nsteps - round(nsteps)) > 1e-6 * max(1.0, nsteps):
         raise ScenarioError("sim.duration", f"must be a whole number (>= 1) of physics steps "
                             f"({duration:g} s / {dtp:g} s = {nsteps:.6g})")
-    x0 = s.get("x0", list(dflt.x0))
-    if not isinstance(x0, list) or len(x0) != 2:
-        raise ScenarioError("sim.x0", f"expected [theta rad, theta_dot rad/s], got {x0!r}")
-    x0 = (_number(x0[0], "sim.x0[0]"), _number(x0[1], "sim.x0[1]"))
     lo, hi = theta_range()
-    if not lo <= x0[0] <= hi:
-        raise ScenarioError("sim.x0", f"theta0 = {x0[0]:g} rad is outside the A-axis range "
-                            f"[{lo:.4f}, {hi:.4f}] rad ([-120 deg, +30 deg])")
-    seed = _number(s.get("seed", dflt.seed), "sim.seed", integer=True, ge=0)
-    sim = SimConfig(duration, dtp, dtc, x0, seed)
+    th0 = sim.x0[0]
+    if not lo <= th0 <= hi:
+        raise ScenarioError("sim.x0", f"theta0 = {th0:g} rad is outside the A-axis range "
+                            f"[{lo:.4f}, {hi:.4f}] rad ([{math.degrees(lo):.4g} deg, "
+                            f"{math.degrees(hi):+.4g} deg], the model's joint range)")
 
-    r = _table(raw.get("reference", {}), "reference")
-    kind = _string(r.get("kind", "hold"), "reference.kind", ("sine", "step", "hold"))
-    allowed = {"sine": ("kind", "amplitude", "omega", "phase"), "step": ("kind", "value", "at"),
-               "hold": ("kind",)}[kind]
-    _check_keys(r, allowed, "reference")
-    if kind == "sine":
-        for k in ("amplitude", "omega"):
-            if k not in r:
-                raise ScenarioError(f"reference.{k}", "required for kind = \"sine\"")
-        ref = Reference("sine", amplitude=_number(r["amplitude"], "reference.amplitude"),
-                        omega=_number(r["omega"], "reference.omega"),
-                        phase=_number(r.get("phase", 0.0), "reference.phase"), theta0=x0[0])
-    elif kind == "step":
-        if "value" not in r:
-            raise ScenarioError("reference.value", "required for kind = \"step\"")
-        ref = Reference("step", value=_number(r["value"], "reference.value"),
-                        at=_number(r.get("at", 0.0), "reference.at", ge=0.0), theta0=x0[0])
-    else:
-        ref = Reference("hold", theta0=x0[0])
 
-    c = dict(_table(raw.get("controller", {}), "controller"))
-    ckind = _string(c.pop("kind", "open_loop"), "controller.kind")
-    nominal = _string(c.pop("nominal", "model"), "controller.nominal", ("model", "plant"))
-    for k, v in c.items():
-        _check_value_finite(v, f"controller.{k}")
-    controller = ControllerConfig(ckind, c, nominal)
+def _start_at_x0(v: dict) -> None:
+    """The reference starts from the initial angle (a step holds it before ``at``)."""
+    v["reference"] = replace(v["reference"], theta0=v["sim"].x0[0])
 
-    p = _table(raw.get("plant", {}), "plant")
-    pf = {f.name: f for f in fields(PlantParams)}
-    _check_keys(p, pf, "plant")
-    pv = {}
-    for k, v in p.items():
-        meta = pf[k].metadata
-        w = f"plant.{k}"
-        if k == "mesh":
-            pv[k] = _string(v, w, meta["choices"])
-        elif k in ("load_inertia", "joint_limit"):
-            pv[k] = _bool(v, w)
-        else:
-            pv[k] = _number(v, w, gt=meta.get("gt"), ge=meta.get("min"), lt=meta.get("lt"))
-    plant = PlantParams(**pv)
 
-    se = _table(raw.get("sensors", {}), "sensors")
-    _check_keys(se, [f.name for f in fields(SensorConfig)], "sensors")
-    sensors = SensorConfig(
-        _number(se.get("encoder_step_deg", SensorConfig.encoder_step_deg),
-                "sensors.encoder_step_deg", ge=0.0, le=1.0),
-        _string(se.get("velocity", SensorConfig.velocity), "sensors.velocity",
-                ("estimate", "ideal")))
-
-    me = _table(raw.get("metrics", {}), "metrics")
-    _check_keys(me, ["settle_time"], "metrics")
-    settle = _number(me.get("settle_time", 0.0), "metrics.settle_time", ge=0.0)
+def _check_settle(v: dict) -> None:
+    settle, duration = v["metrics"].settle_time, v["sim"].duration
     if settle >= duration:
         raise ScenarioError("metrics.settle_time", f"must be < sim.duration ({duration:g} s), "
                             f"got {settle:g}: the error window would be empty")
-    metrics = MetricsConfig(settle)
-
-    di = _table(raw.get("disturbance", {}), "disturbance")
-    dkind = _string(di.get("kind", "none"), "disturbance.kind", ("none", "steps", "sine", "random"))
-    dallowed = {"none": (), "steps": ("torque",), "sine": ("amplitude", "omega", "offset", "start"),
-                "random": ("std", "offset", "hold", "start")}[dkind]
-    _check_keys(di, ("kind",) + dallowed, "disturbance")
-    dv: dict[str, Any] = {"kind": dkind}
-    for k in dallowed:
-        if k not in di:
-            continue
-        w = f"disturbance.{k}"
-        if k == "torque":
-            dv[k] = schedule(di[k], w)
-        elif k in ("std", "start"):
-            dv[k] = _number(di[k], w, ge=0.0)
-        elif k == "hold":
-            dv[k] = _number(di[k], w, gt=0.0)
-            if duration / dv[k] > MAX_STEPS:   # one normal draw per hold interval
-                raise ScenarioError(w, f"too short: {duration:g} s / {dv[k]:g} s would be "
-                                    f"more than {MAX_STEPS:g} draws")
-        else:
-            dv[k] = _number(di[k], w)
-    disturbance = DisturbanceConfig(**dv)
-
-    ex = _table(raw.get("expect", {}), "expect")
-    expect = {}
-    for k, v in ex.items():
-        w = f"expect.{k}"
-        if k == "status":
-            expect[k] = _string(v, w, ("ok", "diverged", "controller_failed"))
-            continue
-        from twin.metrics import METRIC_NAMES  # late: metrics imports numpy only
-        if k not in METRIC_NAMES:
-            raise ScenarioError(w, f"unknown metric (known: {', '.join(METRIC_NAMES)})")
-        v = _table(v, w)
-        if not v:
-            raise ScenarioError(w, "expected a bound like {lt = 1e-3}")
-        for op, bound in v.items():
-            if op not in EXPECT_OPS:
-                raise ScenarioError(f"{w}.{op}", f"unknown comparison (use {', '.join(EXPECT_OPS)})")
-            _number(bound, f"{w}.{op}")
-        expect[k] = dict(v)
-
-    return Scenario(name, desc, sim, ref, controller, plant, sensors, metrics, disturbance,
-                    expect, source)
 
 
-def _check_value_finite(v, where):
-    """A controller parameter: any TOML value (the controller checks its meaning), finite."""
-    if not isinstance(v, (bool, int, float, str, list, dict)):
-        raise ScenarioError(where, f"expected a TOML value, got {type(v).__name__} {v!r}")
-    if isinstance(v, float) and not math.isfinite(v):
-        raise ScenarioError(where, f"must be finite, got {v!r}")
-    if isinstance(v, int) and not isinstance(v, bool) and not INT64[0] <= v <= INT64[1]:
-        raise ScenarioError(where, f"out of range (a 64-bit integer), got {v!r}")
-    if isinstance(v, list):
-        for i, x in enumerate(v):
-            _check_value_finite(x, f"{where}[{i}]")
+def _check_draws(v: dict) -> None:
+    hold, duration = getattr(v["disturbance"], "hold", None), v["sim"].duration
+    if hold is not None and duration / hold > MAX_STEPS:   # one normal draw per hold interval
+        raise ScenarioError("disturbance.hold", f"too short: {duration:g} s / {hold:g} s would "
+                            f"be more than {MAX_STEPS:g} draws")
+
+
+RELATIONS = {"sim": _check_sim, "reference": _start_at_x0, "metrics": _check_settle,
+             "disturbance": _check_draws}
+
+
+def from_dict(raw: dict, source: str | None = None) -> Scenario:
+    """Validate a parsed scenario; raises ScenarioError (with ``source`` as the file)."""
+    try:
+        return replace(_read(Scenario, raw, "", relations=RELATIONS), source=source)
+    except ScenarioError as e:
+        raise e.in_file(source) if source else e
+
+
+# -- the writer ---------------------------------------------------------------------------------
+def _plain(v):
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
     if isinstance(v, dict):
-        for k, x in v.items():
-            _check_value_finite(x, f"{where}.{k}")
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+def _write(obj) -> dict:
+    """A dataclass read by :func:`_read` back as its TOML table (None: left out)."""
+    out: dict[str, Any] = {}
+    if isinstance(obj, (Reference, Disturbance)):
+        out["kind"] = obj.kind
+    for f in fields(obj):
+        m = f.metadata
+        if not m.get("file", True):
+            continue
+        v = getattr(obj, f.name)
+        if m["kind"] == "rest":
+            out.update(_plain(v))
+        elif v is None or (m.get("omit_default") and v == (
+                f.default if f.default_factory is MISSING else f.default_factory())):
+            continue
+        elif m["kind"] in ("section", "tagged"):
+            out[f.name] = _write(v)
+        else:
+            out[f.name] = _plain(v)
+    return out
 
 
 # -- files and overrides ------------------------------------------------------------------------
@@ -446,47 +452,10 @@ def _split_set(text: str, source: str):
     return k.strip(), parse_value(v.strip())
 
 
-# -- TOML writer (tomllib only reads) ---------------------------------------------------------------
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + _ESCAPE_RE.sub(_escape, v) + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-# TOML basic strings: escape the quote, the backslash and every control character but tab.
-_ESCAPE_RE = re.compile(r'["\\\x00-\x08\x0a-\x1f\x7f]')
-_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\r": "\\r", "\b": "\\b", "\f": "\\f"}
-
-
-def _escape(m: re.Match) -> str:
-    c = m.group(0)
-    return _ESCAPES.get(c, f"\\u{ord(c):04x}")
-
-
-def _key(k: str) -> str:
-    return k if NAME_RE.fullmatch(k) else _toml_value(k)
-
-
+# -- writing ------------------------------------------------------------------------------------
 def to_toml(d: dict) -> str:
-    lines = []
-    for k, v in d.items():
-        if not isinstance(v, dict):
-            lines.append(f"{_key(k)} = {_toml_value(v)}")
-    for k, v in d.items():
-        if isinstance(v, dict):
-            lines.append(f"\n[{_key(k)}]")
-            lines.extend(f"{_key(kk)} = {_toml_value(vv)}" for kk, vv in v.items())
-    return "\n".join(lines) + "\n"
+    """A scenario (or sweep) dict as TOML text, by tomli-w."""
+    return tomli_w.dumps(d)
 
 
 def as_scenario(scenario) -> Scenario:
