@@ -13,7 +13,7 @@ control instant. Details, bounds and domain randomisation: ``docs/gym.md``.
   ``chattering_weight · |τ_k − τ_{k−1}|`` (per Nm of change of the applied torque between two
   consecutive control periods; none on the first).
 - ``truncated`` at the scenario's duration (``duration / dt_control`` steps), ``terminated``
-  when the run diverges (a non-finite torque, |θ| ≥ 1e3 rad, |θ̇| ≥ 1e3 rad/s, or a MuJoCo
+  when the run diverges (a non-finite torque, |θ| ≥ THETA_MAX, |θ̇| ≥ OMEGA_MAX, or a MuJoCo
   warning: ``Twin.status``).
 - ``reset(seed, options={"plant": {...}})`` rebuilds the *true* plant with those ``[plant]``
   overrides (the scenario's reference, sim and sensors are kept); :func:`plant_sampler` draws
@@ -109,8 +109,8 @@ class AAxisEnv(gym.Env):
         self._tau = 0.0
 
     def _obs_bound(self) -> np.ndarray:
-        """|θ_enc| < 1e3 rad (+ one encoder step) until the run diverges; the velocity estimate
-        is a difference of two such angles over dt_control (or |θ̇| < 1e3 rad/s if ideal); each
+        """|θ_enc| < THETA_MAX (+ one encoder step) until the run diverges; the velocity estimate
+        is a difference of two such angles over dt_control (or |θ̇| < OMEGA_MAX if ideal); each
         reference component within the larger of its extreme over the episode and 1 (rad,
         rad/s, rad/s²: a constant reference would otherwise give a degenerate Box)."""
         tw, sens = self._base, self.scenario.sensors

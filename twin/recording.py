@@ -574,8 +574,12 @@ class Recorder:
 
 
 def _drive_ratios(derived) -> tuple[float, float]:
+    """(i_b, i_wg) of the run's plant; a result without them: the model's own."""
     der = derived or {}
-    return float(der.get("i_b", 2.0)), float(der.get("i_wg", 90.0))
+    if "i_b" not in der or "i_wg" not in der:
+        from twin.plant import model_defaults
+        der = {**model_defaults(), **der}
+    return float(der["i_b"]), float(der["i_wg"])
 
 
 def recorder_of(rec: rr.RecordingStream, result) -> Recorder:

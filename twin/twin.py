@@ -146,7 +146,7 @@ class Twin:
         """Hold the motor torque ``tau_m`` (Nm, saturated) for one control period.
 
         Returns the observation at the next control instant. A non-finite command ends the
-        run as diverged, as does a state leaving |θ| < 1e3 rad, |θ̇| < 1e3 rad/s.
+        run as diverged, as does a state leaving |θ| < THETA_MAX, |θ̇| < OMEGA_MAX.
         """
         if self.done:
             raise RuntimeError(f"the run is over ({self.status}): call reset()"
