@@ -92,6 +92,40 @@ def test_consistent_mesh_scales_by_1_over_C0_iwg_and_keeps_efficiencies():
     assert round(c0 / c1, 3) == 0.349 and round(c2 / c0, 3) == -0.813
 
 
+def eta_wg(mu, alpha, lam):
+    """Worm drives gear: the standard worm-gear efficiency (e.g. Simscape's Worm and Gear)."""
+    return (math.cos(alpha) - mu * math.tan(lam)) / (math.cos(alpha) + mu / math.tan(lam))
+
+
+def eta_gw(mu, alpha, lam):
+    """Gear drives worm; negative: self-locking."""
+    return (math.cos(alpha) - mu / math.tan(lam)) / (math.cos(alpha) + mu * math.tan(lam))
+
+
+@settings(max_examples=300, deadline=None)
+@given(mu=st.floats(0.0, 0.5), alpha_deg=st.floats(5.0, 30.0), lambda_deg=st.floats(1.0, 45.0),
+       r_w=st.floats(0.005, 0.2), r_g=st.floats(0.05, 1.0),
+       mesh=st.sampled_from(["paper", "consistent"]), i_wg=st.floats(5.0, 200.0))
+def test_mesh_efficiencies_are_the_standard_worm_gear_formulas(mu, alpha_deg, lambda_deg, r_w,
+                                                               r_g, mesh, i_wg):
+    # C0/C1 is η_WG and C2/C0 is η_GW for any geometry, either mesh reading and any radii; the
+    # mesh self-locks (C2 < 0, WormGear.self_locking) exactly when η_GW < 0
+    al, lam = math.radians(alpha_deg), math.radians(lambda_deg)
+    c1, c2, c0 = mesh_coefficients(alpha_deg, lambda_deg, r_w, r_g, mu, mesh, i_wg)
+    assert c0 / c1 == pytest.approx(eta_wg(mu, al, lam), rel=1e-12, abs=1e-14)
+    assert c2 / c0 == pytest.approx(eta_gw(mu, al, lam), rel=1e-12, abs=1e-14)
+    locked = WormGear(A=A, J_g=A / 1e3, C1=c1, C2=c2, C0=c0, i_wg=i_wg).self_locking
+    if abs(eta_gw(mu, al, lam)) > 1e-12:
+        assert locked == (eta_gw(mu, al, lam) < 0.0)
+        assert locked == (mu > math.cos(al) * math.tan(lam))   # the textbook self-locking rule
+
+
+def test_table4_efficiencies_are_the_standard_formulas():
+    al, lam = math.radians(ALPHA), math.radians(LAMBDA)
+    assert round(eta_wg(MU_S, al, lam), 4) == 0.3491 and round(eta_gw(MU_S, al, lam), 4) == -0.8132
+    assert round(math.cos(al) * math.tan(lam), 4) == 0.0822   # μ = 0.15 above it: self-locking
+
+
 def test_mesh_coefficients_agree_with_oracle():
     for mu in (0.0, 0.01, 0.15, 0.3):
         for mesh in ("paper", "consistent"):
