@@ -17,21 +17,17 @@ from twin.runner import simulate
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle
+    from tests.conftest import A, I_B, J_G, MGD, PRINTED, TORQUE_LIMIT, mesh_c1
 except ImportError:                    # pragma: no cover
     import oracle
+    from conftest import A, I_B, J_G, MGD, PRINTED, TORQUE_LIMIT, mesh_c1
 
 # Table 4, and docs/model.md's formulas for the derived values (exactly, not the rounded figures)
-J_W = 97.29e-4 + 194.34e-4 + (178e-4 + 8.79e-4 + 11.46e-4) * 2.0 ** 2
-J_G = 790.80e-4 + 6.60 + 5253.68e-4 + 1890e-4
-A = J_W * 90.0
-_al, _la, _mu = math.radians(20.0), math.radians(5.0), 0.15
-C1 = 0.04 * (math.cos(_al) * math.sin(_la) + _mu * math.cos(_la)) / (
-    0.18 * (math.cos(_al) * math.cos(_la) - _mu * math.sin(_la)))
+C1 = mesh_c1()
 G1 = 1.0 / (A + C1 * J_G)
-assert abs(G1 - 0.098295) < 5e-7 and abs(A - 9.76167) < 5e-6   # docs/model.md's figures
-I_B, MGD = 2.0, 20.0 * 9.80665 * 0.5
+assert abs(G1 - PRINTED["g1"]) < 5e-7 and abs(A - PRINTED["A"]) < 5e-6   # docs/model.md's figures
 C, K, DELTA = 15.0, 5.0, 0.05          # docs/controllers.md, TSMC
-LIMIT = 50.0                           # Nm, the motor's static torque
+LIMIT = TORQUE_LIMIT                   # Nm, the motor's static torque
 DT = 0.01                              # s, control period
 
 

@@ -17,14 +17,18 @@ from controllers import (FSMC, KINDS, Controller, ControllerConfigError, Measure
 from controllers.fsmc import Reading, project_ball, project_ball_floor
 from controllers.fuzzy import FuzzyBasis
 
-# docs/model.md, "Derived values"
-A, J_G, C1, C2, G1, G2 = 9.76167, 7.393448, 0.055692, -0.015810, 0.098295, 0.103683
-I_B, M, D, G = 2.0, 20.0, 0.5, 9.80665
+try:                                   # tests/ as a package or as a plain directory
+    from tests.conftest import D, G, I_B, I_WG, M, MGD, PRINTED, TORQUE_LIMIT
+except ImportError:                    # pragma: no cover
+    from conftest import D, G, I_B, I_WG, M, MGD, PRINTED, TORQUE_LIMIT
+
+# docs/model.md, "Derived values", as printed: the nominal plant of these hand computations
+A, J_G, C1, C2, G1, G2 = (PRINTED[k] for k in ("A", "J_g", "C1", "C2", "g1", "g2"))
 DT = 0.01
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def nominal(torque_limit: float | None = 50.0) -> NominalPlant:
+def nominal(torque_limit: float | None = TORQUE_LIMIT) -> NominalPlant:
     return NominalPlant(A=A, J_g=J_G, C1=C1, C2=C2, g1=G1, g2=G2, i_b=I_B, load_mass=M,
                         load_arm=D, gravity=G, torque_limit=torque_limit)
 
@@ -40,21 +44,21 @@ def build(kind: str, params: dict | None = None, **kw):
 
 
 def tau_hat(theta: float) -> float:
-    return 20.0 * 9.80665 * 0.5 * math.cos(theta)
+    return MGD * math.cos(theta)
 
 
 # ---- nominal plant -----------------------------------------------------------------------
 
 def test_nominal_load_torque_is_mgd_cos_theta():
-    assert NOM.load_torque(0.0) == pytest.approx(98.0665, rel=1e-12)
+    assert NOM.load_torque(0.0) == pytest.approx(MGD, rel=1e-12)
     assert NOM.load_torque(math.pi / 3) == pytest.approx(49.03325, rel=1e-12)
 
 
 def test_nominal_from_derived_ignores_other_keys():
-    derived = {"A": A, "J_g": J_G, "J_w": 0.108463, "C1": C1, "C2": C2, "C0": 0.019442,
-               "g1": G1, "g2": G2, "i_b": 2, "i_wg": 90}
-    nom = NominalPlant.from_derived(derived, load_mass=20, load_arm=0.5, gravity=G,
-                                    torque_limit=50)
+    derived = {"A": A, "J_g": J_G, "J_w": PRINTED["J_w"], "C1": C1, "C2": C2,
+               "C0": PRINTED["C0"], "g1": G1, "g2": G2, "i_b": I_B, "i_wg": I_WG}
+    nom = NominalPlant.from_derived(derived, load_mass=M, load_arm=D, gravity=G,
+                                    torque_limit=TORQUE_LIMIT)
     assert nom == NOM
 
 
@@ -249,9 +253,9 @@ STATE = Measurement(theta=0.2, theta_dot=0.5, x_d=0.25, xd_dot=0.4, xd_ddot=-1.0
 def test_tsmc_sign_by_hand():
     ctl = build("tsmc_sign")
     # e = −0.05, ė = 0.1, s = 15·(−0.05) + 0.1 = −0.65, sgn(s) = −1
-    tl = 98.0665 * math.cos(0.2)                          # 96.111699 Nm
-    u = (-15 * 0.1 - tl / 7.393448 + (-1.0) - 5 * (-1.0)) / 0.098295
-    tau = (u + 9.76167 / 7.393448 * tl) / 2
+    tl = MGD * math.cos(0.2)                          # 96.111699 Nm
+    u = (-15 * 0.1 - tl / J_G + (-1.0) - 5 * (-1.0)) / G1
+    tau = (u + A / J_G * tl) / 2
     assert ctl(0.0, STATE) == pytest.approx(tau, rel=1e-12)
     assert u == pytest.approx(-106.817003, abs=1e-6)     # worked on paper: (2.5 − 12.99958)/g1
     assert tau == pytest.approx(10.040290, abs=1e-6)
@@ -261,28 +265,28 @@ def test_tsmc_sign_by_hand():
 def test_tsmc_sign_of_zero_is_zero():
     ctl = build("tsmc_sign")
     m = Measurement(0.0, 0.0, 0.0, 0.0, 0.0)
-    u = -(98.0665 / 7.393448) / 0.098295
-    assert ctl(0.0, m) == pytest.approx((u + 9.76167 / 7.393448 * 98.0665) / 2, rel=1e-12)
+    u = -(MGD / J_G) / G1
+    assert ctl(0.0, m) == pytest.approx((u + A / J_G * MGD) / 2, rel=1e-12)
 
 
 def test_tsmc_sat_inside_and_outside_the_layer():
     ctl = build("tsmc_sat")
-    tl = 98.0665 * math.cos(0.2)
+    tl = MGD * math.cos(0.2)
     # outside: s = −0.65, sat(−13) = −1: same as the sign version
     assert ctl(0.0, STATE) == pytest.approx(build("tsmc_sign")(0.0, STATE), rel=1e-12)
     # inside: θ̇ = 1.17 gives ė = 0.77, s = −0.75 + 0.77 = 0.02, sat(0.02/0.05) = 0.4
     m = STATE._replace(theta_dot=1.17)
-    u = (-15 * 0.77 - tl / 7.393448 + (-1.0) - 5 * 0.4) / 0.098295
-    assert ctl(0.0, m) == pytest.approx((u + 9.76167 / 7.393448 * tl) / 2, rel=1e-12)
+    u = (-15 * 0.77 - tl / J_G + (-1.0) - 5 * 0.4) / G1
+    assert ctl(0.0, m) == pytest.approx((u + A / J_G * tl) / 2, rel=1e-12)
     assert ctl.internals()[0] == pytest.approx(0.02, abs=1e-12)
 
 
 def test_tsmc_params_change_the_law():
     ctl = build("tsmc_sat", {"c": 10, "k": 2, "delta": 1.0})
-    tl = 98.0665 * math.cos(0.2)
+    tl = MGD * math.cos(0.2)
     s = 10 * (-0.05) + 0.1                                # −0.4, sat(−0.4) = −0.4
-    u = (-10 * 0.1 - tl / 7.393448 - 1.0 - 2 * (-0.4)) / 0.098295
-    assert ctl(0.0, STATE) == pytest.approx((u + 9.76167 / 7.393448 * tl) / 2, rel=1e-12)
+    u = (-10 * 0.1 - tl / J_G - 1.0 - 2 * (-0.4)) / G1
+    assert ctl(0.0, STATE) == pytest.approx((u + A / J_G * tl) / 2, rel=1e-12)
     assert ctl.internals()[0] == pytest.approx(s)
 
 
@@ -358,7 +362,7 @@ def test_fsmc_first_steps_by_hand_inside_the_layer():
     m1 = Measurement(theta=0.1, theta_dot=0.52, x_d=0.1, xd_dot=0.5, xd_ddot=-0.3)
     p_hat = 4 * 0.02 + 10 * 0.0
     u1 = (-15 * 0.02 - 0.1 + (-0.3) - p_hat) / 0.1        # = −7.8
-    tau1 = (u1 + 9.76167 / 7.393448 * tau_hat(0.1)) / 2
+    tau1 = (u1 + A / J_G * tau_hat(0.1)) / 2
     assert ctl(0.0, m1) == pytest.approx(tau1, rel=1e-12)
     assert u1 == pytest.approx(-7.8)
     assert ctl.internals() == pytest.approx((0.02, 0.1, 0.1, 4.0, 10.0, u1), rel=1e-12)
@@ -376,7 +380,7 @@ def test_fsmc_first_steps_by_hand_inside_the_layer():
     f2 = float((0.1 + 0.001 * xi1) @ xi2)
     g2 = float((0.1 - 0.00156 * xi1) @ xi2)
     u2 = (-15 * 0.0 - f2 + (-0.3) - 5 * 1.0) / g2
-    tau2 = (u2 + 9.76167 / 7.393448 * tau_hat(0.11)) / 2
+    tau2 = (u2 + A / J_G * tau_hat(0.11)) / 2
     assert ctl(0.01, m2) == pytest.approx(tau2, rel=1e-10)
     assert ctl.internals() == pytest.approx((s2, f2, g2, 4.00004, 10.0, u2), rel=1e-10)
     assert ctl.integral_s == pytest.approx(0.0002 + 0.01 * 0.075, rel=1e-12)
@@ -387,7 +391,7 @@ def test_fsmc_outside_the_layer_uses_D_plus_k():
     ctl = build("fsmc", {"D": 2.0})
     m = Measurement(theta=0.0, theta_dot=0.0, x_d=0.1, xd_dot=0.0, xd_ddot=0.0)  # s = −1.5
     u = (0.0 - 0.1 + 0.0 - (2.0 + 5.0) * (-1.0)) / 0.1
-    assert ctl(0.0, m) == pytest.approx((u + 9.76167 / 7.393448 * 98.0665) / 2, rel=1e-12)
+    assert ctl(0.0, m) == pytest.approx((u + A / J_G * MGD) / 2, rel=1e-12)
 
 
 def bounds_hold(ctl, tol=1e-12):

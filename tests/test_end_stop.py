@@ -16,10 +16,12 @@ from twin.runner import simulate
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle
+    from tests.conftest import JOINT_RANGE_DEG
 except ImportError:                    # pragma: no cover
     import oracle
+    from conftest import JOINT_RANGE_DEG
 
-HI, LO = math.radians(30.0), math.radians(-120.0)
+LO, HI = (math.radians(x) for x in JOINT_RANGE_DEG)
 
 
 def run(schedule, duration, x0, limit=True):

@@ -24,13 +24,17 @@ from twin.cli import EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED, EXIT_WRITE,
 from twin.runner import simulate
 from twin.scenario import to_toml
 
+try:                                   # tests/ as a package or as a plain directory
+    from tests.conftest import MU_LOCK
+except ImportError:                    # pragma: no cover
+    from conftest import MU_LOCK
+
 B = {  # the adversarial pass's "B": a 1 s TSMC-sat sine
     "name": "B", "sim": {"duration": 1.0, "x0": [0.5, 0.0]},
     "reference": {"kind": "sine", "amplitude": 0.5, "omega": math.pi},
     "controller": {"kind": "tsmc_sat"},
 }
 OUTPUTS = {"metrics.json", "scenario.toml", "timeseries.csv"}
-MU_LOCK = math.cos(math.radians(20)) * math.cos(math.radians(5)) / math.sin(math.radians(5))
 
 
 @pytest.fixture

@@ -19,15 +19,16 @@ from twin.wormgear import EnergyCreatingMeshWarning
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle
+    from tests.conftest import MGD
 except ImportError:                    # pragma: no cover
     import oracle
+    from conftest import MGD
 
 MODE_NAMES = ("stuck", "fwd", "back")
 DT = 0.005                              # the twin's default dt_physics (docs/model.md)
 TOL = 1e-6                              # rad, the issue's open-loop fidelity bound
 OD = oracle.derived()
 C1, C2, I_B = OD["C1"], OD["C2"], OD["i_b"]
-TAU_L0 = 20.0 * 9.80665 * 0.5           # m g d, load torque at θ = 0 (Nm)
 
 # scenario [plant] key -> oracle parameter
 _ORACLE_KEY = {"mu": "mu", "mesh": "mesh", "viscous": "b", "load_mass": "m", "load_arm": "d",
@@ -164,7 +165,7 @@ def test_zero_motor_torque_holds_load_at_theta0_for_5s(plant):
     assert np.all(r.theta_dot == 0.0)
     assert np.all(r.mode == 0), "mode must be 'stuck' throughout"
     assert np.all(r.p_loss == 0.0)
-    assert np.allclose(r.tau_load, TAU_L0 * np.cos(r.theta), rtol=1e-12)
+    assert np.allclose(r.tau_load, MGD * np.cos(r.theta), rtol=1e-12)
 
 
 def test_low_mu_load_back_drives_as_exact_integration():
@@ -190,15 +191,15 @@ def _band_case(tau_b, duration=2.0):
 @pytest.mark.parametrize("edge", ["lower (-C2 tau_l)", "raise (-C1 tau_l)"])
 def test_tau_b_just_inside_band_stays_stuck(edge):
     c = C2 if edge.startswith("lower") else C1
-    r, th, modes = _band_case(-c * TAU_L0 * (1 - 1e-6))
+    r, th, modes = _band_case(-c * MGD * (1 - 1e-6))
     assert np.all(r.theta == 0.0) and np.all(r.theta_dot == 0.0)
     assert np.all(r.mode == 0) and set(modes) == {"stuck"}
 
 
 def test_lowering_load_takes_push_beyond_minus_C2_tau_l():
     """τ_b just beyond −C2 τ_l (> 0): the axis moves down (θ grows) back-driven, as exact."""
-    r, th, modes = _band_case(-C2 * TAU_L0 * (1 + 1e-3))
-    assert -C2 * TAU_L0 > 0.0
+    r, th, modes = _band_case(-C2 * MGD * (1 + 1e-3))
+    assert -C2 * MGD > 0.0
     assert np.all(np.diff(r.theta) > 0.0) and r.theta[-1] > 1e-4
     assert np.all(r.mode == 2) and set(modes) == {"back"}
     assert np.max(np.abs(r.theta - th)) <= TOL
@@ -206,7 +207,7 @@ def test_lowering_load_takes_push_beyond_minus_C2_tau_l():
 
 def test_raising_load_takes_push_beyond_minus_C1_tau_l():
     """τ_b just below −C1 τ_l (< 0): the axis moves up (θ falls), the worm drives."""
-    r, th, modes = _band_case(-C1 * TAU_L0 * (1 + 1e-3))
+    r, th, modes = _band_case(-C1 * MGD * (1 + 1e-3))
     assert np.all(np.diff(r.theta) < 0.0) and r.theta[-1] < -1e-4
     assert np.all(r.mode == 1) and set(modes) == {"fwd"}
     assert np.max(np.abs(r.theta - th)) <= TOL
@@ -214,7 +215,7 @@ def test_raising_load_takes_push_beyond_minus_C1_tau_l():
 
 def test_small_positive_push_inside_band_does_not_lower_load():
     """τ_b = 0.9·(−C2 τ_l) > 0 pushes down but the self-locking mesh still holds."""
-    r, _, modes = _band_case(-C2 * TAU_L0 * 0.9)
+    r, _, modes = _band_case(-C2 * MGD * 0.9)
     assert np.all(r.theta == 0.0) and set(modes) == {"stuck"}
 
 

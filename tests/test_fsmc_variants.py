@@ -12,9 +12,15 @@ from controllers import ControllerConfigError, Measurement, NominalPlant, make
 from controllers.fsmc import FSMC, Reading
 from controllers.fuzzy import FuzzyBasis
 
-A, J_G, C1, C2, G1, G2 = 9.76167, 7.393448, 0.055692, -0.015810, 0.098295, 0.103683
-NOM = NominalPlant(A=A, J_g=J_G, C1=C1, C2=C2, g1=G1, g2=G2, i_b=2.0, load_mass=20.0,
-                   load_arm=0.5, gravity=9.80665, torque_limit=50.0)
+try:                                   # tests/ as a package or as a plain directory
+    from tests.conftest import D, G, I_B, M, MGD, PRINTED, TORQUE_LIMIT
+except ImportError:                    # pragma: no cover
+    from conftest import D, G, I_B, M, MGD, PRINTED, TORQUE_LIMIT
+
+# docs/model.md, "Derived values", as printed: the nominal plant of these hand computations
+A, J_G, C1, C2, G1, G2 = (PRINTED[k] for k in ("A", "J_g", "C1", "C2", "g1", "g2"))
+NOM = NominalPlant(A=A, J_g=J_G, C1=C1, C2=C2, g1=G1, g2=G2, i_b=I_B, load_mass=M,
+                   load_arm=D, gravity=G, torque_limit=TORQUE_LIMIT)
 DT = 0.01
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -24,7 +30,7 @@ def build(reading: Reading, params=None):
 
 
 def tau_hat(theta):
-    return 20.0 * 9.80665 * 0.5 * math.cos(theta)
+    return MGD * math.cos(theta)
 
 
 def xi(x1, x2):

@@ -15,25 +15,25 @@ from hypothesis import strategies as st
 
 from twin import inertia
 
+try:                                   # tests/ as a package or as a plain directory
+    from tests.conftest import (ALPHA_DEG, D, G, I_B, I_WG, J_B1, J_B2, J_C, J_E, J_F, J_G0, J_M,
+                                J_S, J_W0, JOINT_RANGE_DEG, LAMBDA_DEG, M, MU_S, PRINTED, R_G, R_W,
+                                TORQUE_LIMIT)
+except ImportError:                    # pragma: no cover
+    from conftest import (ALPHA_DEG, D, G, I_B, I_WG, J_B1, J_B2, J_C, J_E, J_F, J_G0, J_M, J_S,
+                          J_W0, JOINT_RANGE_DEG, LAMBDA_DEG, M, MU_S, PRINTED, R_G, R_W,
+                          TORQUE_LIMIT)
+
 MODEL_DIR = Path(__file__).resolve().parent.parent / "models" / "a_axis"
 
-# Table 4 of Zhao, Shi & Huang (2016), kg m²: the independent numbers the model must match.
-TABLE4 = {
-    "worm": 97.29e-4,               # J_w0
-    "big_pulley": 194.34e-4,        # J_b2
-    "motor_rotor": 178e-4,          # J_m
-    "expansion_sleeve": 8.79e-4,    # J_e
-    "small_pulley": 11.46e-4,       # J_b1
-    "gear": 790.80e-4,              # J_g0
-    "spindle_box": 6.60,            # J_s
-    "support_shaft": 5253.68e-4,    # J_c
-    "brake_fixed": 1890e-4,         # J_f
-}
+# Table 4 of Zhao, Shi & Huang (2016), kg m² (tests/conftest.py), by the MJCF body of each part:
+# the independent numbers the model must match.
+TABLE4 = {"worm": J_W0, "big_pulley": J_B2, "motor_rotor": J_M, "expansion_sleeve": J_E,
+          "small_pulley": J_B1, "gear": J_G0, "spindle_box": J_S, "support_shaft": J_C,
+          "brake_fixed": J_F}
 MOTOR_SIDE = ("worm", "big_pulley", "motor_rotor", "expansion_sleeve", "small_pulley")
 GEAR_SIDE = ("gear", "spindle_box", "support_shaft", "brake_fixed")
-I_B = 2.0
-M, G, D = 20.0, 9.80665, 0.5
-THETA_MIN, THETA_MAX = math.radians(-120.0), math.radians(30.0)
+THETA_MIN, THETA_MAX = (math.radians(x) for x in JOINT_RANGE_DEG)
 
 
 @functools.lru_cache(maxsize=None)
@@ -145,14 +145,14 @@ def test_motor_ctrlrange_is_50_nm():
     m = _model()
     a = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "motor")
     assert m.actuator_ctrllimited[a]
-    np.testing.assert_array_equal(m.actuator_ctrlrange[a], [-50.0, 50.0])
-    assert m.actuator_gear[a, 0] == 180.0
+    np.testing.assert_array_equal(m.actuator_ctrlrange[a], [-TORQUE_LIMIT, TORQUE_LIMIT])
+    assert m.actuator_gear[a, 0] == I_B * I_WG
 
 
 def test_custom_numerics_present():
     m = _model()
-    expected = {"i_b": 2, "i_wg": 90, "alpha_deg": 20, "lambda_deg": 5, "r_w": 0.04,
-                "r_g": 0.18, "mu_s": 0.15}
+    expected = {"i_b": I_B, "i_wg": I_WG, "alpha_deg": ALPHA_DEG, "lambda_deg": LAMBDA_DEG,
+                "r_w": R_W, "r_g": R_G, "mu_s": MU_S}
     for name, value in expected.items():
         assert inertia.model_numeric(m, name) == value, name
 
@@ -189,19 +189,19 @@ def test_worm_side_inertia_is_0_108463():
     expected = (TABLE4["worm"] + TABLE4["big_pulley"]
                 + (TABLE4["motor_rotor"] + TABLE4["expansion_sleeve"] + TABLE4["small_pulley"])
                 * I_B**2)
-    assert expected == pytest.approx(0.108463, rel=1e-6)
+    assert expected == pytest.approx(PRINTED["J_w"], rel=1e-6)
     assert inertia.worm_side_inertia(_model(), I_B) == pytest.approx(expected, rel=1e-6)
 
 
 def test_gear_side_inertia_is_7_393448():
     expected = (TABLE4["gear"] + TABLE4["spindle_box"] + TABLE4["support_shaft"]
                 + TABLE4["brake_fixed"])
-    assert expected == pytest.approx(7.393448, rel=1e-6)
+    assert expected == pytest.approx(PRINTED["J_g"], rel=1e-6)
     m = model()
     m.dof_armature[:] = 3.0          # must be ignored, as must the block
     assert inertia.gear_side_inertia(m) == pytest.approx(expected, rel=1e-6)
     assert m.dof_armature[0] == 3.0  # on a copy: the argument is untouched
-    assert inertia.load_mass(m) == 20.0
+    assert inertia.load_mass(m) == M
 
 
 def test_load_block_mass_and_arm():

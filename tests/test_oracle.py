@@ -13,13 +13,14 @@ from hypothesis import given, settings, strategies as st
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle
+    from tests.conftest import ALPHA_DEG, LAMBDA_DEG, MGD, MU_S, PRINTED
 except ImportError:                    # pragma: no cover
     import oracle
+    from conftest import ALPHA_DEG, LAMBDA_DEG, MGD, MU_S, PRINTED
 
 D = oracle.derived()
 A, J_G, C1, C2, C0, G1, G2 = (D[k] for k in ("A", "J_g", "C1", "C2", "C0", "g1", "g2"))
 I_B, I_WG = D["i_b"], D["i_wg"]
-MGD = 20.0 * 9.80665 * 0.5             # load torque at θ = 0, N m
 
 
 def rel(x, y):
@@ -29,20 +30,20 @@ def rel(x, y):
 # --- (a) derived numbers of docs/model.md ------------------------------------------------------
 
 def test_derived_numbers_match_model_md():
-    assert rel(A, 9.76167) < 1e-6
-    assert rel(C1, 0.055692) < 2e-5
-    assert rel(C2, -0.015810) < 5e-5
-    assert rel(C0, 0.019442) < 3e-5
-    assert rel(G1, 0.098295) < 1e-5
-    assert rel(G2, 0.103683) < 1e-5
+    assert rel(A, PRINTED["A"]) < 1e-6
+    assert rel(C1, PRINTED["C1"]) < 2e-5
+    assert rel(C2, PRINTED["C2"]) < 5e-5
+    assert rel(C0, PRINTED["C0"]) < 3e-5
+    assert rel(G1, PRINTED["g1"]) < 1e-5
+    assert rel(G2, PRINTED["g2"]) < 1e-5
     assert round(C0 / C1, 3) == 0.349          # worm-driving efficiency
     assert round(C2 / C0, 3) == -0.813         # gear-driving efficiency
-    assert 0.15 > math.cos(math.radians(20)) * math.tan(math.radians(5)) > 0.0819
+    assert MU_S > math.cos(math.radians(ALPHA_DEG)) * math.tan(math.radians(LAMBDA_DEG)) > 0.0819
 
 
 def test_efficiencies_match_textbook_worm_formulas():
     # η_fwd = tan λ / tan(λ + φ'), η_back = tan(λ − φ') / tan λ, tan φ' = μ / cos α.
-    lam, phi = math.radians(5), math.atan(0.15 / math.cos(math.radians(20)))
+    lam, phi = math.radians(LAMBDA_DEG), math.atan(MU_S / math.cos(math.radians(ALPHA_DEG)))
     assert rel(C0 / C1, math.tan(lam) / math.tan(lam + phi)) < 1e-12
     assert rel(C2 / C0, math.tan(lam - phi) / math.tan(lam)) < 1e-12
 

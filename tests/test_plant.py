@@ -21,14 +21,14 @@ from twin.wormgear import BACK, FWD, STUCK, EnergyCreatingMeshWarning
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle
+    from tests.conftest import (D, G, I_B, I_WG, J_B1, J_B2, J_E, J_G, J_M, J_W, J_W0, M, MGD,
+                                MU_S, PRINTED, TORQUE_LIMIT)
 except ImportError:                    # pragma: no cover
     import oracle
+    from conftest import (D, G, I_B, I_WG, J_B1, J_B2, J_E, J_G, J_M, J_W, J_W0, M, MGD, MU_S,
+                          PRINTED, TORQUE_LIMIT)
 
-G = 9.80665
-M_BLOCK, D_ARM = 20.0, 0.5
 I_BLOCK = 0.0626                       # the block's own inertia about its COM (MJCF diaginertia)
-J_G0 = 790.80e-4 + 6.60 + 5253.68e-4 + 1890e-4      # 7.393448, docs/model.md
-J_W0 = 97.29e-4 + 194.34e-4 + (178e-4 + 8.79e-4 + 11.46e-4) * 2.0 ** 2
 TOL = 1e-6
 SCHEDULE = [(0.0, -6.0), (0.8, 0.0), (2.0, 4.0), (3.0, -3.5), (4.2, 0.5)]   # fwd, back, stuck
 
@@ -61,16 +61,16 @@ def max_err_vs_oracle(plant: dict, oracle_kw: dict, schedule=SCHEDULE, x0=(0.0, 
 def test_default_plant_derived_values_match_model_md():
     d = default_derived()
     assert d["J_w"] == pytest.approx(0.108463, rel=1e-6)
-    assert d["J_g"] == pytest.approx(7.393448, rel=1e-12)
-    assert d["A"] == pytest.approx(9.76167, rel=1e-6)
-    assert d["C1"] == pytest.approx(0.055692, rel=1e-5)
-    assert d["C2"] == pytest.approx(-0.015810, rel=3e-5)
+    assert d["J_g"] == pytest.approx(PRINTED["J_g"], rel=1e-12)
+    assert d["A"] == pytest.approx(PRINTED["A"], rel=1e-6)
+    assert d["C1"] == pytest.approx(PRINTED["C1"], rel=1e-5)
+    assert d["C2"] == pytest.approx(PRINTED["C2"], rel=3e-5)
     assert d["C0"] == pytest.approx(0.019442, rel=2e-5)
-    assert d["g1"] == pytest.approx(0.098295, rel=1e-5)
-    assert d["g2"] == pytest.approx(0.103683, rel=1e-5)
-    assert (d["i_b"], d["i_wg"], d["mu"], d["mesh"]) == (2.0, 90.0, 0.15, "paper")
-    assert (d["load_mass"], d["load_arm"], d["gravity"]) == pytest.approx((20.0, 0.5, G))
-    assert d["torque_limit"] == 50.0
+    assert d["g1"] == pytest.approx(PRINTED["g1"], rel=1e-5)
+    assert d["g2"] == pytest.approx(PRINTED["g2"], rel=1e-5)
+    assert (d["i_b"], d["i_wg"], d["mu"], d["mesh"]) == (I_B, I_WG, MU_S, "paper")
+    assert (d["load_mass"], d["load_arm"], d["gravity"]) == pytest.approx((M, D, G))
+    assert d["torque_limit"] == TORQUE_LIMIT
 
 
 # --- inertia overrides go through the MJCF --------------------------------------------------
@@ -85,21 +85,21 @@ def test_J_s_override_is_the_compiled_spindle_box_inertia():
     p = Plant(PlantParams(J_s=7.92))
     assert inertia.spin_inertia(p.full_model, "spindle_box", axis=(0, 1, 0)) == pytest.approx(7.92,
                                                                                           rel=1e-12)
-    assert p.derived.J_g == pytest.approx(J_G0 + 1.32, rel=1e-12)
+    assert p.derived.J_g == pytest.approx(J_G + 1.32, rel=1e-12)
 
 
 def test_J_m_override_changes_J_w_by_delta_J_m_times_i_b_squared():
     dJ = 0.0214 - 178e-4                           # J_m + 20 %
     d = derived_of({"J_m": 0.0214})
     base = default_derived()
-    assert d["J_w"] - base["J_w"] == pytest.approx(dJ * 2.0 ** 2, abs=1e-12)
-    assert d["A"] - base["A"] == pytest.approx(dJ * 4.0 * 90.0, abs=1e-10)
+    assert d["J_w"] - base["J_w"] == pytest.approx(dJ * I_B ** 2, abs=1e-12)
+    assert d["A"] - base["A"] == pytest.approx(dJ * I_B ** 2 * I_WG, abs=1e-10)
     assert d["J_g"] == base["J_g"]
 
 
 def test_J_w0_override_changes_J_w_one_to_one():
     d = derived_of({"J_w0": 0.02})
-    assert d["J_w"] - default_derived()["J_w"] == pytest.approx(0.02 - 97.29e-4, abs=1e-12)
+    assert d["J_w"] - default_derived()["J_w"] == pytest.approx(0.02 - J_W0, abs=1e-12)
 
 
 # --- the load block --------------------------------------------------------------------------
@@ -124,14 +124,14 @@ def test_load_arm_override_moves_block_so_gravity_gives_m_g_d_cos_theta(arm):
     assert inertia.load_arm(p.full_model) == pytest.approx(arm, abs=1e-12)
     assert p.derived.load_arm == pytest.approx(arm)
     for theta in (0.0, 0.3, -1.2, 0.5):
-        assert _gravity_torque_of_block(p.full_model, theta, M_BLOCK) == pytest.approx(
-            M_BLOCK * G * arm * math.cos(theta), rel=1e-9, abs=1e-9)
+        assert _gravity_torque_of_block(p.full_model, theta, M) == pytest.approx(
+            M * G * arm * math.cos(theta), rel=1e-9, abs=1e-9)
 
 
 @pytest.mark.parametrize("mode", [FWD, BACK])
-@pytest.mark.parametrize("params,m,dd", [({"load_arm": 0.4}, M_BLOCK, 0.4),
-                                         ({"load_mass": 30.0}, 30.0, D_ARM),
-                                         ({}, M_BLOCK, D_ARM)])
+@pytest.mark.parametrize("params,m,dd", [({"load_arm": 0.4}, M, 0.4),
+                                         ({"load_mass": 30.0}, 30.0, D),
+                                         ({}, M, D)])
 def test_injected_load_torque_gives_eq1_acceleration(params, m, dd, mode):
     """In a moving mode with no motor torque MuJoCo's θ̈ equals eq. 1's C τ_l/(A + C J_g)
     with τ_l = m g d' cos θ: the `load` actuator injects the block's torque at its new place."""
@@ -157,7 +157,7 @@ def test_motor_torque_gives_eq1_acceleration():
         p.data.ctrl[p.i_motor] = 7.0
         mujoco.mj_forward(p.model, p.data)
         tau_b = 2.0 * 7.0
-        expect = (tau_b + c * M_BLOCK * G * D_ARM * math.cos(0.3)) / (od["A"] + c * od["J_g"])
+        expect = (tau_b + c * M * G * D * math.cos(0.3)) / (od["A"] + c * od["J_g"])
         assert p.data.qacc[p.dof] == pytest.approx(expect, rel=1e-9)
     p.reset(0.3, 0.0)
     p.set_mode(STUCK)
@@ -182,8 +182,8 @@ def test_load_mass_override_trajectory_matches_oracle():
 @pytest.mark.parametrize("plant,okw", [
     ({"gravity": 9.0}, {"g": 9.0}),
     ({"mu": 0.2}, {"mu": 0.2}),
-    ({"i_b": 3.0}, {"i_b": 3.0, "J_w": 97.29e-4 + 194.34e-4 + (178e-4 + 8.79e-4 + 11.46e-4) * 9}),
-    ({"J_s": 7.92}, {"J_g": J_G0 + 1.32}),
+    ({"i_b": 3.0}, {"i_b": 3.0, "J_w": J_W0 + J_B2 + (J_M + J_E + J_B1) * 3.0 ** 2}),
+    ({"J_s": 7.92}, {"J_g": J_G + 1.32}),
     ({"viscous": 12.0, "mesh": "consistent"}, {"b": 12.0, "mesh": "consistent"}),
 ], ids=["gravity", "mu", "i_b", "J_s", "viscous-consistent"])
 def test_other_overrides_trajectory_matches_oracle(plant, okw):
@@ -194,13 +194,13 @@ def test_other_overrides_trajectory_matches_oracle(plant, okw):
 def test_load_inertia_adds_m_d2_plus_block_inertia_to_J_g():
     d = derived_of({"load_inertia": True})
     assert d["J_g"] - default_derived()["J_g"] == pytest.approx(
-        M_BLOCK * D_ARM ** 2 + I_BLOCK, abs=1e-9)         # 5.0626 kg m²
+        M * D ** 2 + I_BLOCK, abs=1e-9)         # 5.0626 kg m²
 
 
 def test_load_inertia_with_moved_block_adds_m_d_new_squared():
     d = derived_of({"load_inertia": True, "load_arm": 0.4})
     assert d["J_g"] - default_derived()["J_g"] == pytest.approx(
-        M_BLOCK * 0.4 ** 2 + I_BLOCK, abs=1e-9)           # 3.2626 kg m²
+        M * 0.4 ** 2 + I_BLOCK, abs=1e-9)           # 3.2626 kg m²
 
 
 def test_load_inertia_stuck_run_stays_exactly_stuck():
@@ -213,7 +213,7 @@ def test_load_inertia_stuck_run_stays_exactly_stuck():
 
 def test_load_inertia_trajectory_matches_oracle_with_heavier_J_g():
     err, _, modes = max_err_vs_oracle({"load_inertia": True},
-                                      {"J_g": J_G0 + M_BLOCK * D_ARM ** 2 + I_BLOCK})
+                                      {"J_g": J_G + M * D ** 2 + I_BLOCK})
     assert set(modes) == {"fwd", "back", "stuck"}
     assert err <= TOL
 
@@ -223,8 +223,8 @@ def test_load_inertia_trajectory_matches_oracle_with_heavier_J_g():
 def test_consistent_mesh_derived_values():
     d = derived_of({"mesh": "consistent"})
     base = default_derived()
-    k = 1.0 / (base["C0"] * 90.0)
-    assert d["C0"] == pytest.approx(1.0 / 90.0, rel=1e-14)
+    k = 1.0 / (base["C0"] * I_WG)
+    assert d["C0"] == pytest.approx(1.0 / I_WG, rel=1e-14)
     assert d["C1"] == pytest.approx(base["C1"] * k, rel=1e-14)
     assert d["C2"] == pytest.approx(base["C2"] * k, rel=1e-14)
     assert d["mesh"] == "consistent"
@@ -245,7 +245,7 @@ def test_consistent_lossless_mesh_conserves_energy():
     assert np.max(np.abs(r.p_loss)) <= 1e-9
     d = r.derived
     J = d["J_g"] + d["J_w"] * d["i_wg"] ** 2
-    E = 0.5 * J * r.theta_dot ** 2 - M_BLOCK * G * D_ARM * np.sin(r.theta)
+    E = 0.5 * J * r.theta_dot ** 2 - M * G * D * np.sin(r.theta)
     assert np.ptp(E) <= 1e-6 * (1.0 + np.max(np.abs(E)))
 
 
@@ -275,12 +275,12 @@ def test_the_stepped_model_is_the_full_model_with_static_bodies_fused():
         d.qpos[0] = theta
         p.set_mode(1)                                   # fwd gains
         mujoco.mj_forward(fused, d)
-        M = np.zeros((1, 1))
-        mujoco.mj_fullM(fused, d, M)
-        assert M[0, 0] == pytest.approx(p.derived.J_g + fused.dof_armature[0], rel=1e-12)
+        qM = np.zeros((1, 1))
+        mujoco.mj_fullM(fused, d, qM)
+        assert qM[0, 0] == pytest.approx(p.derived.J_g + fused.dof_armature[0], rel=1e-12)
         # the load actuator alone: m g d cos θ times the fwd load gain
         k_l = p.M * p.gear.C1 / (p.gear.A + p.gear.C1 * p.gear.J_g)
         d.ctrl[:] = 0.0
         mujoco.mj_forward(fused, d)
         assert d.qfrc_actuator[0] == pytest.approx(
-            k_l * 20.0 * 9.80665 * 0.5 * math.cos(theta), rel=1e-9, abs=1e-9)
+            k_l * MGD * math.cos(theta), rel=1e-9, abs=1e-9)

@@ -25,6 +25,11 @@ from twin.io import write_run  # noqa: E402
 from twin.runner import simulate  # noqa: E402
 from twin.scenario import load_scenario  # noqa: E402
 
+try:                                   # tests/ as a package or as a plain directory
+    from tests.conftest import I_B, I_WG
+except ImportError:                    # pragma: no cover
+    from conftest import I_B, I_WG
+
 ROOT = Path(__file__).resolve().parents[1]
 SINE_FSMC = ROOT / "scenarios" / "paper" / "sine_fsmc.toml"
 STEP_PID = ROOT / "scenarios" / "paper" / "step_pid.toml"
@@ -516,7 +521,7 @@ GROUPS = {
     "world/worm_shaft": {"worm", "big_pulley"},
     "world/motor_shaft": {"motor_rotor", "expansion_sleeve", "small_pulley"},
 }
-SHAFT = {"world/worm_shaft": ("worm", 90.0), "world/motor_shaft": ("motor_rotor", 180.0)}
+SHAFT = {"world/worm_shaft": ("worm", I_WG), "world/motor_shaft": ("motor_rotor", I_B * I_WG)}
 KINDS = ("Boxes3D", "Cylinders3D", "Capsules3D", "Ellipsoids3D")
 
 
@@ -685,7 +690,7 @@ def test_motor_shafts_spin_about_world_x_by_the_ratio(fsmc_run, rec, entity):
     result = fsmc_run[0]
     m = result.plant.full_model
     body, ratio = SHAFT[entity]
-    assert result.derived["i_wg"] * (result.derived["i_b"] if ratio == 180 else 1) == ratio
+    assert result.derived["i_wg"] * (result.derived["i_b"] if ratio == I_B * I_WG else 1) == ratio
     b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
     rows = np.arange(0, len(result.t), 53)
     tr, q = _tf_at(rec, entity, rows, _ns(result.t))
@@ -705,7 +710,7 @@ def test_a_body_off_its_shaft_gets_its_own_group():
     old = '<body name="big_pulley" pos="-0.30 0.40 0.78"'
     assert old in xml
     m = mujoco.MjModel.from_xml_string(xml.replace(old, old.replace("0.78", "0.80")))
-    kin = recording.Kinematics(m, 2.0, 90.0)
+    kin = recording.Kinematics(m, I_B, I_WG)
     paths = {g.path: sorted(kin.names[b] for b in g.bodies) for g in kin.groups}
     assert paths["world/worm_shaft"] == ["worm"]
     assert paths["world/big_pulley"] == ["big_pulley"]
@@ -715,7 +720,7 @@ def test_a_body_off_its_shaft_gets_its_own_group():
     b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "big_pulley")
     np.testing.assert_allclose(pos, np.tile(m.body_pos[b], (2, 1)), atol=1e-6)
     spin = qmul(qconj(np.roll(m.body_quat[b], -1)), q.astype(float))
-    np.testing.assert_allclose(wrap(angle_about(spin, [0, 0, 1]) - 90.0 * theta), 0, atol=1e-5)
+    np.testing.assert_allclose(wrap(angle_about(spin, [0, 0, 1]) - I_WG * theta), 0, atol=1e-5)
 
 
 def test_capsules_and_spheres_are_drawn_where_mujoco_puts_them(tmp_path):
@@ -728,7 +733,7 @@ def test_capsules_and_spheres_are_drawn_where_mujoco_puts_them(tmp_path):
         </worldbody></mujoco>""")
     rec = recording.new_recording()
     out = recording.RrdFile(tmp_path / "s.rrd", rec.binary_stream())
-    recording.Recorder(rec, m, 2.0, 90.0, [], {}).start()
+    recording.Recorder(rec, m, I_B, I_WG, [], {}).start()
     got = Recording(out.close(rec))
     seen = _drawn_geoms(got)
     d = mujoco.MjData(m)

@@ -15,8 +15,10 @@ from twin.scenario import (THETA_RANGE, Scenario, apply_override, from_dict, loa
                            parse_value, read_toml, to_toml)
 
 try:                                   # tests/ as a package or as a plain directory
+    from tests.conftest import JOINT_RANGE_DEG
     from tests.junk import insert_junk
 except ImportError:                    # pragma: no cover
+    from conftest import JOINT_RANGE_DEG
     from junk import insert_junk
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -109,7 +111,7 @@ def test_name_pattern_rejects_partial_matches(name):
 
 def test_x0_at_the_ends_of_the_joint_range_is_accepted():
     lo, hi = THETA_RANGE
-    assert lo == pytest.approx(math.radians(-120)) and hi == pytest.approx(math.radians(30))
+    assert (lo, hi) == pytest.approx(tuple(math.radians(x) for x in JOINT_RANGE_DEG))
     for th in (lo, hi, 0.0):
         assert from_dict(mutated("sim.x0", [th, 0.0])).sim.x0[0] == th
 

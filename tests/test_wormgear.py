@@ -15,15 +15,14 @@ from twin.wormgear import (BACK, FWD, MODE_NAMES, STUCK, EnergyCreatingMeshWarni
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle
+    from tests.conftest import (A, ALPHA_DEG, I_WG, J_G, J_W, LAMBDA_DEG, MGD, MU_S, PRINTED, R_G,
+                                R_W)
 except ImportError:                    # pragma: no cover
     import oracle
+    from conftest import A, ALPHA_DEG, I_WG, J_G, J_W, LAMBDA_DEG, MGD, MU_S, PRINTED, R_G, R_W
 
-# Table 4 (docs/model.md), typed in here: the twin's numbers are checked against these.
-ALPHA, LAMBDA, R_W, R_G, MU_S, I_WG = 20.0, 5.0, 0.04, 0.18, 0.15, 90.0
-J_W = 97.29e-4 + 194.34e-4 + (178e-4 + 8.79e-4 + 11.46e-4) * 2.0 ** 2
-J_G = 790.80e-4 + 6.60 + 5253.68e-4 + 1890e-4
-A = J_W * I_WG
-TAU_L0 = 20.0 * 9.80665 * 0.5          # m g d: the load torque at θ = 0 (Nm)
+# Table 4 and m g d (the load torque at θ = 0, Nm) are typed in tests/conftest.py: the twin's
+# numbers are checked against these.
 
 
 def rel(x, y):
@@ -31,7 +30,7 @@ def rel(x, y):
 
 
 def gear(mu=MU_S, mesh="paper") -> WormGear:
-    c1, c2, c0 = mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, mu, mesh, I_WG)
+    c1, c2, c0 = mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, mu, mesh, I_WG)
     return WormGear(A=A, J_g=J_G, C1=c1, C2=c2, C0=c0, i_wg=I_WG)
 
 
@@ -51,41 +50,41 @@ speeds = st.floats(-50.0, 50.0, **finite).filter(lambda w: w != 0.0)
 # --- the derived numbers of docs/model.md --------------------------------------------------------
 
 def test_table4_inertias_give_model_md_A_and_J_g():
-    assert rel(J_W, 0.108463) < 1e-6
-    assert rel(J_G, 7.393448) < 1e-9
-    assert rel(A, 9.76167) < 1e-6
+    assert rel(J_W, PRINTED["J_w"]) < 1e-6
+    assert rel(J_G, PRINTED["J_g"]) < 1e-9
+    assert rel(A, PRINTED["A"]) < 1e-6
 
 
 def test_mesh_coefficients_match_model_md():
-    c1, c2, c0 = mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, MU_S)
-    assert rel(c1, 0.055692) < 1e-5
-    assert rel(c2, -0.015810) < 3e-5
-    assert rel(c0, 0.019442) < 2e-5
-    assert c0 == pytest.approx(R_W * math.tan(math.radians(LAMBDA)) / R_G, rel=1e-15)
+    c1, c2, c0 = mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, MU_S)
+    assert rel(c1, PRINTED["C1"]) < 1e-5
+    assert rel(c2, PRINTED["C2"]) < 3e-5
+    assert rel(c0, PRINTED["C0"]) < 2e-5
+    assert c0 == pytest.approx(R_W * math.tan(math.radians(LAMBDA_DEG)) / R_G, rel=1e-15)
 
 
 def test_frictionless_mesh_coefficients_equal_C0():
-    c1, c2, c0 = mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, 0.0)
+    c1, c2, c0 = mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, 0.0)
     assert c1 == pytest.approx(c0, rel=1e-14) and c2 == pytest.approx(c0, rel=1e-14)
 
 
 def test_wormgear_g1_g2_and_efficiencies_match_model_md():
     g = gear()
-    assert rel(g.g1, 0.098295) < 1e-5
-    assert rel(g.g2, 0.103683) < 1e-5
+    assert rel(g.g1, PRINTED["g1"]) < 1e-5
+    assert rel(g.g2, PRINTED["g2"]) < 1e-5
     assert round(g.C0 / g.C1, 3) == 0.349           # worm-driving efficiency
     assert round(g.C2 / g.C0, 3) == -0.813          # gear-driving efficiency
     assert g.self_locking and g.C2 < 0.0
     # the textbook worm efficiencies, tan λ / tan(λ + ρ') and tan(λ − ρ') / tan λ
-    rho = math.atan(MU_S / math.cos(math.radians(ALPHA)))
-    lam = math.radians(LAMBDA)
+    rho = math.atan(MU_S / math.cos(math.radians(ALPHA_DEG)))
+    lam = math.radians(LAMBDA_DEG)
     assert g.C0 / g.C1 == pytest.approx(math.tan(lam) / math.tan(lam + rho), rel=1e-12)
     assert g.C2 / g.C0 == pytest.approx(math.tan(lam - rho) / math.tan(lam), rel=1e-12)
 
 
 def test_consistent_mesh_scales_by_1_over_C0_iwg_and_keeps_efficiencies():
-    p1, p2, p0 = mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, MU_S, "paper", I_WG)
-    c1, c2, c0 = mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, MU_S, "consistent", I_WG)
+    p1, p2, p0 = mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, MU_S, "paper", I_WG)
+    c1, c2, c0 = mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, MU_S, "consistent", I_WG)
     assert c0 == pytest.approx(1.0 / I_WG, rel=1e-14)
     assert c1 / c0 == pytest.approx(p1 / p0, rel=1e-14)
     assert c2 / c0 == pytest.approx(p2 / p0, rel=1e-14)
@@ -121,7 +120,7 @@ def test_mesh_efficiencies_are_the_standard_worm_gear_formulas(mu, alpha_deg, la
 
 
 def test_table4_efficiencies_are_the_standard_formulas():
-    al, lam = math.radians(ALPHA), math.radians(LAMBDA)
+    al, lam = math.radians(ALPHA_DEG), math.radians(LAMBDA_DEG)
     assert round(eta_wg(MU_S, al, lam), 4) == 0.3491 and round(eta_gw(MU_S, al, lam), 4) == -0.8132
     assert round(math.cos(al) * math.tan(lam), 4) == 0.0822   # μ = 0.15 above it: self-locking
 
@@ -129,20 +128,20 @@ def test_table4_efficiencies_are_the_standard_formulas():
 def test_mesh_coefficients_agree_with_oracle():
     for mu in (0.0, 0.01, 0.15, 0.3):
         for mesh in ("paper", "consistent"):
-            ours = mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, mu, mesh, I_WG)
+            ours = mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, mu, mesh, I_WG)
             ref = oracle.mesh_coefficients(mu=mu, mesh=mesh)
             assert ours == pytest.approx(ref, rel=1e-14, abs=1e-16)
 
 
 def test_unknown_mesh_kind_is_rejected():
     with pytest.raises(ValueError, match="mesh"):
-        mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, MU_S, "lossless")
+        mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, MU_S, "lossless")
 
 
 def test_stuck_band_at_theta0_is_minus_C1_to_minus_C2_times_tau_l():
     g = gear()
-    lo, hi = g.stuck_band(TAU_L0)
-    assert lo == pytest.approx(-g.C1 * TAU_L0) and hi == pytest.approx(-g.C2 * TAU_L0)
+    lo, hi = g.stuck_band(MGD)
+    assert lo == pytest.approx(-g.C1 * MGD) and hi == pytest.approx(-g.C2 * MGD)
     assert lo < 0.0 < hi          # self-locking: τ_b = 0 holds the load
     assert hi == pytest.approx(1.5504, abs=1e-3) and lo == pytest.approx(-5.4615, abs=1e-3)
 
@@ -154,7 +153,7 @@ def test_literal_paper_case_list_makes_mesh_create_energy_worked_example():
     drives the gear (T_g θ̇ > 0). The literal case list picks C2 < 0 here and the mesh
     would deliver ~131 W; the power-flow rule picks C1 and the mesh dissipates."""
     g = gear()
-    w, tb, tl = 1.0, 200.0, TAU_L0
+    w, tb, tl = 1.0, 200.0, MGD
     assert tb > tl * A / J_G
     literal = literal_paper_mode(w, tb, tl)
     assert literal == BACK
@@ -218,7 +217,7 @@ def test_loss_power_agrees_with_oracle_formula(tau_b, tau_lt, theta_dot, mu, mes
 
 def test_loss_power_is_zero_when_stuck():
     g = gear()
-    assert float(g.loss_power(STUCK, 0.0, 10.0, TAU_L0)) == 0.0
+    assert float(g.loss_power(STUCK, 0.0, 10.0, MGD)) == 0.0
     assert np.all(g.loss_power(np.array([STUCK, STUCK]), [1.0, -2.0], [5.0, 50.0],
                                [1.0, 2.0]) == 0.0)
 
@@ -249,22 +248,22 @@ def test_start_mode_directions_at_theta0():
     """At θ = 0, τ_l > 0 pushes θ positive. Beyond −C2 τ_l the motor lowers the load (θ
     grows, the gear side drives: back); below −C1 τ_l it raises it (θ falls, worm drives: fwd)."""
     g = gear()
-    lo, hi = g.stuck_band(TAU_L0)
-    assert g.start_mode(0.0, TAU_L0) == (STUCK, 0)
-    assert g.start_mode(hi * (1 + 1e-9), TAU_L0) == (BACK, 1)
-    assert g.start_mode(lo * (1 + 1e-9), TAU_L0) == (FWD, -1)
-    assert g.start_mode(hi * (1 - 1e-9), TAU_L0) == (STUCK, 0)
-    assert g.start_mode(lo * (1 - 1e-9), TAU_L0) == (STUCK, 0)
-    assert g.start_mode(200.0, TAU_L0) == (FWD, 1)         # the motor overpowers the load
+    lo, hi = g.stuck_band(MGD)
+    assert g.start_mode(0.0, MGD) == (STUCK, 0)
+    assert g.start_mode(hi * (1 + 1e-9), MGD) == (BACK, 1)
+    assert g.start_mode(lo * (1 + 1e-9), MGD) == (FWD, -1)
+    assert g.start_mode(hi * (1 - 1e-9), MGD) == (STUCK, 0)
+    assert g.start_mode(lo * (1 - 1e-9), MGD) == (STUCK, 0)
+    assert g.start_mode(200.0, MGD) == (FWD, 1)         # the motor overpowers the load
 
 
 def test_acceleration_is_eq1_and_zero_when_stuck():
     g = gear()
-    assert g.acceleration(STUCK, 30.0, TAU_L0) == 0.0
-    assert g.acceleration(FWD, 30.0, TAU_L0) == pytest.approx(
-        (30.0 + g.C1 * TAU_L0) * g.g1, rel=1e-14)
-    assert g.acceleration(BACK, 30.0, TAU_L0) == pytest.approx(
-        (30.0 + g.C2 * TAU_L0) * g.g2, rel=1e-14)
+    assert g.acceleration(STUCK, 30.0, MGD) == 0.0
+    assert g.acceleration(FWD, 30.0, MGD) == pytest.approx(
+        (30.0 + g.C1 * MGD) * g.g1, rel=1e-14)
+    assert g.acceleration(BACK, 30.0, MGD) == pytest.approx(
+        (30.0 + g.C2 * MGD) * g.g2, rel=1e-14)
 
 
 # --- energy creation check and parameter checks ------------------------------------------------
@@ -286,9 +285,9 @@ def test_can_create_energy_false_for_consistent_mesh_at_any_mu(mu):
 def test_paper_mesh_at_mu_001_really_creates_energy_when_back_driven():
     """The check is not a false alarm: back-driven by the load alone (τ_b = 0, θ̇ > 0)."""
     g = gear(0.01, "paper")
-    mode = g.mode(1.0, 0.0, TAU_L0)[0]
+    mode = g.mode(1.0, 0.0, MGD)[0]
     assert mode == BACK
-    assert float(g.loss_power(mode, 1.0, 0.0, TAU_L0)) < 0.0
+    assert float(g.loss_power(mode, 1.0, 0.0, MGD)) < 0.0
 
 
 def test_warn_if_energy_creating_emits_warning_only_when_it_can():
@@ -302,7 +301,7 @@ def test_warn_if_energy_creating_emits_warning_only_when_it_can():
 
 
 def test_wormgear_rejects_C1_below_C2():
-    c1, c2, c0 = mesh_coefficients(ALPHA, LAMBDA, R_W, R_G, MU_S)
+    c1, c2, c0 = mesh_coefficients(ALPHA_DEG, LAMBDA_DEG, R_W, R_G, MU_S)
     with pytest.raises(ValueError, match="C1 < C2"):
         WormGear(A=A, J_g=J_G, C1=c2, C2=c1, C0=c0, i_wg=I_WG)
 

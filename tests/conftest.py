@@ -1,0 +1,59 @@
+"""The plant's constants, typed in once for every test: Table 4 of Zhao, Shi & Huang (2016) and
+the derived values docs/model.md prints. They are the independent numbers the twin is checked
+against, so they are written here by hand, never read from the MJCF or from twin.
+
+Import them with ``from conftest import ...`` (pytest puts tests/ on the path), or
+``from tests.conftest import ...`` when tests/ is imported as a package. tests/oracle.py keeps
+its own copy: it is the independent reference and imports nothing of the tests or the twin.
+"""
+
+from __future__ import annotations
+
+import math
+
+# -- Table 4 --------------------------------------------------------------------------------
+ALPHA_DEG, LAMBDA_DEG = 20.0, 5.0   # deg: pressure angle, lead angle
+R_W, R_G = 0.04, 0.18               # m: worm and gear pitch radii
+MU_S = 0.15                         # mesh friction coefficient
+I_B, I_WG = 2.0, 90.0               # belt ratio, worm-gear ratio
+TORQUE_LIMIT = 50.0                 # Nm, the motor's static torque (1FT7105)
+JOINT_RANGE_DEG = (-120.0, 30.0)    # deg, the A-axis range
+# spin inertias about their own axes (kg m²), by Table 4's names
+J_W0, J_B2, J_M, J_E, J_B1 = 97.29e-4, 194.34e-4, 178e-4, 8.79e-4, 11.46e-4   # motor side
+J_G0, J_S, J_C, J_F = 790.80e-4, 6.60, 5253.68e-4, 1890e-4                     # gear side
+TABLE4_INERTIAS = {"J_w0": J_W0, "J_b2": J_B2, "J_m": J_M, "J_e": J_E, "J_b1": J_B1,
+                   "J_g0": J_G0, "J_s": J_S, "J_c": J_C, "J_f": J_F}
+
+# -- the load (the paper's 20 kg block at 0.5 m; standard gravity) -----------------------------
+M, D, G = 20.0, 0.5, 9.80665        # kg, m, m/s²
+MGD = M * G * D                     # Nm: m g d, the load torque at θ = 0 (98.0665)
+
+# -- derived, computed here from the above (docs/model.md, "Derived values") --------------------
+J_W = J_W0 + J_B2 + (J_M + J_E + J_B1) * I_B ** 2   # kg m², worm side: 0.108463
+J_G = J_G0 + J_S + J_C + J_F                        # kg m², gear side: 7.393448
+A = J_W * I_WG                                      # kg m²: 9.76167
+
+
+def mesh_c1(mu: float = MU_S, alpha_deg: float = ALPHA_DEG, lambda_deg: float = LAMBDA_DEG,
+            r_w: float = R_W, r_g: float = R_G) -> float:
+    """C1 (worm drives the gear) as printed after eq. 1."""
+    al, la = math.radians(alpha_deg), math.radians(lambda_deg)
+    return r_w * (math.cos(al) * math.sin(la) + mu * math.cos(la)) / (
+        r_g * (math.cos(al) * math.cos(la) - mu * math.sin(la)))
+
+
+def mesh_c2(mu: float = MU_S, alpha_deg: float = ALPHA_DEG, lambda_deg: float = LAMBDA_DEG,
+            r_w: float = R_W, r_g: float = R_G) -> float:
+    """C2 (gear drives the worm; < 0: self-locking) as printed after eq. 1."""
+    al, la = math.radians(alpha_deg), math.radians(lambda_deg)
+    return r_w * (math.cos(al) * math.sin(la) - mu * math.cos(la)) / (
+        r_g * (math.cos(al) * math.cos(la) + mu * math.sin(la)))
+
+
+# μ above which the worm cannot drive the gear at all (C1 infinite): cos α cos λ / sin λ
+MU_LOCK = math.cos(math.radians(ALPHA_DEG)) * math.cos(math.radians(LAMBDA_DEG)) / \
+    math.sin(math.radians(LAMBDA_DEG))
+
+# -- docs/model.md's derived values as printed (rounded there: compare with a tolerance) ------
+PRINTED = {"J_w": 0.108463, "J_g": 7.393448, "A": 9.76167, "C1": 0.055692, "C2": -0.015810,
+           "C0": 0.019442, "g1": 0.098295, "g2": 0.103683, "mgd": 98.0665}
