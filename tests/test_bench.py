@@ -1,26 +1,148 @@
-"""``a-axis bench``: it runs and reports every figure with its unit (no timing is asserted:
-speed is measured by the benchmark, never by a test)."""
+"""``a-axis bench``: every figure is measured, reported with its unit and given by --json (no
+timing is asserted: speed is measured by the benchmark, never by a test).
+
+The whole benchmark is not run here: the report is checked on a synthetic set of figures,
+``measure`` on stand-ins for its parts, and the cheap parts (the closed-loop, open-loop and
+per-controller runs, the recording without its fresh ``a-axis run`` processes, a short paced
+run) for real, once each.
+"""
 
 from __future__ import annotations
 
 import json
 import math
+import subprocess
+
+import pytest
 
 from twin import bench, cli
 
+# the figures of each part, as report() and --json give them
+PARTS = {
+    "closed_loop": ("real_time_factor", "overhead_ratio", "steps_per_second", "run_wall_time_s",
+                    "bare_wall_time_s", "bare_steps_per_second", "dt_physics", "duration_s"),
+    "open_loop": ("open_loop_steps_per_second", "open_loop_real_time_factor"),
+    "per_controller": ("twin_step_us_per_period", "run_us_per_period", "twin_step_vs_run",
+                       *(f"{n}_{k}" for n in bench.CONTROLLER_RUNS
+                         for k in ("overhead_ratio", "real_time_factor"))),
+    "recording": ("recording_wall_time_s", "recording_vs_run", "recording_vs_simulate",
+                  "recording_run_wall_time_s", "recording_simulate_wall_time_s",
+                  "cli_run_wall_time_s", "cli_run_rrd_wall_time_s", "cli_recording_overhead"),
+    "streaming": ("streaming_run_wall_time_s", "streaming_rrd_run_wall_time_s",
+                  "streaming_plain_run_wall_time_s", "streaming_added_s", "streaming_rrd_added_s"),
+    "realtime": ("realtime_duration_s", "realtime_lateness_max_s", "realtime_lateness_p99_s",
+                 "realtime_factor_achieved"),
+    "sweep_throughput": ("sweep_runs_per_second_1_worker", "sweep_runs_per_second_all_workers",
+                         "sweep_startup_s_1_worker", "sweep_startup_s_all_workers",
+                         "sweep_run_duration_s"),
+}
+COUNTS = {"n_steps": 2000, "recording_bytes": 1_234_567, "cli_repetitions": 7,
+          "realtime_overruns": 3, "realtime_periods": 1000, "sweep_runs": 20,
+          "sweep_workers_all": 2, "cpu_count": 2, "repetitions": 5}
+# a signed figure: its sign is printed
+SIGNED = ("cli_recording_overhead", "streaming_added_s", "streaming_rrd_added_s")
 
-def test_bench_quick_reports_every_figure(capsys):
-    assert cli.main(["bench", "--quick", "--json"]) == 0
-    r = json.loads(capsys.readouterr().out)
-    for key in ("real_time_factor", "overhead_ratio", "steps_per_second",
-                "open_loop_steps_per_second", "recording_wall_time_s", "recording_vs_run",
-                "recording_vs_simulate", "cli_run_wall_time_s", "cli_run_rrd_wall_time_s",
-                "cli_recording_overhead", "twin_step_us_per_period", "run_us_per_period",
-                "twin_step_vs_run", *(f"{n}_overhead_ratio" for n in bench.CONTROLLER_RUNS)):
-        assert isinstance(r[key], float) and math.isfinite(r[key]), key
-        assert key == "cli_recording_overhead" or r[key] > 0, key
-    # the recording of the 10 s run holds 2001 rows of 8 plant/scene entities and more
-    assert r["recording_bytes"] > 300_000
-    assert r["cli_repetitions"] == 2 and r["n_steps"] == 2000
+
+def synthetic(quick: bool = False) -> dict:
+    """Every figure, each a distinct number, as measure() returns them."""
+    r = {k: 1.0 + 0.137 * i for i, k in enumerate(k for p in PARTS.values() for k in p)}
+    r.update(COUNTS, quick=quick, integrator="mjINT_RK4", scenario="sine_fsmc.toml",
+             python="3.11.9", mujoco="3.3.0", machine="x86_64")
+    if quick:
+        r.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None)
+    return r
+
+
+def test_report_shows_every_figure_with_its_unit():
+    r = synthetic()
     text = bench.report(r)
-    assert "write_rrd" in text and "% of runner.run" in text and "a-axis run, --rrd" in text
+    assert f"{r['real_time_factor']:.1f} simulated s / wall s" in text
+    assert f"{r['steps_per_second']:.0f} steps/s" in text
+    assert f"{r['overhead_ratio']:.1f} × bare MuJoCo" in text
+    assert f"{r['open_loop_steps_per_second']:.0f} steps/s" in text
+    for name in bench.CONTROLLER_RUNS:
+        assert f"{name}" in text and f"{r[f'{name}_overhead_ratio']:.2f} × bare MuJoCo" in text
+    assert f"{r['twin_step_us_per_period']:.2f} µs a control period" in text
+    assert f"{r['recording_wall_time_s'] * 1e3:.1f} ms ({r['recording_bytes'] / 1e6:.2f} MB)" \
+        in text
+    assert f"{r['recording_vs_run']:.1%} of runner.run" in text and "a-axis run, --rrd" in text
+    assert f"{r['cli_recording_overhead']:+.1%} wall time" in text
+    assert f"median of {r['cli_repetitions']}, fresh processes" in text
+    assert f"{r['streaming_added_s'] * 1e3:+.1f} ms" in text
+    assert f"{r['realtime_lateness_p99_s'] * 1e3:.2f} ms" in text
+    assert f"{r['realtime_overruns']} overruns" in text
+    assert f"{r['sweep_runs_per_second_1_worker']:.1f} runs/s" in text
+    assert f"{r['sweep_runs_per_second_all_workers']:.1f} runs/s" in text
+    assert f"{r['sweep_workers_all']} workers" in text
+
+
+def test_quick_report_says_the_sweep_was_skipped():
+    text = bench.report(synthetic(quick=True))
+    assert "sweep throughput: skipped (--quick)" in text and "runs/s" not in text
+    assert text.startswith("a-axis bench (quick, best of 5;")
+
+
+def test_measure_assembles_every_part_with_the_quick_settings(monkeypatch):
+    calls = {}
+
+    def stand_in(part):
+        def fn(*args):
+            calls[part] = args
+            return {k: v for k, v in synthetic().items() if k in PARTS[part]}
+        return fn
+    for part in PARTS:
+        monkeypatch.setattr(bench, part, stand_in(part))
+    quick = bench.measure(quick=True)
+    assert calls.pop("recording") == (2, 2) and calls.pop("realtime") == (2.0,)
+    assert set(calls) == set(PARTS) - {"recording", "realtime", "sweep_throughput"}
+    assert all(args == (2,) for args in calls.values())
+    assert quick["sweep_runs_per_second_1_worker"] is None and quick["quick"] is True
+    for key in (k for p, keys in PARTS.items() if p != "sweep_throughput" for k in keys):
+        assert quick[key] == synthetic()[key], key
+    calls.clear()
+    full = bench.measure(quick=False)
+    assert calls["recording"] == (5, 7) and calls["realtime"] == (10.0,)
+    assert calls["sweep_throughput"] == (full["cpu_count"],) and full["repetitions"] == 5
+    for key in PARTS["sweep_throughput"]:
+        assert full[key] == synthetic()[key], key
+
+
+def test_bench_json_prints_what_measure_returns(monkeypatch, capsys):
+    monkeypatch.setattr(bench, "measure", lambda quick: synthetic(quick))
+    assert cli.main(["bench", "--quick", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == synthetic(quick=True)
+    assert cli.main(["bench", "--quick"]) == 0
+    assert capsys.readouterr().out.strip() == bench.report(synthetic(quick=True))
+
+
+def _finite_positive(figures: dict, keys, signed=()):
+    for k in keys:
+        v = figures[k]
+        assert isinstance(v, float) and math.isfinite(v), k
+        assert k in signed or v > 0, k
+
+
+@pytest.mark.parametrize("part,args", [("closed_loop", (1,)), ("open_loop", (1,)),
+                                       ("per_controller", (1,)), ("realtime", (0.1,))])
+def test_cheap_parts_measure_their_figures(part, args):
+    figures = getattr(bench, part)(*args)
+    _finite_positive(figures, PARTS[part])
+    if part == "closed_loop":
+        assert figures["n_steps"] == 2000 and figures["integrator"] == "mjINT_RK4"
+    if part == "realtime":
+        assert figures["realtime_periods"] == 10 and figures["realtime_overruns"] >= 0
+
+
+def test_recording_part_measures_its_figures(monkeypatch):
+    # the fresh `a-axis run` processes are what makes this part slow: stood in for here
+    ran = []
+
+    def fake_run(cmd, **kw):
+        ran.append(cmd)
+        return subprocess.CompletedProcess(cmd, 0, b"", b"")
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    figures = bench.recording(1, 1)
+    _finite_positive(figures, PARTS["recording"], SIGNED)
+    # the recording of the 10 s run holds 2001 rows of 8 plant/scene entities and more
+    assert figures["recording_bytes"] > 300_000 and figures["cli_repetitions"] == 1
+    assert len(ran) == 2 and ran[1][-2] == "--rrd" and "run" in ran[0]
