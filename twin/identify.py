@@ -25,11 +25,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import optimize, stats
 
+from twin.disturbances import NoDisturbance
 from twin.errors import ScenarioError
 from twin.identify_log import Grid, Log, control_grid
 from twin.plant import Plant, model_defaults
-from twin.references import Reference
-from twin.scenario import DisturbanceConfig, Scenario, SensorConfig, SimConfig
+from twin.references import HoldReference
+from twin.scenario import Scenario, SensorConfig, SimConfig
 from twin.twin import Twin
 from twin.wormgear import EnergyCreatingMeshWarning
 
@@ -203,9 +204,9 @@ def _identify_scenario(base: Scenario, grid: Grid, periods: int) -> Scenario:
     dtp = grid.dt / n_sub
     sim = SimConfig(duration=periods * grid.dt, dt_physics=dtp, dt_control=grid.dt,
                     x0=(0.0, 0.0), seed=0)
-    return dataclasses.replace(base, sim=sim, reference=Reference("hold"),
+    return dataclasses.replace(base, sim=sim, reference=HoldReference(),
                                sensors=SensorConfig(0.0, "ideal"),
-                               disturbance=DisturbanceConfig(), expect={})
+                               disturbance=NoDisturbance(), expect={})
 
 
 class Replay:
