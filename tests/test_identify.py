@@ -18,8 +18,10 @@ from twin.scenario import from_dict, load_scenario
 
 try:
     from tests import oracle
+    from tests.conftest import D, G, I_B, JOINT_RANGE_DEG, TORQUE_LIMIT
 except ImportError:                    # pragma: no cover
     import oracle
+    from conftest import D, G, I_B, JOINT_RANGE_DEG, TORQUE_LIMIT
 
 Q = math.radians(1e-4)         # rad, the encoder step (RCN228: 0.0001°)
 NOISE = 1e-5                   # rad, measurement noise (one standard deviation)
@@ -195,9 +197,9 @@ def test_a_constant_speed_log_identifies_mu_but_flags_j_s(tmp_path):
     dt, w0, th0 = 0.01, 0.25, -0.6
     t = np.arange(401) * dt
     _, c2, _ = oracle.mesh_coefficients(mu=TRUTH["mu"])
-    mgd = TRUTH["load_mass"] * 9.80665 * 0.5
+    mgd = TRUTH["load_mass"] * G * D
     mid = th0 + w0 * (t + dt / 2)
-    tau = -c2 * (mgd * np.cos(mid) - TRUTH["viscous"] * w0) / 2.0       # τ_m = τ_b / i_b
+    tau = -c2 * (mgd * np.cos(mid) - TRUTH["viscous"] * w0) / I_B       # τ_m = τ_b / i_b
     th, w, modes = oracle.exact_solution(list(zip(t.tolist(), tau.tolist())), t, (th0, w0),
                                          mu=TRUTH["mu"], J_g=TRUTH["J_s"] + J_G_REST,
                                          load_mass=TRUTH["load_mass"], viscous=TRUTH["viscous"])
@@ -254,9 +256,9 @@ def test_excite_writes_an_experiment_inside_the_range_that_visits_every_regime(t
     sc = load_scenario(out)
     assert sc.controller.kind == "open_loop"
     sched = sc.controller.params["torque"]
-    assert max(abs(v) for _, v in sched) <= 50.0
+    assert max(abs(v) for _, v in sched) <= TORQUE_LIMIT
     r = simulate(sc)
-    lo, hi = math.radians(-120.0), math.radians(30.0)
+    lo, hi = (math.radians(x) for x in JOINT_RANGE_DEG)
     assert r.status == "ok" and lo < r.theta.min() and r.theta.max() < hi
     moving = r.theta_dot != 0.0
     assert set(np.sign(np.cos(r.theta[moving])).tolist()) == {-1.0, 1.0}   # both load signs

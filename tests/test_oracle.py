@@ -13,10 +13,10 @@ from hypothesis import given, settings, strategies as st
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle
-    from tests.conftest import ALPHA_DEG, LAMBDA_DEG, MGD, MU_S, PRINTED
+    from tests.conftest import ALPHA_DEG, JOINT_RANGE_DEG, LAMBDA_DEG, MGD, MU_S, PRINTED
 except ImportError:                    # pragma: no cover
     import oracle
-    from conftest import ALPHA_DEG, LAMBDA_DEG, MGD, MU_S, PRINTED
+    from conftest import ALPHA_DEG, JOINT_RANGE_DEG, LAMBDA_DEG, MGD, MU_S, PRINTED
 
 D = oracle.derived()
 A, J_G, C1, C2, C0, G1, G2 = (D[k] for k in ("A", "J_g", "C1", "C2", "C0", "g1", "g2"))
@@ -79,7 +79,7 @@ def test_no_load_constant_torque_is_a_parabola(tau_m, mesh):
 
 # --- (c) self-locking: no torque, load held ------------------------------------------------
 
-@pytest.mark.parametrize("theta0", [0.0, 0.3, -1.0, math.radians(-120)])
+@pytest.mark.parametrize("theta0", [0.0, 0.3, -1.0, math.radians(JOINT_RANGE_DEG[0])])
 def test_self_locking_holds_the_load_with_no_torque(theta0):
     t = np.linspace(0.0, 2.0, 51)
     th, thd, modes = oracle.exact_solution([], t, x0=(theta0, 0.0))
@@ -122,7 +122,7 @@ def test_paper_mesh_at_low_friction_creates_energy_when_back_driven():
 
 # --- (e) the band at rest -------------------------------------------------------------------
 
-@pytest.mark.parametrize("theta0", [0.0, math.radians(-120)])     # τ_l > 0 and τ_l < 0
+@pytest.mark.parametrize("theta0", [0.0, math.radians(JOINT_RANGE_DEG[0])])  # τ_l > 0, < 0
 def test_band_edges_at_rest(theta0):
     tau_l = MGD * math.cos(theta0)
     sgn = 1 if tau_l > 0 else -1
