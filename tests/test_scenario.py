@@ -136,7 +136,7 @@ BAD = [
     ("huge_integer", "sim.seed", 2**70, "sim.seed"),
     ("huge_integer_number", "plant.load_mass", 10**400, "plant.load_mass"),
     ("nan", "plant.mu", math.nan, "plant.mu"),
-    ("inf", "sim.duration", math.inf, "sim.duration"),
+    ("minus_inf", "sim.duration", -math.inf, "sim.duration"),   # inf: tests/test_unbounded.py
     ("nan_in_list", "sim.x0", [math.nan, 0.0], "sim.x0[0]"),
     ("nan_controller_param", "controller.c", math.nan, "controller.c"),
     ("inf_controller_list", "controller.theta_p0", [1.0, -math.inf], "controller.theta_p0[1]"),

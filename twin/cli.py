@@ -91,6 +91,8 @@ def cmd_run(args) -> int:
         warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     sc, prep, out, rrd, writing_rrd, sinks = checked
     progress = _tty_progress(sc.name, sc.sim.duration)
+    if math.isinf(sc.sim.duration):       # a live twin: rows streamed to disk as it runs
+        return _run_unbounded(sc, prep, out, sinks, args.realtime, progress)
     if sinks.live or args.realtime is not None:
         from twin import live
         return live.cli_run(sc, prep, out, rrd, writing_rrd, sinks, args.realtime, progress,
@@ -101,9 +103,35 @@ def cmd_run(args) -> int:
     return _write_outputs(sc, result, out, rrd, writing_rrd)
 
 
+def _run_unbounded(sc, prep, out, sinks, realtime, progress) -> int:
+    """``sim.duration = inf`` (with --realtime): until Ctrl-C/SIGTERM; timeseries.csv grows a
+    window at a time (twin.io.RunWriter), memory holds one window."""
+    import functools
+
+    from twin import live
+    from twin.io import RunWriter
+    try:
+        writer = RunWriter(out)
+    except OSError as e:
+        print(f"error: {_one_line(e.filename or out)}: cannot write "
+              f"({_one_line(e.strerror or e)})", file=sys.stderr)
+        return EXIT_WRITE
+    try:
+        return live.cli_run(sc, prep, out, None, None, sinks, realtime, progress,
+                            functools.partial(_write_outputs, writer=writer), sink=writer.add)
+    except OSError as e:       # a window could not be written (a full disk, say)
+        writer.abort()
+        print(f"error: {_one_line(e.filename or out)}: cannot write "
+              f"({_one_line(e.strerror or e)})", file=sys.stderr)
+        return EXIT_WRITE
+    except BaseException:
+        writer.abort()
+        raise
+
+
 def _tty_progress(name: str, duration: float):
     """A progress line on a terminal (nothing when stderr is a file or a pipe)."""
-    if not sys.stderr.isatty():
+    if not sys.stderr.isatty() or math.isinf(duration):
         return None
     start = time.perf_counter()
 
@@ -124,8 +152,18 @@ def _check_run(args):
     from twin.scenario import load_scenario
 
     try:
-        sc = load_scenario(args.scenario, args.set)
+        sets = list(args.set) + ([f"sim.duration={args.duration}"]
+                                 if args.duration is not None else [])
+        sc = load_scenario(args.scenario, sets)
         src = sc.source
+        if math.isinf(sc.sim.duration):
+            if args.realtime is None:
+                raise ScenarioError("sim.duration", "inf (a twin that runs until stopped) "
+                                    "needs --realtime", src)
+            if args.rrd is not None:
+                raise ScenarioError("--rrd", "a recording of an unbounded run would grow "
+                                    "without bound: stream it (--connect, --serve) instead",
+                                    src)
         controller = None
         if args.controller:
             cls = load_user_controller(args.controller, src)
@@ -176,18 +214,25 @@ def _sinks(args, rrd, src):
     return Sinks(spawn=bool(args.spawn), connect=url, serve=args.serve, rrd=rrd)
 
 
-def _write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None) -> int:
+def _write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None, writer=None) -> int:
     from twin import metrics as metrics_mod
     from twin.io import write_run
 
     met = metrics_mod.compute(result)
     met.update(extra_metrics or {})
+    if writer is not None:      # unbounded: the metrics are those of the last window held
+        met["metrics_window_s"] = [float(result.t[0]), float(result.t[-1])]
     try:
         # the recording first: rerun encodes it in its own thread while the other outputs
         # are written (the block), then it is closed and renamed into place
         with writing_rrd(result, rrd) if writing_rrd is not None else contextlib.nullcontext():
-            write_run(result, met, out)
+            if writer is not None:
+                writer.finish(result, met)
+            else:
+                write_run(result, met, out)
     except OSError as e:
+        if writer is not None:
+            writer.abort()
         print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
               file=sys.stderr)
         return EXIT_WRITE
@@ -338,6 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rrd", help="also write a Rerun recording to this file")
     r.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scenario value (repeatable)")
+    r.add_argument("--duration", metavar="SECONDS",
+                   help="simulated time (s), as --set sim.duration=...; inf: a twin that runs "
+                        "until stopped (Ctrl-C), with --realtime")
     r.add_argument("--controller", metavar="MODULE:CLASS",
                    help="use your own controller class instead of [controller].kind; it is "
                         "built as CLASS(nominal=..., dt=..., **[controller] parameters)")

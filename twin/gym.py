@@ -91,6 +91,9 @@ class AAxisEnv(gym.Env):
         self.render_mode = render_mode
         self._sampler = _as_sampler(plant_sampler)
         self._base = Twin(sc)
+        if self._base.unbounded:
+            raise ValueError("AAxis-v0 needs a finite sim.duration (the episode's length), "
+                             "got inf")
         self._twins: collections.OrderedDict = collections.OrderedDict()
         self.twin = self._base
         self.metadata = {**self.metadata, "render_fps": 1.0 / self._base.dt_control}

@@ -86,11 +86,12 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
     return Path(path)
 
 
-def write_all_atomic(files: dict) -> dict[str, Path]:
+def write_all_atomic(files: dict, written: dict | None = None) -> dict[str, Path]:
     """Write several files as one: every one goes to a temporary name beside it and is
     fsynced; only when all are written are they renamed into place. A failure while writing
-    (a full disk, say) leaves every previous file as it was and no temporary file."""
-    done: list[tuple[str, Path]] = []
+    (a full disk, say) leaves every previous file as it was and no temporary file.
+    ``written``: {path: temporary file} already written and fsynced, renamed with the rest."""
+    done: list[tuple[str, Path]] = [(str(tmp), Path(p)) for p, tmp in (written or {}).items()]
     try:
         for path, data in files.items():
             path = Path(path)
@@ -162,20 +163,69 @@ def write_json(path, obj) -> Path:
     return write_atomic(path, json.dumps(_json_safe(obj), indent=2) + "\n")
 
 
-def write_run(result, metrics: dict, out_dir: str | Path) -> dict[str, Path]:
-    """timeseries.csv, metrics.json, scenario.toml in out_dir, replaced as a set."""
+class RunWriter:
+    """The outputs of an unbounded run, written as it goes: timeseries.csv grows a window
+    of rows at a time under a temporary name (``add``, runner.run's ``sink``); ``finish``
+    adds the last window and renames it into place together with metrics.json and
+    scenario.toml; ``abort`` removes it. Memory holds one window, however long the run."""
+
+    def __init__(self, out_dir: str | Path):
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        fd, self.tmp = tempfile.mkstemp(prefix=".timeseries.csv.", suffix=".tmp", dir=self.out)
+        self.f = os.fdopen(fd, "w", encoding="utf-8", newline="")
+        self.header = None
+        self.held = None      # the last row of the last window: the next window's first
+
+    def add(self, result, last: bool = False) -> None:
+        header, _, body = timeseries_csv(result).partition("\n")
+        lines = body.splitlines(keepends=True)
+        if self.header is None:
+            self.header = header
+            self.f.write(header + "\n")
+        if last and len(lines) < 2 and self.held is not None:
+            self.f.write(self.held)      # nothing ran since the last window: its end row
+            return
+        if header != self.header:
+            raise ValueError(f"timeseries.csv: the columns changed within the run ({header})")
+        self.f.writelines(lines if last else lines[:-1])
+        self.held = None if last else lines[-1]
+
+    def finish(self, result, metrics: dict) -> dict[str, Path]:
+        self.add(result, last=True)
+        self.f.flush()
+        os.fchmod(self.f.fileno(), FILE_MODE)
+        os.fsync(self.f.fileno())
+        self.f.close()
+        files = _run_files(result, metrics, self.out)
+        del files[self.out / "timeseries.csv"]
+        return write_all_atomic(files, {self.out / "timeseries.csv": self.tmp})
+
+    def abort(self) -> None:
+        with contextlib.suppress(OSError):
+            self.f.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.tmp)
+
+
+def _run_files(result, metrics: dict, out: Path) -> dict:
+    """The three outputs of a run: {path: text}."""
     from twin.scenario import to_toml
-    out = Path(out_dir)
     sc = result.scenario
     plant_values = dict(result.plant.values) if result.plant is not None else None
     if plant_values is not None:
         plant_values.update({k: getattr(sc.plant, k) for k in
                              ("viscous", "mesh", "load_inertia", "joint_limit")})
-    # the three files are one run: replaced together or not at all
-    paths = write_all_atomic({
+    return {
         out / "timeseries.csv": timeseries_csv(result),
         out / "metrics.json": json.dumps(_json_safe(metrics), indent=2) + "\n",
         out / "scenario.toml": to_toml(sc.to_dict(plant_values, result.controller_params)),
-    })
+    }
+
+
+def write_run(result, metrics: dict, out_dir: str | Path) -> dict[str, Path]:
+    """timeseries.csv, metrics.json, scenario.toml in out_dir, replaced as a set."""
+    # the three files are one run: replaced together or not at all
+    paths = write_all_atomic(_run_files(result, metrics, Path(out_dir)))
     return {"timeseries": paths["timeseries.csv"], "metrics": paths["metrics.json"],
             "scenario": paths["scenario.toml"]}

@@ -179,8 +179,7 @@ class LiveRun:
         t, th, w = cols["t"], cols["theta"], cols["theta_dot"]
         ref, ref_dot, _ = tw.task.setpoint(t)
         cols["theta_ref"], cols["theta_ref_dot"] = ref, ref_dot
-        i = np.rint(t / tw.dt).astype(np.int64)
-        cut = tw.cut[i]
+        cut = tw.task.cutting_torque(t)   # by time: a batch may span a live twin's windows
         tlt = der.mgd * np.cos(th) + cut - der.viscous * w
         cols["tau_load"] = tlt
         cols["p_loss"] = gear.loss_power(cols["mode"], w, der.i_b * cols["tau_m"], tlt)
@@ -267,7 +266,7 @@ def plots_of(prep):
 
 
 def cli_run(sc, prep, out, rrd, writing_rrd, sinks: Sinks, realtime, progress,
-            write_outputs) -> int:
+            write_outputs, sink=None) -> int:
     """``a-axis run`` with live sinks and/or ``--realtime``: the run streamed and paced, its
     outputs written by ``write_outputs`` (the CLI's), with the lateness in metrics.json."""
     from twin.realtime import Pacer
@@ -293,7 +292,7 @@ def cli_run(sc, prep, out, rrd, writing_rrd, sinks: Sinks, realtime, progress,
               f"({sc.sim.duration:g} s simulated); Ctrl-C stops it", file=sys.stderr,
               flush=True)
     with stopping(observer.stop):
-        result = run(prep, progress=progress, observer=observer)
+        result = run(prep, progress=progress, observer=observer, sink=sink)
     observer.finish(result)
     extra = pacer.metrics() if pacer is not None else {}
     serve = (lambda: _serve_until_stopped(uri)) if uri and not observer.stop_requested \

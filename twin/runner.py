@@ -105,7 +105,7 @@ def as_torque(u) -> float:
     return float(u)
 
 
-def run(prep: Prepared, progress=None, observer=None) -> Result:
+def run(prep: Prepared, progress=None, observer=None, sink=None) -> Result:
     """The closed loop: the controller on the twin, one control period at a time.
 
     A controller that raises (even SystemExit) or returns something that is not a number
@@ -116,15 +116,27 @@ def run(prep: Prepared, progress=None, observer=None) -> Result:
     (``obs`` what the controller saw, ``tau`` its output, ``signals`` its internal signals or
     None); a true return ends the run there, with status "interrupted" (twin.live uses it to
     stream, pace and stop a run; without it the loop does nothing more).
+
+    An unbounded scenario (``sim.duration = inf``) runs until the observer stops it (or it
+    diverges); every full window of rows (``Twin.window_periods``) is handed to
+    ``sink(partial Result)`` and dropped, so memory stays bounded; the Result returned holds
+    the last window.
     """
     twin = Twin(prep.scenario, prep.plant)
+    if twin.unbounded and observer is None:
+        raise ScenarioError("sim.duration", "inf runs until stopped: only a live run can "
+                            "(a-axis run --realtime, or an observer that stops it)",
+                            prep.scenario.source)
     ctrl = prep.controller
     sig_names = tuple(getattr(ctrl, "signals", ()) or ())
     internals = getattr(ctrl, "internals", None) if sig_names else None
     nsig = len(sig_names)
     SIGK = []
     K = twin.n_control
-    every = max(K // 20, 1)
+    if K is None:                   # unbounded: no fraction to report
+        progress = None
+    every = max((K or 1) // 20, 1)
+    window = twin.window_periods if twin.unbounded else 0
     step = twin.step
     failed = None
     t_wall = time.perf_counter()
@@ -156,6 +168,11 @@ def run(prep: Prepared, progress=None, observer=None) -> Result:
                                              SIGK[-1] if internals is not None else None):
             stopped = True
             break
+        if window and k % window == 0 and not twin.done:   # a full window of a live twin
+            if sink is not None:
+                sink(result_of(twin, prep, SIGK, sig_names, time.perf_counter() - t_wall))
+            twin.flush()
+            SIGK.clear()
     wall = time.perf_counter() - t_wall
     result = result_of(twin, prep, SIGK, sig_names, wall, progress, failed)
     if stopped and result.status == "ok":

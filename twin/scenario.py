@@ -49,7 +49,8 @@ def __getattr__(name):
 # -- sections -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SimConfig:
-    duration: float = param("s", "simulated time, a whole number of physics steps", 10.0, gt=0.0)
+    duration: float = param("s", "simulated time, a whole number of physics steps; inf: until "
+                            "stopped (a live twin, with --realtime)", 10.0, gt=0.0, inf=True)
     dt_physics: float = param("s", "RK4 step (meets the 1e-6 rad open-loop fidelity)", 0.005,
                               gt=0.0, le=0.1)
     dt_control: float = param("s", "control period, an integer multiple of dt_physics (paper: "
@@ -133,15 +134,15 @@ SECTIONS = tuple(f.name for f in fields(Scenario) if f.metadata.get("file", True
 
 
 # -- the reader ---------------------------------------------------------------------------------
-def _number(v, where, *, integer=False, gt=None, ge=None, lt=None, le=None):
+def _number(v, where, *, integer=False, gt=None, ge=None, lt=None, le=None, inf=False):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ScenarioError(where, f"expected a number, got {type(v).__name__} {v!r}")
     if integer and not isinstance(v, int):
         raise ScenarioError(where, f"expected an integer, got {v!r}")
     if isinstance(v, int) and not INT64[0] <= v <= INT64[1]:
         raise ScenarioError(where, f"out of range (a 64-bit integer), got {v!r}")
-    if not math.isfinite(v):
-        raise ScenarioError(where, f"must be finite, got {v!r}")
+    if not math.isfinite(v) and not (inf and v == math.inf):
+        raise ScenarioError(where, f"must be finite{' or inf' if inf else ''}, got {v!r}")
     for bound, ok, text in ((gt, lambda: v > gt, ">"), (ge, lambda: v >= ge, ">="),
                             (lt, lambda: v < lt, "<"), (le, lambda: v <= le, "<=")):
         if bound is not None and not ok():
@@ -255,7 +256,7 @@ def _value(f, v, where):
     kind = m["kind"]
     if kind == "number" or kind == "integer":
         return _number(v, where, integer=kind == "integer", gt=m.get("gt"), ge=m.get("ge"),
-                       lt=m.get("lt"), le=m.get("le"))
+                       lt=m.get("lt"), le=m.get("le"), inf=m.get("inf", False))
     if kind == "string":
         s = _string(v, where, m.get("choices"))
         pattern = m.get("pattern")
@@ -314,6 +315,8 @@ def _check_sim(v: dict) -> None:
     if not math.isfinite(n) or round(n) < 1 or abs(n - round(n)) > 1e-9 * max(1.0, n):
         raise ScenarioError("sim.dt_control", f"must be an integer multiple of dt_physics "
                             f"({dtc:g} s / {dtp:g} s = {n:.6g})")
+    if duration == math.inf:          # a live twin: runs until stopped
+        return _check_x0(sim)
     nsteps = duration / dtp
     if not math.isfinite(nsteps) or nsteps > MAX_STEPS:
         raise ScenarioError("sim.duration", f"too many physics steps ({duration:g} s / "
@@ -321,6 +324,10 @@ def _check_sim(v: dict) -> None:
     if round(nsteps) < 1 or abs(nsteps - round(nsteps)) > 1e-6 * max(1.0, nsteps):
         raise ScenarioError("sim.duration", f"must be a whole number (>= 1) of physics steps "
                             f"({duration:g} s / {dtp:g} s = {nsteps:.6g})")
+    _check_x0(sim)
+
+
+def _check_x0(sim) -> None:
     lo, hi = theta_range()
     th0 = sim.x0[0]
     if not lo <= th0 <= hi:
@@ -343,6 +350,9 @@ def _check_settle(v: dict) -> None:
 
 def _check_draws(v: dict) -> None:
     hold, duration = getattr(v["disturbance"], "hold", None), v["sim"].duration
+    if hold is not None and duration == math.inf:
+        raise ScenarioError("disturbance.kind", "a random disturbance needs a finite "
+                            "sim.duration (its draws are made for the whole run)")
     if hold is not None and duration / hold > MAX_STEPS:   # one normal draw per hold interval
         raise ScenarioError("disturbance.hold", f"too short: {duration:g} s / {hold:g} s would "
                             f"be more than {MAX_STEPS:g} draws")

@@ -29,6 +29,7 @@ from twin.sensors import Encoder
 from twin.task import Task
 from twin.wormgear import BACK, FWD, STUCK
 
+WINDOW_PERIODS = 2000   # control periods an unbounded twin holds before flushing (20 s at 0.01 s)
 THETA_MAX = 1e3     # rad: beyond this (or non-finite) the run has diverged
 OMEGA_MAX = 1e3     # rad/s
 
@@ -82,17 +83,22 @@ class Twin:
         self.task = Task.of(sc)
         sim = sc.sim
         self.dt, self.dt_control, self.n_sub = sim.dt_physics, sim.dt_control, sim.n_sub
-        self.n_steps = sim.n_steps
-        self.n_control = -(-self.n_steps // self.n_sub)
-        N, K = self.n_steps, self.n_control
-        self.t_rows = np.arange(N + 1) * self.dt
-        self.t_control = np.arange(K) * self.dt_control
-        # Python floats for the controller: arithmetic on numpy scalars is several times slower
-        xd, xdd, xddd = self.task.setpoint(np.arange(K + 1) * self.dt_control)
-        self._xd, self._xdd, self._xddd = xd.tolist(), xdd.tolist(), xddd.tolist()
-        self.cut = self.task.cutting_torque(self.t_rows)
-        self._has_cut = bool(np.any(self.cut))
-        self._cutl = self.cut.tolist()
+        # sim.duration = inf: a twin that runs until stopped, holding one window of rows at a
+        # time (flush() hands it on); else the whole run is one window
+        self.unbounded = math.isinf(sim.duration)
+        if self.unbounded:
+            self.n_steps = self.n_control = None
+            K = WINDOW_PERIODS
+            N = K * self.n_sub
+        else:
+            self.n_steps = N = sim.n_steps
+            self.n_control = K = -(-N // self.n_sub)
+        self._N, self._K = N, K          # rows and control periods of one window
+        self._i0 = self._k0 = 0          # physics steps and periods before the window
+        self._xd, self._xdd, self._xddd, self._cutl = [], [], [], []
+        self._window(0, 0)
+        self._has_cut = (sc.disturbance.kind != "none") if self.unbounded else \
+            bool(np.any(self.cut))
         der = self.plant.derived
         self.torque_limit = der.torque_limit if der.torque_limit is not None else math.inf
         # the A-axis range as a rigid end stop (plant.joint_limit), else unbounded
@@ -100,6 +106,19 @@ class Twin:
         self._ready = False
         self.done = True            # until reset()
         self.status, self.message = "ok", ""
+
+    def _window(self, i0: int, k0: int) -> None:
+        """The profiles of the window that starts after i0 physics steps (k0 periods)."""
+        N, K = self._N, self._K
+        self._i0, self._k0 = i0, k0
+        self.t_rows = (i0 + np.arange(N + 1)) * self.dt
+        self.t_control = (k0 + np.arange(K)) * self.dt_control
+        # Python floats for the controller: arithmetic on numpy scalars is several times slower
+        xd, xdd, xddd = self.task.setpoint((k0 + np.arange(K + 1)) * self.dt_control)
+        # in place: the step loop holds these lists
+        self._xd[:], self._xdd[:], self._xddd[:] = xd.tolist(), xdd.tolist(), xddd.tolist()
+        self.cut = self.task.cutting_torque(self.t_rows)
+        self._cutl[:] = self.cut.tolist()
 
     # -- the interface -------------------------------------------------------------------------
     def reset(self, x0=None) -> Observation:
@@ -113,7 +132,9 @@ class Twin:
         plant.reset(th0, w0)
         s = self.scenario.sensors
         self.encoder = Encoder(s.encoder_step_deg, s.velocity, self.dt_control)
-        N = self.n_steps
+        if self._i0 or self._k0:
+            self._window(0, 0)
+        N = self._N
         # Python lists: a store is ~35 ns against ~170 ns into a numpy array.
         self._TH = [0.0] * (N + 1)
         self._W = [0.0] * (N + 1)
@@ -135,7 +156,7 @@ class Twin:
                       self._MODE, N, self.n_sub, self.dt, plant, d.warning.number,
                       bytes(d.warning.number.nbytes), self._TAU.append, self._THM.append,
                       self.encoder, self._Measurement, self._xd, self._xdd, self._xddd,
-                      self.dt_control)
+                      self.dt_control, math.inf if self.unbounded else N)
         self._th, self._w = d.qpos.item(plant.qadr), d.qvel.item(plant.dof)
         self._cth = cos(self._th)
         self._ready = True
@@ -161,7 +182,10 @@ class Twin:
             return self._last_obs
         (m, d, qpos, qvel, ctrlv, qa, va, im, icut, mgd, visc, ib, lim, rule, rest, mj_step,
          set_mode, lo, hi, has_cut, cutl, TH, W, MODE, N, nsub, dt, plant, warned,
-         calm, tau_append, thm_append, encoder, Measurement, XD, XDD, XDDD, dtc) = self._loop
+         calm, tau_append, thm_append, encoder, Measurement, XD, XDD, XDDD, dtc,
+         end) = self._loop
+        if self._i >= N:      # an unbounded run's window is full and nobody took it: drop it
+            self.flush()
         tau = lim if tau > lim else (-lim if tau < -lim else tau)
         tau_append(tau)
         thm_append(self._thm)
@@ -198,7 +222,8 @@ class Twin:
                 # the saved state; otherwise the rule at the new state gives this mode again.
                 if w1 * sigma <= 0.0 or not lo <= th1 <= hi or \
                         rule(w1, tb, mgd * cth1 + c - visc * w1)[0] != mode:
-                    _step_with_events(plant, th, w, i * dt, dt, tb, c, rest, lo, hi)
+                    _step_with_events(plant, th, w, (self._i0 + i) * dt, dt, tb, c, rest,
+                                      lo, hi)
                     th1, w1 = qpos.item(qa), qvel.item(va)
                     cth1 = cos(th1)
                     cur = plant.mode
@@ -213,26 +238,45 @@ class Twin:
             # MuJoCo discards a bad input or resets a bad state (and warns): what follows
             # would not be the plant's
             self.status = "diverged"
-            self.message = self._mujoco_complaint(warned, i * dt) if warned.tobytes() != calm else (
-                f"state left the bounds at t = {i * dt:.4f} s "
+            t = (self._i0 + i) * dt
+            self.message = self._mujoco_complaint(warned, t) if warned.tobytes() != calm else (
+                f"state left the bounds at t = {t:.4f} s "
                 f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
             self.done = True
-            self._last_obs = self._last_obs._replace(t=i * dt, theta=th, theta_dot=w)
+            self._last_obs = self._last_obs._replace(t=t, theta=th, theta_dot=w)
             return self._last_obs
-        self.done = i >= N
+        self.done = i >= end
         if self.done and k * nsub != N:
             return self._observe_at_end()
+        j = k - self._k0
         # the observation at the new control instant (_observe, inlined: it runs every step)
         thm, wm = encoder(th, w)
         self._thm = thm
-        self._last_obs = obs = Observation(k * dtc, Measurement(thm, wm, XD[k], XDD[k], XDDD[k]),
+        self._last_obs = obs = Observation(k * dtc, Measurement(thm, wm, XD[j], XDD[j], XDDD[j]),
                                            th, w, cur)
         return obs
+
+    def flush(self) -> None:
+        """Drop the rows held so far (an unbounded run: whoever keeps them takes
+        ``history()`` first, as runner.run's ``sink`` does); the current state becomes the
+        first row of the next window. Memory stays bounded however long the run goes."""
+        if not self.unbounded:
+            raise RuntimeError("only an unbounded twin (sim.duration = inf) flushes its rows")
+        self._window(self._i0 + self._i, self._k)
+        self._i = self._i_last = 0
+        self._TAU.clear()
+        self._THM.clear()
+        self._TCMD.clear()
+
+    @property
+    def window_periods(self) -> int:
+        """Control periods one window holds (the whole run when the duration is finite)."""
+        return self._K
 
     @property
     def time(self) -> float:
         """Simulated time of the current state (s)."""
-        return self._i * self.dt
+        return (self._i0 + self._i) * self.dt
 
     @property
     def state(self) -> tuple[float, float, int]:
@@ -253,8 +297,9 @@ class Twin:
         k, th, w = self._k, self._th, self._w
         thm, wm = self.encoder(th, w)
         self._thm = thm
+        j = k - self._k0
         obs = Observation(k * self.dt_control,
-                          self._Measurement(thm, wm, self._xd[k], self._xdd[k], self._xddd[k]),
+                          self._Measurement(thm, wm, self._xd[j], self._xdd[j], self._xddd[j]),
                           th, w, self.plant.mode)
         self._last_obs = obs
         return obs
@@ -268,7 +313,7 @@ class Twin:
     def _observe_at_end(self) -> Observation:
         """The last observation of a run whose duration ends inside a control period: at the
         end time, not at the control instant after it."""
-        t = self._i * self.dt
+        t = self.time
         th, w = self._th, self._w
         thm, wm = self.encoder(th, w)
         self._thm = thm
