@@ -268,6 +268,99 @@ def _print_summary(result, met, out, rrd) -> None:
     print(f"  outputs in {out}/" + (f", recording {rrd}" if rrd else ""))
 
 
+PASSWORD_ENV = "A_AXIS_OPCUA_PASSWORD"
+
+
+def _check_serve(args):
+    """The scenario, server and outputs of ``a-axis serve``, checked; a ScenarioError returned."""
+    from urllib.parse import urlparse
+
+    from twin.runner import prepare
+    from twin.scenario import load_scenario
+    try:
+        sc = load_scenario(args.scenario, args.set)
+        src = sc.source
+        try:
+            from twin import opcua
+        except ImportError as e:
+            raise ScenarioError("serve", f"the OPC UA server needs asyncua ({e}): "
+                                "pip install 'a-axis-twin[opcua]'", src) from None
+        url = urlparse(args.endpoint)
+        try:
+            port = url.port
+        except ValueError:
+            port = None
+        if url.scheme != "opc.tcp" or not url.hostname or port is None:
+            raise ScenarioError("--endpoint", f"expected opc.tcp://HOST:PORT/PATH, got "
+                                f"{args.endpoint!r}", src)
+        auth = None
+        if args.user:
+            if args.password_file:
+                try:
+                    password = Path(args.password_file).read_text().rstrip("\r\n")
+                except OSError as e:
+                    raise ScenarioError("--password-file", f"cannot read {args.password_file} "
+                                        f"({e.strerror})", src) from None
+            else:
+                password = os.environ.get(PASSWORD_ENV, "")
+            if not password:
+                raise ScenarioError("--user", f"no password: give --password-file or set "
+                                    f"{PASSWORD_ENV}", src)
+            auth = opcua.Auth(args.user, password)
+        elif args.password_file:
+            raise ScenarioError("--password-file", "needs --user", src)
+        if auth is None and (args.require_auth or not opcua.is_loopback(args.endpoint)):
+            why = "--require-auth" if args.require_auth else \
+                f"{url.hostname} is not a loopback address"
+            raise ScenarioError("--user", f"authentication is required ({why}): give --user "
+                                f"and --password-file (or {PASSWORD_ENV})", src)
+        prep = prepare(sc)
+        out = Path(args.out) if args.out else Path("runs") / sc.name
+        for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
+            check_writable(out / name, "--out", src)
+        rrd = Path(args.rrd) if args.rrd else None
+        writing_rrd = None
+        if rrd is not None:
+            check_writable(rrd, "--rrd", src)
+            try:
+                from twin.recording import writing_rrd
+            except ImportError as e:
+                raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
+                                    src) from None
+        server = opcua.AxisServer(prep, args.endpoint, realtime=args.realtime, auth=auth)
+    except ScenarioError as e:
+        return e
+    return sc, server, out, rrd, writing_rrd
+
+
+def cmd_serve(args) -> int:
+    import logging
+
+    from twin import opcua
+    checked = _check_serve(args)
+    if isinstance(checked, ScenarioError):
+        return _fail(checked)
+    sc, server, out, rrd, writing_rrd = checked
+    logging.getLogger("asyncua").setLevel(logging.CRITICAL)   # refusals are reported below
+    clock = "realtime" if args.realtime else "lockstep: call Step(n)"
+    auth = f", user {args.user}" if args.user else ""
+
+    def ready():
+        print(f"{sc.name}: serving {args.endpoint} ({clock}{auth}; namespace "
+              f"{opcua.NAMESPACE_URI}); stop with Ctrl-C", flush=True)
+    try:
+        opcua.run_server(server, ready)
+    except OSError as e:
+        print(f"error: --endpoint: cannot serve {args.endpoint} ({_one_line(e.strerror or e)})",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for why in server.refused[-5:]:
+        print(f"refused write: {why}", file=sys.stderr)
+    if len(server.refused) > 5:
+        print(f"({len(server.refused)} writes refused in all)", file=sys.stderr)
+    return _write_outputs(sc, server.result(), out, rrd, writing_rrd, server.timing())
+
+
 def cmd_reproduce(args) -> int:
     from twin.reproduce import main as reproduce_main
     return reproduce_main(args)
@@ -402,6 +495,25 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pace simulated time to the wall clock (1 real time, 0.5 half "
                          "speed); metrics.json reports the lateness")
     r.set_defaults(func=cmd_run)
+
+    sv = sub.add_parser("serve", help="serve one scenario's twin over OPC UA")
+    sv.add_argument("scenario", help="scenario TOML file")
+    sv.add_argument("--endpoint", default="opc.tcp://127.0.0.1:4840/a-axis/",
+                    help="opc.tcp://HOST:PORT/PATH to listen on (default %(default)s)")
+    sv.add_argument("--realtime", action="store_true",
+                    help="pace the twin in real time (default: lockstep, clocked by Step(n))")
+    sv.add_argument("--out", help="output directory, written when the server stops "
+                                  "(default runs/<name>/)")
+    sv.add_argument("--rrd", help="also write a Rerun recording to this file")
+    sv.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a scenario value (repeatable)")
+    sv.add_argument("--user", help="user name clients must log in with")
+    sv.add_argument("--password-file", help="file holding the password (default: the "
+                                            "A_AXIS_OPCUA_PASSWORD environment variable)")
+    sv.add_argument("--require-auth", action="store_true",
+                    help="require a login even on a loopback address (always required on "
+                         "any other)")
+    sv.set_defaults(func=cmd_serve)
 
     rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")
     rp.add_argument("--out", default="runs/reproduce", help="output directory")
