@@ -163,8 +163,11 @@ class Twin:
         self.done = N <= 0
         return self._observe()
 
-    def step(self, tau_m: float) -> Observation:
+    def step(self, tau_m: float, tau_cut: float | None = None) -> Observation:
         """Hold the motor torque ``tau_m`` (Nm, saturated) for one control period.
+
+        ``tau_cut`` (Nm), when given, is the cutting torque on the gear over this period in
+        place of the scenario's (an input from outside, as the FMU's).
 
         Returns the observation at the next control instant. A non-finite command ends the
         run as diverged, as does a state leaving |θ| < THETA_MAX, |θ̇| < OMEGA_MAX.
@@ -190,6 +193,9 @@ class Twin:
         tau_append(tau)
         thm_append(self._thm)
         i = self._i
+        if tau_cut is not None:
+            self._hold_cut(i, float(tau_cut))
+        has_cut = self._has_cut
         self._i_last = i
         th, w, cth = self._th, self._w, self._cth
         ctrlv[im] = tau
@@ -321,6 +327,15 @@ class Twin:
         self._last_obs = Observation(t, self._Measurement(thm, wm, xd, xdd, xddd), th, w,
                                      self.plant.mode)
         return self._last_obs
+
+    def _hold_cut(self, i: int, c: float) -> None:
+        """The cutting torque c (Nm) on the physics steps of the coming period (the last period
+        also on the final row, for history)."""
+        N = self.n_steps
+        j = i + self.n_sub if i + self.n_sub < N else N + 1
+        self._cutl[i:j] = [c] * (j - i)      # the same list object the step loop holds
+        self.cut[i:j] = c
+        self._has_cut = True
 
     def _rest_mode(self, th: float, tb: float, tlt: float) -> tuple[int, int]:
         """The power-flow rule at rest, and the end stop: pushed against it, the axis stays."""
