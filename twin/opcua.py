@@ -184,26 +184,35 @@ class AxisServer:
         self._wall = 0.0
 
     def advance(self, n: int) -> int:
-        """Run up to ``n`` control periods (fewer once the run is done); the number run."""
-        twin, ctrl, internals, step = self.twin, self.ctrl, self._internals, self.twin.step
-        rows = self.sig_rows
+        """Run up to ``n`` control periods (fewer once the run is done); the number run.
+
+        The inputs cannot change during the call (the server's event loop runs it whole), so
+        the source, the command and the setpoint are read once."""
+        twin, step = self.twin, self.twin.step
+        internals, rows = self._internals, self.sig_rows
         obs = self.obs
         done = 0
         t0 = time.perf_counter()
-        while done < n and not twin.done:
-            if self.source == "external":
-                tau = self.torque_command
-                if internals is not None:
-                    rows.append(self._nan_row)
-            else:
+        if self.source == "external":
+            tau = self.torque_command
+            while done < n and not twin.done:
+                obs = step(tau)
+                done += 1
+            if internals is not None:
+                rows.extend([self._nan_row] * done)
+        else:
+            ctrl, sp = self.ctrl, self.setpoint
+            M = type(obs.measurement)
+            tau = 0.0
+            while done < n and not twin.done:
                 m = obs.measurement
-                if self.setpoint is not None:
-                    m = m._replace(x_d=self.setpoint, xd_dot=0.0, xd_ddot=0.0)
+                if sp is not None:
+                    m = M(m.theta, m.theta_dot, sp, 0.0, 0.0)
                 tau = float(ctrl(obs.t, m))
                 if internals is not None:
                     rows.append(internals())
-            obs = step(tau)
-            done += 1
+                obs = step(tau)
+                done += 1
         if done:
             lim = self.torque_limit
             self.applied = lim if tau > lim else (-lim if tau < -lim else tau)
