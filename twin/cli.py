@@ -361,6 +361,37 @@ def cmd_serve(args) -> int:
     return _write_outputs(sc, server.result(), out, rrd, writing_rrd, server.timing())
 
 
+def cmd_fmu(args) -> int:
+    from twin.runner import prepare
+    from twin.scenario import load_scenario
+    try:
+        sc = load_scenario(args.scenario, args.set)
+        src = sc.source
+        try:
+            from twin import fmu
+            import pythonfmu  # noqa: F401  (the builder, needed now)
+        except ImportError as e:
+            raise ScenarioError("fmu", f"building an FMU needs pythonfmu ({e}): "
+                                "pip install 'a-axis-twin[fmi]'", src) from None
+        out = Path(args.output)
+        if out.suffix != ".fmu":
+            raise ScenarioError("-o", f"the FMU file must end in .fmu, got {out}", src)
+        check_writable(out, "-o", src)
+        prep = prepare(sc)
+    except ScenarioError as e:
+        return _fail(e)
+    try:
+        fmu.build(prep, out, with_controller=args.with_controller)
+    except OSError as e:
+        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
+              file=sys.stderr)
+        return EXIT_WRITE
+    inputs = "x_d (rad), tau_cut (Nm)" if args.with_controller else "tau_m, tau_cut (Nm)"
+    print(f"{sc.name}: wrote {out} (FMI 2.0 co-simulation; inputs {inputs}; outputs theta, "
+          f"theta_dot, theta_meas, mode; physics step {sc.sim.dt_physics:g} s)")
+    return EXIT_OK
+
+
 def cmd_reproduce(args) -> int:
     from twin.reproduce import main as reproduce_main
     return reproduce_main(args)
@@ -514,6 +545,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="require a login even on a loopback address (always required on "
                          "any other)")
     sv.set_defaults(func=cmd_serve)
+
+    fm = sub.add_parser("fmu", help="build an FMI 2.0 co-simulation FMU of a scenario's plant")
+    fm.add_argument("scenario", help="scenario TOML file")
+    fm.add_argument("-o", "--output", default="AAxis.fmu", help="FMU file (default %(default)s)")
+    fm.add_argument("--with-controller", action="store_true",
+                    help="embed the scenario's controller: input x_d instead of tau_m")
+    fm.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a scenario value (repeatable)")
+    fm.set_defaults(func=cmd_fmu)
 
     rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")
     rp.add_argument("--out", default="runs/reproduce", help="output directory")

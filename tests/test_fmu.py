@@ -1,0 +1,221 @@
+"""The FMI 2.0 co-simulation FMU (twin/fmu.py, twin/fmu_slave.py, ``a-axis fmu``), run with
+fmpy: it validates, and its θ on a torque schedule is the θ of ``a-axis run`` with the open-loop
+controller on the same schedule; parameters, the cutting-torque input and the embedded
+controller give what the twin gives for the same scenario."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+fmpy = pytest.importorskip("fmpy")
+pytest.importorskip("pythonfmu")
+from fmpy.validation import validate_fmu                # noqa: E402
+
+from twin.runner import simulate                          # noqa: E402
+from twin.scenario import load_scenario, to_toml          # noqa: E402
+from twin.twin import Twin                                # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SYSID = ROOT / "scenarios" / "examples" / "open_loop_sysid.toml"
+SCHEDULE = [(0.0, 0.0), (0.1, 30.0), (0.3, -10.0), (0.84, -2.0), (1.0, -30.0)]  # s, Nm (its own)
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True,
+                          text=True, env=ENV, cwd=cwd, timeout=300)
+
+
+def steps(schedule, name, t_end):
+    """An fmpy input signal holding each value from its time on (a repeated time stamp is a
+    step: fmpy interpolates linearly between rows)."""
+    rows = [(0.0, schedule[0][1])]
+    prev = schedule[0][1]
+    for t, v in schedule[1:]:
+        rows += [(t, prev), (t, v)]
+        prev = v
+    rows.append((t_end, prev))
+    return np.array(rows, dtype=[("time", "f8"), (name, "f8")])
+
+
+def at_times(result_t, rows_t, values):
+    """The physics rows at the FMU's communication times."""
+    idx = np.searchsorted(rows_t, np.asarray(result_t) - 1e-9)
+    assert np.allclose(rows_t[idx], result_t, atol=1e-12, rtol=0)
+    return values[idx]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fmu")
+    r = cli("fmu", str(SYSID), "-o", str(d / "AAxis.fmu"))
+    assert r.returncode == 0, r.stderr
+    assert "AAxis.fmu" in r.stdout
+    run = cli("run", str(SYSID), "--out", str(d / "run"))
+    assert run.returncode == 0, run.stderr
+    ts = np.genfromtxt(d / "run" / "timeseries.csv", delimiter=",", names=True, dtype=None,
+                       encoding="utf-8")
+    return d / "AAxis.fmu", ts
+
+
+def test_the_fmu_validates(built):
+    fmu, _ = built
+    assert validate_fmu(str(fmu)) == []
+
+
+@pytest.mark.parametrize("interval", [0.005, 0.01, 0.02, 0.04])   # 1, 2, 4, 8 physics steps
+def test_the_fmu_on_a_torque_schedule_gives_the_theta_of_a_axis_run(built, interval):
+    fmu, ts = built
+    r = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=1.2, output_interval=interval,
+                          input=steps(SCHEDULE, "tau_m", 1.2),
+                          output=["theta", "theta_dot", "theta_meas", "mode"])
+    # off the grid (0.04 s), fmpy adds a communication point at each switch of the input:
+    # the FMU then takes steps of other lengths (whole physics steps all the same)
+    assert r["time"][-1] == pytest.approx(1.2) and len(r) >= round(1.2 / interval) + 1
+    theta = at_times(r["time"], ts["t"], ts["theta"])
+    assert np.max(np.abs(r["theta"] - theta)) < 1e-9
+    # theta_meas is the encoder's reading now (the run's column holds the control instant's)
+    q = math.radians(load_scenario(SYSID).sensors.encoder_step_deg)
+    assert np.array_equal(r["theta_meas"], np.floor(np.asarray(r["theta"]) / q + 0.5) * q)
+    # the run passes through all three modes of the mesh
+    assert {0, 1, 2} <= set(r["mode"].tolist())
+    assert np.ptp(r["theta"]) > 0.1
+
+
+def test_parameters_set_at_initialization_give_the_run_of_the_same_values(built, tmp_path):
+    fmu, _ = built
+    sets = ["plant.load_mass=12.5", "plant.mu=0.2", "sensors.encoder_step_deg=0.01"]
+    run = cli("run", str(SYSID), "--out", str(tmp_path), *sum((["--set", s] for s in sets), []))
+    assert run.returncode == 0, run.stderr
+    ts = np.genfromtxt(tmp_path / "timeseries.csv", delimiter=",", names=True, dtype=None,
+                       encoding="utf-8")
+    r = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=1.2, output_interval=0.01,
+                          input=steps(SCHEDULE, "tau_m", 1.2), output=["theta", "theta_meas"],
+                          start_values={"plant.load_mass": 12.5, "plant.mu": 0.2,
+                                        "sensors.encoder_step_deg": 0.01})
+    assert np.max(np.abs(r["theta"] - at_times(r["time"], ts["t"], ts["theta"]))) < 1e-9
+    q = math.radians(0.01)
+    assert np.allclose(r["theta_meas"] / q, np.round(r["theta_meas"] / q), atol=1e-6)
+    # and they changed the run: the default plant gives another θ
+    default = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=1.2, output_interval=0.01,
+                                input=steps(SCHEDULE, "tau_m", 1.2), output=["theta"])
+    assert np.max(np.abs(default["theta"] - r["theta"])) > 1e-3
+
+
+def test_the_cutting_torque_input_acts_as_the_scenarios_disturbance(built):
+    fmu, _ = built
+    cut = [(0.0, 0.0), (0.2, 25.0), (0.7, -15.0)]
+    sc = load_scenario(SYSID)
+    d = sc.to_dict()
+    d["disturbance"] = {"kind": "steps", "torque": [list(p) for p in cut]}
+    ref = simulate(d)
+    sig = steps(SCHEDULE, "tau_m", 1.2)
+
+    def held(schedule, t, after):
+        """The value of a held schedule just before t (after=False) or from t on."""
+        return [v for t0, v in schedule if (t0 <= t if after else t0 < t)][-1:] or [0.0]
+
+    rows = []
+    for t in sorted({t for t, _ in SCHEDULE + cut} | {1.2}):
+        if t > 0:   # the value up to t, then (a repeated time stamp) the value from t on
+            rows.append((t, *held(SCHEDULE, t, False), *held(cut, t, False)))
+        rows.append((t, *held(SCHEDULE, t, True), *held(cut, t, True)))
+    both = np.array(rows, dtype=[("time", "f8"), ("tau_m", "f8"), ("tau_cut", "f8")])
+    r = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=1.2, output_interval=0.01,
+                          input=both, output=["theta"])
+    assert np.max(np.abs(r["theta"] - at_times(r["time"], ref.t, ref.theta))) < 1e-9
+    plain = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=1.2, output_interval=0.01,
+                              input=sig, output=["theta"])
+    assert np.max(np.abs(plain["theta"] - r["theta"])) > 1e-3
+
+
+def test_the_embedded_controller_tracks_the_x_d_input_as_the_scenario_runs(tmp_path):
+    d = {"name": "fmu-pid", "sim": {"duration": 1.0, "x0": [0.0, 0.0]},
+         "reference": {"kind": "step", "value": 0.2, "at": 0.0},
+         "controller": {"kind": "pid"}, "metrics": {"settle_time": 0.5}}
+    path = tmp_path / "pid.toml"
+    path.write_text(to_toml(d))
+    fmu = tmp_path / "pid.fmu"
+    r = cli("fmu", str(path), "-o", str(fmu), "--with-controller")
+    assert r.returncode == 0, r.stderr
+    assert validate_fmu(str(fmu)) == []
+    ref = simulate(d)       # the same controller, the reference a constant 0.2 rad from t = 0
+    for interval in (0.005, 0.01, 0.03):
+        res = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=1.0, output_interval=interval,
+                                input=steps([(0.0, 0.2)], "x_d", 1.0), output=["theta", "tau_m"])
+        assert np.max(np.abs(res["theta"] - at_times(res["time"], ref.t, ref.theta))) < 1e-9
+    assert abs(res["theta"][-1] - 0.2) < abs(0.0 - 0.2)        # on its way to x_d
+
+
+def test_a_step_that_is_not_a_whole_number_of_physics_steps_is_discarded(built):
+    fmu, _ = built
+    r = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=0.1, output_interval=0.0075,
+                          input=steps([(0.0, 5.0)], "tau_m", 0.1), output=["theta"])
+    assert r["time"][-1] == 0.0          # fmpy stops at the refused step (fmi2Discard)
+    ok = fmpy.simulate_fmu(str(fmu), start_time=0.0, stop_time=0.1, output_interval=0.0025 * 4,
+                           input=steps([(0.0, 5.0)], "tau_m", 0.1), output=["theta"])
+    assert ok["time"][-1] == pytest.approx(0.1)
+
+
+def test_the_model_description_has_units_exact_parameters_and_initial_unknowns(built):
+    fmu, _ = built
+    root = ET.fromstring(zipfile.ZipFile(fmu).read("modelDescription.xml"))
+    svs = {sv.get("name"): sv for sv in root.iter("ScalarVariable")}
+    assert {"tau_m", "tau_cut", "theta", "theta_dot", "theta_meas", "mode"} <= set(svs)
+    assert svs["theta"].find("Real").get("unit") == "rad"
+    assert svs["theta_dot"].find("Real").get("unit") == "rad/s"
+    assert svs["tau_m"].find("Real").get("unit") == "N.m"
+    assert svs["plant.J_m"].find("Real").get("unit") == "kg.m2"
+    units = {u.get("name") for u in root.iter("Unit")}
+    assert {"rad", "rad/s", "N.m", "kg.m2"} <= units
+    # the start values are the model's, written exactly
+    tw = Twin(load_scenario(SYSID))
+    for name in ("J_m", "mu", "load_arm"):
+        sv = svs[f"plant.{name}"]
+        assert sv.get("causality") == "parameter" and sv.get("variability") == "fixed"
+        assert float(sv.find("Real").get("start")) == tw.plant.values[name]
+    outputs = [i for i, sv in enumerate(root.iter("ScalarVariable"), 1)
+               if sv.get("causality") == "output"]
+    init = [int(u.get("index")) for u in root.find("ModelStructure/InitialUnknowns")]
+    assert init == outputs and len(outputs) == 4
+
+
+def test_fmu_refuses_a_bad_output_name(tmp_path):
+    r = cli("fmu", str(SYSID), "-o", str(tmp_path / "AAxis.zip"))
+    assert r.returncode == 2
+    assert r.stderr.startswith("error:") and ".fmu" in r.stderr and len(r.stderr.splitlines()) == 1
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_cutting_torque_from_outside_equals_the_scenarios_steps_disturbance():
+    sc = {"name": "cut", "sim": {"duration": 1.0, "x0": [0.2, 0.0]},
+          "disturbance": {"kind": "steps", "torque": [[0.0, 15.0], [0.5, -40.0]]},
+          "sensors": {"velocity": "ideal"}}
+    a, b = Twin(sc), Twin({**sc, "disturbance": {"kind": "none"}})
+    a.reset()
+    b.reset()
+    while not a.done:
+        t = a.time
+        a.step(20.0)
+        b.step(20.0, 15.0 if t < 0.5 - 1e-12 else -40.0)
+    ha, hb = a.history(), b.history()
+    assert np.array_equal(ha["theta"], hb["theta"])
+    assert np.array_equal(ha["tau_load"], hb["tau_load"])
+    assert np.ptp(ha["theta"]) > 0.1
+
+
+def test_importing_twin_does_not_import_the_fmi_packages():
+    code = ("import sys, twin, twin.cli, twin.runner, twin.twin; "
+            "print(any(m in sys.modules for m in ('pythonfmu', 'fmpy')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env=ENV)
+    assert r.stdout.strip() == "False", r.stderr
