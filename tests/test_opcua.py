@@ -374,6 +374,8 @@ def test_serve_realtime_paces_the_twin_and_reports_lateness(tmp_path):
     assert met["clock"] == "realtime" and met["control_instants"] == 30
     assert 0.0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
     assert isinstance(met["overruns"], int) and met["overruns"] >= 0
+    # paced: the 30th instant is not due before 0.29 s of wall time after the start
+    assert met["wall_time_s"] >= 0.29
 
 
 @pytest.mark.parametrize("args, what", [

@@ -358,7 +358,10 @@ def cmd_serve(args) -> int:
         print(f"refused write: {why}", file=sys.stderr)
     if len(server.refused) > 5:
         print(f"({len(server.refused)} writes refused in all)", file=sys.stderr)
-    return _write_outputs(sc, server.result(), out, rrd, writing_rrd, server.timing())
+    # [expect] bounds describe the scenario's own run: a served run is the client's
+    from dataclasses import replace
+    return _write_outputs(replace(sc, expect={}), server.result(), out, rrd, writing_rrd,
+                          server.timing())
 
 
 def cmd_fmu(args) -> int:

@@ -166,6 +166,7 @@ class AxisServer:
         self.lateness: list[float] = []        # s, per control instant (real time)
         self.overruns = 0
         self._wall = 0.0
+        self._paced = 0.0
         self._server: Server | None = None
         self._nodes: dict[str, object] = {}
         self._reset()
@@ -182,6 +183,7 @@ class AxisServer:
         self.lateness = []
         self.overruns = 0
         self._wall = 0.0
+        self._paced = 0.0
 
     def advance(self, n: int) -> int:
         """Run up to ``n`` control periods (fewer once the run is done); the number run.
@@ -228,8 +230,10 @@ class AxisServer:
         return "done" if tw.done else "running"
 
     def result(self):
-        """The Result of the run since the last Reset (up to where it stands)."""
-        return result_of(self.twin, self.prep, self.sig_rows, self.sig_names, self._wall)
+        """The Result of the run since the last Reset (up to where it stands). Its wall time
+        is the twin's own computing time in lockstep, the paced time in real time."""
+        wall = self._paced if self.realtime else self._wall
+        return result_of(self.twin, self.prep, self.sig_rows, self.sig_names, wall)
 
     def timing(self) -> dict:
         """Real-time pacing: lateness of the control instants (s) and overruns."""
@@ -428,6 +432,7 @@ class AxisServer:
                 self.overruns += 1
             self.advance(1)
             await self._publish()
+            self._paced = time.perf_counter() - start
 
     async def stop(self) -> None:
         if self._server is not None:
