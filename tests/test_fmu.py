@@ -213,6 +213,114 @@ def test_a_cutting_torque_from_outside_equals_the_scenarios_steps_disturbance():
     assert np.ptp(ha["theta"]) > 0.1
 
 
+def test_the_fmu_runs_on_its_packaged_twin_in_a_fresh_python(built, tmp_path):
+    # no PYTHONPATH, another directory: the slave imports the copy inside the FMU
+    fmu, ts = built
+    code = ("import sys, fmpy, numpy as np\n"
+            f"inp = np.array([(0.0, 30.0), (0.5, 30.0)], dtype=[('time', 'f8'), ('tau_m', 'f8')])\n"
+            f"r = fmpy.simulate_fmu({str(fmu)!r}, stop_time=0.5, output_interval=0.01, input=inp,"
+            " output=['theta'])\n"
+            "print(repr(float(r['theta'][-1])), sys.modules['twin'].__file__)\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                       env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    theta, where = r.stdout.split()[-2:]
+    assert Path(where).parts[-3:] == ("resources", "twin", "__init__.py")
+    ref = simulate({**load_scenario(SYSID).to_dict(), "controller": {
+        "kind": "open_loop", "torque": [[0.0, 30.0]]}, "sim": {"duration": 0.5}})
+    assert float(theta) == ref.theta[-1]
+
+
+# A minimal FMI 2.0 master in C: the FMU from a program that is not Python
+C_HOST = r'''
+/* A minimal FMI 2.0 co-simulation master in C (no Python of its own). */
+#include <dlfcn.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <stdarg.h>
+#include "fmi2Functions.h"
+
+static void logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status,
+                   fmi2String category, fmi2String message, ...) {
+    va_list ap; va_start(ap, message);
+    fprintf(stderr, "[%d %s] ", (int)status, category); vfprintf(stderr, message, ap);
+    fprintf(stderr, "\n"); va_end(ap);
+}
+
+#define LOAD(T, name) T name = (T)dlsym(h, #name); if (!name) { fprintf(stderr, "no %s\n", #name); return 3; }
+
+int main(int argc, char **argv) {
+    /* argv: library, resource URI, guid, vr tau_m, vr theta, torque (Nm), steps, step size */
+    void *h = dlopen(argv[1], RTLD_NOW | RTLD_LOCAL);
+    if (!h) { fprintf(stderr, "dlopen: %s\n", dlerror()); return 2; }
+    LOAD(fmi2InstantiateTYPE *, fmi2Instantiate)
+    LOAD(fmi2SetupExperimentTYPE *, fmi2SetupExperiment)
+    LOAD(fmi2EnterInitializationModeTYPE *, fmi2EnterInitializationMode)
+    LOAD(fmi2ExitInitializationModeTYPE *, fmi2ExitInitializationMode)
+    LOAD(fmi2SetRealTYPE *, fmi2SetReal)
+    LOAD(fmi2GetRealTYPE *, fmi2GetReal)
+    LOAD(fmi2DoStepTYPE *, fmi2DoStep)
+    LOAD(fmi2TerminateTYPE *, fmi2Terminate)
+    LOAD(fmi2FreeInstanceTYPE *, fmi2FreeInstance)
+    fmi2CallbackFunctions cb = {logger, calloc, free, NULL, NULL};
+    fmi2Component c = fmi2Instantiate("a", fmi2CoSimulation, argv[3], argv[2], &cb, fmi2False, fmi2False);
+    if (!c) { fprintf(stderr, "instantiate failed\n"); return 4; }
+    fmi2ValueReference vr_tau = atoi(argv[4]), vr_th = atoi(argv[5]);
+    double tau = atof(argv[6]), hstep = atof(argv[8]);
+    int n = atoi(argv[7]);
+    if (fmi2SetupExperiment(c, fmi2False, 0.0, 0.0, fmi2True, n * hstep) > fmi2Warning) return 5;
+    if (fmi2EnterInitializationMode(c) > fmi2Warning || fmi2ExitInitializationMode(c) > fmi2Warning) return 6;
+    double t = 0.0, th;
+    for (int k = 0; k < n; k++) {
+        fmi2SetReal(c, &vr_tau, 1, &tau);
+        if (fmi2DoStep(c, t, hstep, fmi2True) > fmi2Warning) { fprintf(stderr, "doStep failed\n"); return 7; }
+        t += hstep;
+        fmi2GetReal(c, &vr_th, 1, &th);
+        printf("%.17g %.17g\n", t, th);
+    }
+    fmi2Terminate(c);
+    fmi2FreeInstance(c);
+    fflush(stdout);
+    return 0;
+}
+'''
+
+
+def test_a_c_master_runs_the_fmu_with_libpython_preloaded(built, tmp_path):
+    import shutil
+    import sysconfig
+    cc = shutil.which("cc") or shutil.which("gcc")
+    lib = Path(sysconfig.get_config_var("LIBDIR") or "") / (sysconfig.get_config_var("LDLIBRARY") or "")
+    if cc is None or not sysconfig.get_config_var("Py_ENABLE_SHARED") or not lib.is_file():
+        pytest.skip("needs a C compiler and a shared libpython")
+    fmu, _ = built
+    src = tmp_path / "host.c"
+    src.write_text(C_HOST)
+    headers = Path(fmpy.__file__).parent / "c-code"
+    subprocess.run([cc, "-O1", f"-I{headers}", "-o", str(tmp_path / "host"), str(src), "-ldl"],
+                   check=True, timeout=120)
+    unz = tmp_path / "fmu"
+    zipfile.ZipFile(fmu).extractall(unz)
+    root = ET.parse(unz / "modelDescription.xml").getroot()
+    vr = {sv.get("name"): sv.get("valueReference") for sv in root.iter("ScalarVariable")}
+    args = [str(tmp_path / "host"), str(unz / "binaries" / "linux64" / "AAxis.so"),
+            (unz / "resources").as_uri(), root.get("guid"), vr["tau_m"], vr["theta"], "30",
+            "50", "0.01"]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    alone = subprocess.run(args, capture_output=True, text=True, env=env, timeout=120)
+    assert alone.returncode != 0 and "undefined symbol" in alone.stderr   # no libpython of its own
+    env.update(LD_PRELOAD=str(lib), PYTHONPATH=os.pathsep.join(
+        p for p in sys.path if p.endswith("site-packages")))
+    r = subprocess.run(args, capture_output=True, text=True, env=env, timeout=120)
+    rows = [line.split() for line in r.stdout.splitlines()]
+    assert len(rows) == 50, r.stderr
+    ref = fmpy.simulate_fmu(str(fmu), stop_time=0.5, output_interval=0.01,
+                            input=steps([(0.0, 30.0)], "tau_m", 0.5), output=["theta"])
+    assert [float(th) for _, th in rows] == ref["theta"][1:].tolist()
+    # (the process then aborts in its exit handlers, r.returncode -6: see docs/fmu.md)
+
+
 def test_importing_twin_does_not_import_the_fmi_packages():
     code = ("import sys, twin, twin.cli, twin.runner, twin.twin; "
             "print(any(m in sys.modules for m in ('pythonfmu', 'fmpy')))")
