@@ -28,7 +28,7 @@ from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
 from asyncua.server.user_managers import UserManager
 
 from twin.runner import Prepared, result_of
-from twin.twin import THETA_MAX, Twin
+from twin.twin import Twin
 from twin.wormgear import MODE_NAMES
 
 DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/a-axis/"
@@ -125,7 +125,7 @@ class Auth:
 
 
 # -- the server --------------------------------------------------------------------------------
-def Refused(code: int, why: str) -> ua.UaStatusCodeError:
+def refusal(code: int, why: str) -> ua.UaStatusCodeError:
     """The error a value setter raises to refuse a write: asyncua sends ``code`` back to the
     client as the service result; ``why`` is kept on the exception for the server's log."""
     err = ua.UaStatusCodeError(code)
@@ -313,7 +313,7 @@ class AxisServer:
             if not self._internal:
                 try:
                     if v is None or v.Value is None:
-                        raise Refused(ua.StatusCodes.BadTypeMismatch, f"{name}: no value")
+                        raise refusal(ua.StatusCodes.BadTypeMismatch, f"{name}: no value")
                     check(v)
                 except ua.UaStatusCodeError as e:
                     self.refused.append(getattr(e, "why", str(e)))
@@ -327,22 +327,22 @@ class AxisServer:
         x = self._double(v, "Setpoint")
         lo, hi = self.setpoint_range
         if not lo <= x <= hi:
-            raise Refused(ua.StatusCodes.BadOutOfRange,
+            raise refusal(ua.StatusCodes.BadOutOfRange,
                           f"Setpoint {x} rad outside [{lo:.6g}, {hi:.6g}] rad")
         self.setpoint = x
 
     def _check_TorqueCommand(self, v: ua.Variant) -> None:
         x = self._double(v, "TorqueCommand")
         if not abs(x) <= self.torque_limit:
-            raise Refused(ua.StatusCodes.BadOutOfRange,
+            raise refusal(ua.StatusCodes.BadOutOfRange,
                           f"TorqueCommand {x} Nm beyond the limit ±{self.torque_limit:g} Nm")
         self.torque_command = x
 
     def _check_ControlSource(self, v: ua.Variant) -> None:
         if v.VariantType != ua.VariantType.String or not isinstance(v.Value, str):
-            raise Refused(ua.StatusCodes.BadTypeMismatch, "ControlSource must be a String")
+            raise refusal(ua.StatusCodes.BadTypeMismatch, "ControlSource must be a String")
         if v.Value not in SOURCES:
-            raise Refused(ua.StatusCodes.BadOutOfRange,
+            raise refusal(ua.StatusCodes.BadOutOfRange,
                           f"ControlSource {v.Value!r} is not one of {', '.join(SOURCES)}")
         self.source = v.Value
 
@@ -350,9 +350,9 @@ class AxisServer:
     def _double(v: ua.Variant, name: str) -> float:
         if v.VariantType != ua.VariantType.Double or isinstance(v.Value, bool) \
                 or not isinstance(v.Value, float):
-            raise Refused(ua.StatusCodes.BadTypeMismatch, f"{name} must be a Double")
+            raise refusal(ua.StatusCodes.BadTypeMismatch, f"{name} must be a Double")
         if not math.isfinite(v.Value):
-            raise Refused(ua.StatusCodes.BadOutOfRange, f"{name} must be finite, got {v.Value}")
+            raise refusal(ua.StatusCodes.BadOutOfRange, f"{name} must be finite, got {v.Value}")
         return v.Value
 
     async def _publish(self) -> None:
