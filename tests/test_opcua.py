@@ -371,10 +371,12 @@ def test_serve_realtime_paces_the_twin_and_reports_lateness(tmp_path):
     assert rc == 0, err
     assert t_end == pytest.approx(0.3)
     met = json.loads((tmp_path / "metrics.json").read_text())
-    assert met["clock"] == "realtime" and met["control_instants"] == 30
+    # the pacing figures of a-axis run --realtime
+    assert met["clock"] == "realtime" and met["paced_periods"] == 30
     assert 0.0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
-    assert isinstance(met["overruns"], int) and met["overruns"] >= 0
-    # paced: the 30th instant is not due before 0.29 s of wall time after the start
+    assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= 30
+    assert met["realtime_factor_target"] == 1.0
+    # paced: the 30th period is not due before 0.29 s of wall time after the start
     assert met["wall_time_s"] >= 0.29
 
 
@@ -385,6 +387,7 @@ def test_serve_realtime_paces_the_twin_and_reports_lateness(tmp_path):
     (["--endpoint", "opc.tcp://127.0.0.1/a-axis/"], "--endpoint"),
     (["--user", "op"], "no password"),
     (["--user", "op", "--password-file", "/nonexistent/pw"], "--password-file"),
+    (["--realtime", "0"], "--realtime"),
 ])
 def test_serve_refuses_bad_options_before_binding_anything(args, what, tmp_path):
     scen = ROOT / "scenarios" / "paper" / "sine_pid.toml"

@@ -293,6 +293,10 @@ def _check_serve(args):
         if url.scheme != "opc.tcp" or not url.hostname or port is None:
             raise ScenarioError("--endpoint", f"expected opc.tcp://HOST:PORT/PATH, got "
                                 f"{args.endpoint!r}", src)
+        rt = args.realtime
+        if rt is not None and not (math.isfinite(rt) and rt > 0):
+            raise ScenarioError("--realtime", f"must be a positive factor (simulated s per "
+                                f"wall s), got {rt:g}", src)
         auth = None
         if args.user:
             if args.password_file:
@@ -342,7 +346,8 @@ def cmd_serve(args) -> int:
         return _fail(checked)
     sc, server, out, rrd, writing_rrd = checked
     logging.getLogger("asyncua").setLevel(logging.CRITICAL)   # refusals are reported below
-    clock = "realtime" if args.realtime else "lockstep: call Step(n)"
+    clock = (f"real time x{args.realtime:g}" if args.realtime is not None
+             else "lockstep: call Step(n)")
     auth = f", user {args.user}" if args.user else ""
 
     def ready():
@@ -534,8 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("scenario", help="scenario TOML file")
     sv.add_argument("--endpoint", default="opc.tcp://127.0.0.1:4840/a-axis/",
                     help="opc.tcp://HOST:PORT/PATH to listen on (default %(default)s)")
-    sv.add_argument("--realtime", action="store_true",
-                    help="pace the twin in real time (default: lockstep, clocked by Step(n))")
+    sv.add_argument("--realtime", nargs="?", const=1.0, type=float, metavar="FACTOR",
+                    help="pace the twin: FACTOR simulated s per wall s (default 1; without "
+                         "--realtime: lockstep, clocked by Step(n))")
     sv.add_argument("--out", help="output directory, written when the server stops "
                                   "(default runs/<name>/)")
     sv.add_argument("--rrd", help="also write a Rerun recording to this file")

@@ -21,9 +21,7 @@ from twin.io import atomic_path
 from twin.params import PlantParams
 from twin.scenario import Scenario, to_toml
 
-ROOT = Path(__file__).resolve().parents[1]
 SLAVE = Path(__file__).with_name("fmu_slave.py")
-PACKAGES = ("twin", "controllers", "models")     # what the slave imports, packaged beside it
 CONFIG, SCENARIO = "a_axis_fmu.json", "a_axis_scenario.toml"
 
 # FMI unit name -> SI base-unit exponents (and factor to the base units)
@@ -81,7 +79,7 @@ def build(prep, out: str | Path, with_controller: bool = False) -> Path:
         (src / CONFIG).write_text(json.dumps(config, indent=1), encoding="utf-8")
         (src / SCENARIO).write_text(to_toml(sc.to_dict(plant.values, prep.controller_params)),
                                     encoding="utf-8")
-        project = [src / CONFIG, src / SCENARIO] + [ROOT / p for p in PACKAGES]
+        project = [src / CONFIG, src / SCENARIO] + stage_packages(Path(tmp) / "packages")
         fmu = FmuBuilder.build_FMU(script, dest=Path(tmp) / "AAxis.fmu", project_files=project)
         description = complete(zipfile.ZipFile(fmu).read("modelDescription.xml"), values, units)
         with atomic_path(out) as t:
@@ -92,6 +90,22 @@ def build(prep, out: str | Path, with_controller: bool = False) -> Path:
                     elif "/__pycache__/" not in item.filename:
                         z.writestr(item, zin.read(item.filename))
     return Path(out)
+
+
+def stage_packages(dest: Path) -> list[Path]:
+    """Copies of what the slave imports, laid out as installed: ``twin`` (with the MJCF model
+    inside, as ``twin/models``, where twin.resources looks for it outside a source tree) and
+    ``controllers``."""
+    import controllers
+    import twin
+    from twin import resources
+    skip = shutil.ignore_patterns("__pycache__", "*.pyc")
+    pkg = dest / "twin"
+    shutil.copytree(Path(twin.__file__).parent, pkg, ignore=skip)
+    shutil.copytree(resources.model_dir().parent, pkg / "models", ignore=skip,
+                    dirs_exist_ok=True)
+    shutil.copytree(Path(controllers.__file__).parent, dest / "controllers", ignore=skip)
+    return [pkg, dest / "controllers"]
 
 
 def complete(xml: bytes, values: dict, units: dict) -> bytes:

@@ -142,10 +142,12 @@ class AxisServer:
     """
 
     def __init__(self, prep: Prepared, endpoint: str = DEFAULT_ENDPOINT,
-                 realtime: bool = False, auth: Auth | None = None):
+                 realtime: float | None = None, auth: Auth | None = None):
         self.prep = prep
         self.endpoint = endpoint
-        self.realtime = realtime
+        self.realtime = realtime is not None        # else lockstep
+        self.factor = float(realtime) if realtime is not None else 1.0
+        self.pacer = None                           # twin.realtime.Pacer of the current run
         self.auth = auth
         self.twin = Twin(prep.scenario, prep.plant)
         ctrl = prep.controller
@@ -163,10 +165,7 @@ class AxisServer:
         self.k = 0                             # control periods since the last reset
         self.epoch = 0                         # resets so far
         self.refused: list[str] = []           # why writes were refused (the server's log)
-        self.lateness: list[float] = []        # s, per control instant (real time)
-        self.overruns = 0
         self._wall = 0.0
-        self._paced = 0.0
         self._server: Server | None = None
         self._nodes: dict[str, object] = {}
         self._reset()
@@ -180,10 +179,8 @@ class AxisServer:
         self.applied = 0.0
         self.k = 0
         self.epoch += 1
-        self.lateness = []
-        self.overruns = 0
         self._wall = 0.0
-        self._paced = 0.0
+        self.pacer = None
 
     def advance(self, n: int) -> int:
         """Run up to ``n`` control periods (fewer once the run is done); the number run.
@@ -232,18 +229,18 @@ class AxisServer:
     def result(self):
         """The Result of the run since the last Reset (up to where it stands). Its wall time
         is the twin's own computing time in lockstep, the paced time in real time."""
-        wall = self._paced if self.realtime else self._wall
+        wall = self.pacer.t_wall if self.pacer is not None else self._wall
         return result_of(self.twin, self.prep, self.sig_rows, self.sig_names, wall)
 
     def timing(self) -> dict:
-        """Real-time pacing: lateness of the control instants (s) and overruns."""
+        """How the run was clocked, for metrics.json: in real time, the pacing figures of
+        ``a-axis run --realtime`` (lateness_max_s, lateness_p99_s, overruns, ...)."""
         if not self.realtime:
             return {"clock": "lockstep"}
-        lat = np.asarray(self.lateness, dtype=float)
-        return {"clock": "realtime", "control_instants": int(lat.size),
-                "lateness_max_s": float(lat.max()) if lat.size else None,
-                "lateness_p99_s": float(np.percentile(lat, 99)) if lat.size else None,
-                "overruns": int(self.overruns)}
+        if self.pacer is None:
+            from twin.realtime import Pacer
+            return {"clock": "realtime", **Pacer(self.factor).metrics()}
+        return {"clock": "realtime", **self.pacer.metrics()}
 
     # -- OPC UA --------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -408,31 +405,31 @@ class AxisServer:
         return [ua.Variant(k, ua.VariantType.UInt32)]
 
     async def run_realtime(self, stop: asyncio.Event) -> None:
-        """Pace the twin: one control period per dt_control of wall time, sampling the inputs
-        at each control instant; a late instant is run at once (no instant is skipped). A
-        Reset restarts the clock at t = 0."""
+        """Pace the twin: one control period per dt_control / factor of wall time, sampling
+        the inputs at each control instant; a late instant is run at once (none is skipped).
+        A Reset restarts the clock at t = 0. The waiting is asyncio's (the server answers
+        meanwhile) up to the last ``SPIN_S`` before a deadline; the rest, and the lateness
+        figures, are those of ``a-axis run --realtime`` (twin.realtime.Pacer)."""
+        from twin.realtime import SPIN_S, Pacer
         dt = self.twin.dt_control
-        epoch, start = None, 0.0
+        epoch = None
         while not stop.is_set():
             if self.twin.done:
                 await _wait(stop, 0.05)
                 continue
             if self.epoch != epoch:
-                epoch, start = self.epoch, time.perf_counter()
-            due = start + self.k * dt
-            now = time.perf_counter()
-            if due > now:
-                await _wait(stop, due - now)
+                epoch = self.epoch
+                self.pacer = Pacer(self.factor)
+                self.pacer.start(0.0)
+            t = self.k * dt
+            ahead = self.pacer.start_wall + t / self.factor - time.perf_counter() - SPIN_S
+            if ahead > 0:
+                await _wait(stop, ahead)
                 if stop.is_set() or self.epoch != epoch:
                     continue
-                now = time.perf_counter()
-            late = now - due
-            self.lateness.append(late)
-            if late >= dt:
-                self.overruns += 1
+            self.pacer.wait(t)
             self.advance(1)
             await self._publish()
-            self._paced = time.perf_counter() - start
 
     async def stop(self) -> None:
         if self._server is not None:
