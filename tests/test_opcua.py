@@ -325,7 +325,8 @@ def test_serve_writes_the_run_when_stopped_by_a_signal(tmp_path, sig):
     url = endpoint()
     scen = ROOT / "scenarios" / "paper" / "sine_pid.toml"
     proc = _cli("serve", str(scen), "--endpoint", url, "--out", str(tmp_path / "out"),
-                "--set", "sim.duration=0.5", "--set", "metrics.settle_time=0.2")
+                "--set", "sim.duration=0.5", "--set", "metrics.settle_time=0.2",
+                "--rrd", str(tmp_path / "served.rrd"))
     try:
         line = _wait_ready(proc)
         assert url in line
@@ -346,6 +347,7 @@ def test_serve_writes_the_run_when_stopped_by_a_signal(tmp_path, sig):
     met = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert met["status"] == "ok" and met["clock"] == "lockstep"
     assert (tmp_path / "out" / "scenario.toml").exists()
+    assert (tmp_path / "served.rrd").stat().st_size > 1000      # the recording, too
 
 
 def test_serve_realtime_paces_the_twin_and_reports_lateness(tmp_path):
