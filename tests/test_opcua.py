@@ -410,3 +410,19 @@ def test_importing_twin_does_not_import_asyncua():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert r.stdout.strip() == "False", r.stderr
+
+
+def test_serve_on_a_port_in_use_is_one_error_line(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "twin.cli", "serve",
+                            str(ROOT / "scenarios" / "paper" / "sine_pid.toml"), "--endpoint",
+                            f"opc.tcp://127.0.0.1:{port}/a-axis/", "--out", str(tmp_path)],
+                           capture_output=True, text=True, timeout=60,
+                           env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --endpoint: cannot serve"), r.stderr
+    assert not any(tmp_path.iterdir())
