@@ -331,7 +331,7 @@ class Twin:
     def _hold_cut(self, i: int, c: float) -> None:
         """The cutting torque c (Nm) on the physics steps of the coming period (the last period
         also on the final row, for history)."""
-        N = self.n_steps
+        N = self._N                  # rows of the window (the whole run when bounded)
         j = i + self.n_sub if i + self.n_sub < N else N + 1
         self._cutl[i:j] = [c] * (j - i)      # the same list object the step loop holds
         self.cut[i:j] = c
