@@ -321,6 +321,18 @@ def test_a_c_master_runs_the_fmu_with_libpython_preloaded(built, tmp_path):
     # (the process then aborts in its exit handlers, r.returncode -6: see docs/fmu.md)
 
 
+def test_a_cutting_torque_from_outside_on_an_unbounded_twin():
+    sc = {"name": "cut", "sim": {"duration": 0.3, "x0": [0.2, 0.0]},
+          "sensors": {"velocity": "ideal"}}
+    a, b = Twin(sc), Twin({**sc, "sim": {**sc["sim"], "duration": math.inf}})
+    oa, ob = a.reset(), b.reset()
+    while not a.done:
+        c = 30.0 if oa.t < 0.15 - 1e-12 else -20.0
+        oa, ob = a.step(10.0, c), b.step(10.0, c)
+        assert (oa.theta, oa.theta_dot) == (ob.theta, ob.theta_dot)
+    assert abs(oa.theta - 0.2) > 1e-3
+
+
 def test_importing_twin_does_not_import_the_fmi_packages():
     code = ("import sys, twin, twin.cli, twin.runner, twin.twin; "
             "print(any(m in sys.modules for m in ('pythonfmu', 'fmpy')))")
