@@ -189,10 +189,12 @@ def test_the_model_description_has_units_exact_parameters_and_initial_unknowns(b
     assert init == outputs and len(outputs) == 4
 
 
-def test_fmu_refuses_a_bad_output_name(tmp_path):
-    r = cli("fmu", str(SYSID), "-o", str(tmp_path / "AAxis.zip"))
+@pytest.mark.parametrize("args, what", [(["-o", "AAxis.zip"], ".fmu"),
+                                        (["--set", "sim.duration=inf"], "finite duration")])
+def test_fmu_refuses_bad_input_in_one_line(tmp_path, args, what):
+    r = cli("fmu", str(SYSID), "-o", str(tmp_path / "AAxis.fmu"), *args)
     assert r.returncode == 2
-    assert r.stderr.startswith("error:") and ".fmu" in r.stderr and len(r.stderr.splitlines()) == 1
+    assert r.stderr.startswith("error:") and what in r.stderr and len(r.stderr.splitlines()) == 1
     assert not any(tmp_path.iterdir())
 
 

@@ -390,6 +390,7 @@ def test_serve_realtime_paces_the_twin_and_reports_lateness(tmp_path):
     (["--user", "op"], "no password"),
     (["--user", "op", "--password-file", "/nonexistent/pw"], "--password-file"),
     (["--realtime", "0"], "--realtime"),
+    (["--set", "sim.duration=inf", "--realtime"], "finite duration"),
 ])
 def test_serve_refuses_bad_options_before_binding_anything(args, what, tmp_path):
     scen = ROOT / "scenarios" / "paper" / "sine_pid.toml"

@@ -318,6 +318,9 @@ def _check_serve(args):
                 f"{url.hostname} is not a loopback address"
             raise ScenarioError("--user", f"authentication is required ({why}): give --user "
                                 f"and --password-file (or {PASSWORD_ENV})", src)
+        if math.isinf(sc.sim.duration):
+            raise ScenarioError("sim.duration", "a-axis serve needs a finite duration (s), "
+                                "not inf", src)
         prep = prepare(sc)
         out = Path(args.out) if args.out else Path("runs") / sc.name
         for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
@@ -385,6 +388,9 @@ def cmd_fmu(args) -> int:
         if out.suffix != ".fmu":
             raise ScenarioError("-o", f"the FMU file must end in .fmu, got {out}", src)
         check_writable(out, "-o", src)
+        if math.isinf(sc.sim.duration):
+            raise ScenarioError("sim.duration", "a-axis fmu needs a finite duration (s), "
+                                "not inf", src)
         prep = prepare(sc)
     except ScenarioError as e:
         return _fail(e)
