@@ -5,6 +5,7 @@ run's) stopping the sweep as a whole."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import sys
@@ -61,6 +62,22 @@ def _quiet_distributed():
         logging.disable(old)
 
 
+def _check_address(scheduler: str, source) -> None:
+    """A scheduler address Dask can reach from other processes (tcp:// or tls://, host and
+    port), checked before any Client is made."""
+    from distributed.comm import parse_address, parse_host_port
+    try:
+        proto, loc = parse_address(scheduler, strict=True)
+        if proto not in ("tcp", "tls"):
+            raise ValueError(f"protocol {proto!r} (expected tcp:// or tls://)")
+        host, _ = parse_host_port(loc)
+        if not host:
+            raise ValueError("no host")
+    except (ValueError, TypeError) as e:
+        raise ScenarioError("--scheduler", f"not a Dask scheduler's address {scheduler!r} "
+                            f"(e.g. tcp://host:8786): {e}", source) from None
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None = None, workers: int | None = None,
                 source: str | None = None):
@@ -69,9 +86,13 @@ def dask_client(scheduler: str | None = None, workers: int | None = None,
     from distributed import Client, LocalCluster
     with _quiet_distributed():
         if scheduler is not None:
+            _check_address(scheduler, source)
             try:
                 client = Client(scheduler, timeout="10s")
             except (OSError, TimeoutError, ValueError, TypeError) as e:
+                # the half-made Client is finalised now, here: collected later inside another
+                # thread's start, its close() waits on the loop this thread holds (a hang)
+                gc.collect()
                 raise ScenarioError("--scheduler", f"cannot connect to {scheduler!r} (a Dask "
                                     f"scheduler's address, e.g. tcp://host:8786): {e}",
                                     source) from None
