@@ -1,18 +1,9 @@
-"""The ``a-axis`` command line (docs/formats.md).
-
-Exit status: 0 done; 2 bad input (nothing run, one line ``error: <file>: <where>: <why>``);
-3 the simulation diverged (outputs still written); 4 an ``[expect]`` check failed; 5 the run
-was stopped by SIGINT (Ctrl-C) or SIGTERM (outputs written up to the last finished control
-period, status "interrupted"); 6 the controller failed while running (raised, or returned
-something that is not a torque: one line ``controller failed: controller <Class> failed at
-t = <s>: <error>``, outputs up to it written); 1 the outputs could not be written (one line
-``error: <file>: <why>``).
-"""
+"""The ``a-axis`` command line (docs/formats.md): the parser, ``a-axis run``, and the other
+commands handed to their modules. The exit statuses are twin.outputs' (re-exported here)."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import math
 import os
@@ -23,21 +14,9 @@ from pathlib import Path
 
 from twin.errors import ScenarioError
 from twin.io import check_writable
-
-EXIT_OK, EXIT_WRITE, EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_EXPECT = 0, 1, 2, 3, 4
-EXIT_INTERRUPTED = 5  # SIGINT/SIGTERM ended the run (outputs up to the last period written)
-EXIT_CONTROLLER = 6   # the controller raised or returned a non-number (outputs up to it written)
-
-
-def _one_line(text: str) -> str:
-    # the contract promises one line: a TOML or import error message may hold newlines
-    return " ".join(str(text).split())
-
-
-def _fail(err: ScenarioError) -> int:
-    print(f"error: {_one_line(err.line())}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-
+from twin.outputs import (EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED,  # noqa: F401
+                          EXIT_EXPECT, EXIT_INTERRUPTED, EXIT_OK, EXIT_WRITE, cannot_write,
+                          fail, one_line, write_outputs)
 
 def _warning_line(message, category, filename, lineno, line=None):
     return f"warning: {message}\n"
@@ -86,7 +65,7 @@ def cmd_run(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         checked = _check_run(args)
     if isinstance(checked, ScenarioError):
-        return _fail(checked)
+        return fail(checked)
     for w in caught:
         warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     sc, prep, out, rrd, writing_rrd, sinks = checked
@@ -96,11 +75,11 @@ def cmd_run(args) -> int:
     if sinks.live or args.realtime is not None:
         from twin import live
         return live.cli_run(sc, prep, out, rrd, writing_rrd, sinks, args.realtime, progress,
-                            _write_outputs)
+                            write_outputs)
     from twin.live import stopping
     with stopping() as stop:      # SIGINT/SIGTERM end the run after the current period
         result = run(prep, progress=progress, observer=stop)
-    return _write_outputs(sc, result, out, rrd, writing_rrd)
+    return write_outputs(sc, result, out, rrd, writing_rrd)
 
 
 def _run_unbounded(sc, prep, out, sinks, realtime, progress) -> int:
@@ -113,17 +92,13 @@ def _run_unbounded(sc, prep, out, sinks, realtime, progress) -> int:
     try:
         writer = RunWriter(out)
     except OSError as e:
-        print(f"error: {_one_line(e.filename or out)}: cannot write "
-              f"({_one_line(e.strerror or e)})", file=sys.stderr)
-        return EXIT_WRITE
+        return cannot_write(e, out)
     try:
         return live.cli_run(sc, prep, out, None, None, sinks, realtime, progress,
-                            functools.partial(_write_outputs, writer=writer), sink=writer.add)
+                            functools.partial(write_outputs, writer=writer), sink=writer.add)
     except OSError as e:       # a window could not be written (a full disk, say)
         writer.abort()
-        print(f"error: {_one_line(e.filename or out)}: cannot write "
-              f"({_one_line(e.strerror or e)})", file=sys.stderr)
-        return EXIT_WRITE
+        return cannot_write(e, out)
     except BaseException:
         writer.abort()
         raise
@@ -214,196 +189,24 @@ def _sinks(args, rrd, src):
     return Sinks(spawn=bool(args.spawn), connect=url, serve=args.serve, rrd=rrd)
 
 
-def _write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None, writer=None) -> int:
-    from twin import metrics as metrics_mod
-    from twin.io import write_run
-
-    met = metrics_mod.compute(result)
-    met.update(extra_metrics or {})
-    if writer is not None:      # unbounded: the metrics are those of the last window held
-        met["metrics_window_s"] = [float(result.t[0]), float(result.t[-1])]
-    try:
-        # the recording first: rerun encodes it in its own thread while the other outputs
-        # are written (the block), then it is closed and renamed into place
-        with writing_rrd(result, rrd) if writing_rrd is not None else contextlib.nullcontext():
-            if writer is not None:
-                writer.finish(result, met)
-            else:
-                write_run(result, met, out)
-    except OSError as e:
-        if writer is not None:
-            writer.abort()
-        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
-              file=sys.stderr)
-        return EXIT_WRITE
-    _print_summary(result, met, out, rrd)
-    if result.status == "interrupted":
-        print(f"interrupted: {result.message}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    if result.status == "controller_failed":
-        print(f"controller failed: {_one_line(result.message)}", file=sys.stderr)
-        return EXIT_CONTROLLER
-    if result.status != "ok":
-        print(f"diverged: {_one_line(result.message)}", file=sys.stderr)
-        return EXIT_DIVERGED
-    failed = metrics_mod.check_expect(met, sc.expect)
-    for line in failed:
-        print(f"expect failed: {sc.source}: {line}", file=sys.stderr)
-    return EXIT_EXPECT if failed else EXIT_OK
-
-
-def _fmt(v, unit=""):
-    if v is None:
-        return "n/a"
-    return f"{v:.4g} {unit}".rstrip()
-
-
-def _print_summary(result, met, out, rrd) -> None:
-    from twin.metrics import UNITS
-    sc = result.scenario
-    print(f"{sc.name}: {result.status}, {result.duration:g} s simulated in "
-          f"{result.wall_time_s:.3f} s (real-time factor {_fmt(met.get('real_time_factor'))})")
-    for k in ("max_abs_error", "rms_error", "max_abs_speed_error", "chattering", "max_abs_torque"):
-        print(f"  {k:20s} {_fmt(met.get(k), UNITS[k])}")
-    print(f"  outputs in {out}/" + (f", recording {rrd}" if rrd else ""))
-
-
-PASSWORD_ENV = "A_AXIS_OPCUA_PASSWORD"
-
-
-def _check_serve(args):
-    """The scenario, server and outputs of ``a-axis serve``, checked; a ScenarioError returned."""
-    from urllib.parse import urlparse
-
-    from twin.runner import prepare
-    from twin.scenario import load_scenario
-    try:
-        sc = load_scenario(args.scenario, args.set)
-        src = sc.source
-        try:
-            from twin import opcua
-        except ImportError as e:
-            raise ScenarioError("serve", f"the OPC UA server needs asyncua ({e}): "
-                                "pip install 'a-axis-twin[opcua]'", src) from None
-        url = urlparse(args.endpoint)
-        try:
-            port = url.port
-        except ValueError:
-            port = None
-        if url.scheme != "opc.tcp" or not url.hostname or port is None:
-            raise ScenarioError("--endpoint", f"expected opc.tcp://HOST:PORT/PATH, got "
-                                f"{args.endpoint!r}", src)
-        rt = args.realtime
-        if rt is not None and not (math.isfinite(rt) and rt > 0):
-            raise ScenarioError("--realtime", f"must be a positive factor (simulated s per "
-                                f"wall s), got {rt:g}", src)
-        auth = None
-        if args.user:
-            if args.password_file:
-                try:
-                    password = Path(args.password_file).read_text().rstrip("\r\n")
-                except OSError as e:
-                    raise ScenarioError("--password-file", f"cannot read {args.password_file} "
-                                        f"({e.strerror})", src) from None
-            else:
-                password = os.environ.get(PASSWORD_ENV, "")
-            if not password:
-                raise ScenarioError("--user", f"no password: give --password-file or set "
-                                    f"{PASSWORD_ENV}", src)
-            auth = opcua.Auth(args.user, password)
-        elif args.password_file:
-            raise ScenarioError("--password-file", "needs --user", src)
-        if auth is None and (args.require_auth or not opcua.is_loopback(args.endpoint)):
-            why = "--require-auth" if args.require_auth else \
-                f"{url.hostname} is not a loopback address"
-            raise ScenarioError("--user", f"authentication is required ({why}): give --user "
-                                f"and --password-file (or {PASSWORD_ENV})", src)
-        if math.isinf(sc.sim.duration):
-            raise ScenarioError("sim.duration", "a-axis serve needs a finite duration (s), "
-                                "not inf", src)
-        prep = prepare(sc)
-        out = Path(args.out) if args.out else Path("runs") / sc.name
-        for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
-            check_writable(out / name, "--out", src)
-        rrd = Path(args.rrd) if args.rrd else None
-        writing_rrd = None
-        if rrd is not None:
-            check_writable(rrd, "--rrd", src)
-            try:
-                from twin.recording import writing_rrd
-            except ImportError as e:
-                raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
-                                    src) from None
-        server = opcua.AxisServer(prep, args.endpoint, realtime=args.realtime, auth=auth)
-    except ScenarioError as e:
-        return e
-    return sc, server, out, rrd, writing_rrd
-
-
 def cmd_serve(args) -> int:
-    import logging
-
-    from twin import opcua
-    checked = _check_serve(args)
-    if isinstance(checked, ScenarioError):
-        return _fail(checked)
-    sc, server, out, rrd, writing_rrd = checked
-    logging.getLogger("asyncua").setLevel(logging.CRITICAL)   # refusals are reported below
-    clock = (f"real time x{args.realtime:g}" if args.realtime is not None
-             else "lockstep: call Step(n)")
-    auth = f", user {args.user}" if args.user else ""
-
-    def ready():
-        print(f"{sc.name}: serving {args.endpoint} ({clock}{auth}; namespace "
-              f"{opcua.NAMESPACE_URI}); stop with Ctrl-C", flush=True)
-    try:
-        opcua.run_server(server, ready)
-    except OSError as e:
-        print(f"error: --endpoint: cannot serve {args.endpoint} ({_one_line(e.strerror or e)})",
-              file=sys.stderr)
-        return EXIT_BAD_INPUT
-    for why in server.refused[-5:]:
-        print(f"refused write: {why}", file=sys.stderr)
-    if len(server.refused) > 5:
-        print(f"({len(server.refused)} writes refused in all)", file=sys.stderr)
-    # [expect] bounds describe the scenario's own run: a served run is the client's
-    from dataclasses import replace
-    return _write_outputs(replace(sc, expect={}), server.result(), out, rrd, writing_rrd,
-                          server.timing())
+    from twin.serve import main as serve_main
+    return serve_main(args)
 
 
 def cmd_fmu(args) -> int:
-    from twin.runner import prepare
-    from twin.scenario import load_scenario
-    try:
-        sc = load_scenario(args.scenario, args.set)
-        src = sc.source
-        try:
-            from twin import fmu
-            import pythonfmu  # noqa: F401  (the builder, needed now)
-        except ImportError as e:
-            raise ScenarioError("fmu", f"building an FMU needs pythonfmu ({e}): "
-                                "pip install 'a-axis-twin[fmi]'", src) from None
-        out = Path(args.output)
-        if out.suffix != ".fmu":
-            raise ScenarioError("-o", f"the FMU file must end in .fmu, got {out}", src)
-        check_writable(out, "-o", src)
-        if math.isinf(sc.sim.duration):
-            raise ScenarioError("sim.duration", "a-axis fmu needs a finite duration (s), "
-                                "not inf", src)
-        prep = prepare(sc)
-    except ScenarioError as e:
-        return _fail(e)
-    try:
-        fmu.build(prep, out, with_controller=args.with_controller)
-    except OSError as e:
-        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
-              file=sys.stderr)
-        return EXIT_WRITE
-    inputs = "x_d (rad), tau_cut (Nm)" if args.with_controller else "tau_m, tau_cut (Nm)"
-    print(f"{sc.name}: wrote {out} (FMI 2.0 co-simulation; inputs {inputs}; outputs theta, "
-          f"theta_dot, theta_meas, mode; physics step {sc.sim.dt_physics:g} s)")
-    return EXIT_OK
+    from twin.fmu import main as fmu_main
+    return fmu_main(args)
+
+
+def cmd_identify(args) -> int:
+    from twin.identify_report import main as identify_main
+    return identify_main(args)
+
+
+def cmd_excite(args) -> int:
+    from twin.excite import main as excite_main
+    return excite_main(args)
 
 
 def cmd_reproduce(args) -> int:
@@ -416,9 +219,7 @@ def cmd_scenarios(args) -> int:
     try:
         return catalog_main(args)
     except OSError as e:   # after the checks (a full disk, say): each file is whole or absent
-        print(f"error: {_one_line(e.filename or args.copy)}: cannot write "
-              f"({_one_line(e.strerror or e)})", file=sys.stderr)
-        return EXIT_WRITE
+        return cannot_write(e, args.copy)
 
 
 def cmd_sweep(args) -> int:
@@ -436,77 +237,11 @@ def cmd_bench(args) -> int:
     return bench_main(args)
 
 
-def cmd_identify(args) -> int:
-    from twin.identify import WINDOW_S, identify, parse_fit
-    from twin.identify_log import read_log
-    from twin.identify_report import OUTPUTS, summary_lines, write_outputs
-    from twin.scenario import Scenario, load_scenario
-
-    log = read_log(args.log)
-    names = parse_fit(args.fit, log.source)
-    base = load_scenario(args.base) if args.base else Scenario("identify")
-    window = WINDOW_S if args.window is None else args.window
-    if not (window > 0 and window < float("inf")):
-        raise ScenarioError("--window", f"must be a positive number of seconds, got {window!r}",
-                            log.source)
-    out = Path(args.out) if args.out else Path("runs") / "identify" / Path(args.log).stem
-    for name in OUTPUTS:
-        check_writable(out / name, "--out", log.source)
-    ident = identify(log, names, base, window)
-    try:
-        write_outputs(ident, out)
-    except OSError as e:
-        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
-              file=sys.stderr)
-        return EXIT_WRITE
-    print(f"{log.source}: identified {', '.join(names)}")
-    for line in summary_lines(ident):
-        print(line)
-    print(f"  outputs in {out}/")
-    return EXIT_OK
-
-
-def cmd_excite(args) -> int:
-    from twin.excite import MIN_DURATION_S, RANGE_MARGIN_DEG, check, design
-    from twin.io import write_atomic
-    from twin.scenario import Scenario, from_dict, load_scenario, to_toml
-    from twin.twin import build_plant
-
-    src = args.out
-    if not (MIN_DURATION_S <= args.duration <= 3600.0):
-        raise ScenarioError("--duration", f"must be between {MIN_DURATION_S:g} and 3600 s, got "
-                            f"{args.duration:g}", src)
-    base = load_scenario(args.base) if args.base else Scenario("excite")
-    out = Path(args.out)
-    check_writable(out, "--out", src)
-    plant = build_plant(base)
-    sc = design(args.duration, plant=plant)
-    if base.plant.overrides():
-        sc["plant"] = dict(base.plant.overrides())
-    from_dict(sc, src)      # the scenario it writes loads cleanly
-    try:
-        write_atomic(out, to_toml(sc))
-    except OSError as e:
-        print(f"error: {_one_line(e.filename or out)}: cannot write ({_one_line(e.strerror or e)})",
-              file=sys.stderr)
-        return EXIT_WRITE
-    n = len(sc["controller"]["torque"])
-    print(f"{out}: {args.duration:g} s open-loop experiment, {n} torque steps; simulated:")
-    for c in check(sc):
-        what = ", ".join(f"{k} x{v:g}" if k != "viscous" else f"viscous {v:g} Nm*s/rad"
-                         for k, v in c["perturbation"].items()) or "this plant"
-        print(f"  {what:22s} theta [{c['theta_min_deg']:7.1f}, {c['theta_max_deg']:6.1f}] deg, "
-              f"|theta_dot| <= {c['max_abs_speed_rad_s']:.2f} rad/s, modes "
-              f"{'/'.join(c['modes'])}: "
-              f"{'inside' if c['in_range'] else 'NOT inside'} the range less {RANGE_MARGIN_DEG:g} deg")
-    return EXIT_OK
-
-
 class _Parser(argparse.ArgumentParser):
     """Command-line mistakes are bad input too: one line, exit 2 (not argparse's usage block)."""
 
     def error(self, message):
-        self.exit(EXIT_BAD_INPUT, f"error: {self.prog}: command line: {_one_line(message)} "
+        self.exit(EXIT_BAD_INPUT, f"error: {self.prog}: command line: {one_line(message)} "
                                   f"(see {self.prog} --help)\n")
 
 
@@ -649,7 +384,7 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except ScenarioError as e:
-        return _fail(e)
+        return fail(e)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

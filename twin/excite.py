@@ -197,3 +197,41 @@ def check(scenario: dict, perturb=PERTURB, base_plant: dict | None = None) -> li
                              and deg.max() <= hi - RANGE_MARGIN_DEG),
         })
     return out
+
+
+def main(args) -> int:
+    """The ``a-axis excite`` command (twin/cli.py parses the arguments)."""
+    from pathlib import Path
+
+    from twin.errors import ScenarioError
+    from twin.io import check_writable, write_atomic
+    from twin.outputs import EXIT_OK, cannot_write
+    from twin.scenario import Scenario, from_dict, load_scenario, to_toml
+    from twin.twin import build_plant
+
+    src = args.out
+    if not (MIN_DURATION_S <= args.duration <= 3600.0):
+        raise ScenarioError("--duration", f"must be between {MIN_DURATION_S:g} and 3600 s, got "
+                            f"{args.duration:g}", src)
+    base = load_scenario(args.base) if args.base else Scenario("excite")
+    out = Path(args.out)
+    check_writable(out, "--out", src)
+    plant = build_plant(base)
+    sc = design(args.duration, plant=plant)
+    if base.plant.overrides():
+        sc["plant"] = dict(base.plant.overrides())
+    from_dict(sc, src)      # the scenario it writes loads cleanly
+    try:
+        write_atomic(out, to_toml(sc))
+    except OSError as e:
+        return cannot_write(e, out)
+    n = len(sc["controller"]["torque"])
+    print(f"{out}: {args.duration:g} s open-loop experiment, {n} torque steps; simulated:")
+    for c in check(sc):
+        what = ", ".join(f"{k} x{v:g}" if k != "viscous" else f"viscous {v:g} Nm*s/rad"
+                         for k, v in c["perturbation"].items()) or "this plant"
+        print(f"  {what:22s} theta [{c['theta_min_deg']:7.1f}, {c['theta_max_deg']:6.1f}] deg, "
+              f"|theta_dot| <= {c['max_abs_speed_rad_s']:.2f} rad/s, modes "
+              f"{'/'.join(c['modes'])}: "
+              f"{'inside' if c['in_range'] else 'NOT inside'} the range less {RANGE_MARGIN_DEG:g} deg")
+    return EXIT_OK

@@ -146,3 +146,38 @@ def complete(xml: bytes, values: dict, units: dict) -> bytes:
             ET.SubElement(init, "Unknown", index=str(i))
     ET.indent(root)
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+
+
+def main(args) -> int:
+    """The ``a-axis fmu`` command (twin/cli.py parses the arguments)."""
+    from twin.errors import ScenarioError
+    from twin.io import check_writable
+    from twin.outputs import EXIT_OK, cannot_write, fail
+    from twin.runner import prepare
+    from twin.scenario import load_scenario
+    try:
+        sc = load_scenario(args.scenario, args.set)
+        src = sc.source
+        try:
+            import pythonfmu  # noqa: F401  (the builder, needed now)
+        except ImportError as e:
+            raise ScenarioError("fmu", f"building an FMU needs pythonfmu ({e}): "
+                                "pip install 'a-axis-twin[fmi]'", src) from None
+        out = Path(args.output)
+        if out.suffix != ".fmu":
+            raise ScenarioError("-o", f"the FMU file must end in .fmu, got {out}", src)
+        check_writable(out, "-o", src)
+        if math.isinf(sc.sim.duration):
+            raise ScenarioError("sim.duration", "a-axis fmu needs a finite duration (s), "
+                                "not inf", src)
+        prep = prepare(sc)
+    except ScenarioError as e:
+        return fail(e)
+    try:
+        build(prep, out, with_controller=args.with_controller)
+    except OSError as e:
+        return cannot_write(e, out)
+    inputs = "x_d (rad), tau_cut (Nm)" if args.with_controller else "tau_m, tau_cut (Nm)"
+    print(f"{sc.name}: wrote {out} (FMI 2.0 co-simulation; inputs {inputs}; outputs theta, "
+          f"theta_dot, theta_meas, mode; physics step {sc.sim.dt_physics:g} s)")
+    return EXIT_OK

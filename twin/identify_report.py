@@ -137,3 +137,36 @@ def misfit_note(ident: Identification) -> str:
     return (f"the rms residual is {ratio:.3g} times the noise level: the model does not "
             "explain this log fully (unmodelled friction, a torque offset, a jittered time "
             "base?) and the intervals are optimistic")
+
+
+def main(args) -> int:
+    """The ``a-axis identify`` command (twin/cli.py parses the arguments)."""
+    from pathlib import Path
+
+    from twin.errors import ScenarioError
+    from twin.identify import WINDOW_S, identify, parse_fit
+    from twin.identify_log import read_log
+    from twin.io import check_writable
+    from twin.outputs import EXIT_OK, cannot_write
+    from twin.scenario import Scenario, load_scenario
+
+    log = read_log(args.log)
+    names = parse_fit(args.fit, log.source)
+    base = load_scenario(args.base) if args.base else Scenario("identify")
+    window = WINDOW_S if args.window is None else args.window
+    if not (window > 0 and window < float("inf")):
+        raise ScenarioError("--window", f"must be a positive number of seconds, got {window!r}",
+                            log.source)
+    out = Path(args.out) if args.out else Path("runs") / "identify" / Path(args.log).stem
+    for name in OUTPUTS:
+        check_writable(out / name, "--out", log.source)
+    ident = identify(log, names, base, window)
+    try:
+        write_outputs(ident, out)
+    except OSError as e:
+        return cannot_write(e, out)
+    print(f"{log.source}: identified {', '.join(names)}")
+    for line in summary_lines(ident):
+        print(line)
+    print(f"  outputs in {out}/")
+    return EXIT_OK
