@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import controllers  # noqa: E402
-from twin.runner import nominal_plant, prepare, simulate  # noqa: E402
+from twin.runner import prepare, simulate  # noqa: E402
 from twin.scenario import from_dict, read_toml  # noqa: E402
 
 KINDS = [k for k in ("fsmc", "fsmc_worm_layer", "fsmc_robust", "tsmc_sat") if k in controllers.KINDS]
@@ -102,8 +102,7 @@ def whole_runs(reps: int, timer) -> None:
     """runner.run of each paper sine scenario against bare mj_step of the same compiled model
     (same integrator, step and step count), best of `reps`, with `timer`: the figure of
     `a-axis bench`'s "per controller" lines, on the chosen clock."""
-    import mujoco
-
+    from twin.bench import bare_stepping
     from twin.runner import run
     from twin.scenario import load_scenario
     for name in ("sine_tsmc_sat", "sine_fsmc", "sine_fsmc_worm_layer", "sine_fsmc_robust"):
@@ -114,14 +113,7 @@ def whole_runs(reps: int, timer) -> None:
         sim = prep.scenario.sim
         run(prep)
         wall = min(timeit.repeat(lambda: run(prep), number=1, repeat=reps, timer=timer))
-        model = prep.plant.model
-        data = mujoco.MjData(model)
-        model.opt.timestep = sim.dt_physics
-
-        def bare():
-            mujoco.mj_resetData(model, data)
-            data.qpos[prep.plant.qadr] = sim.x0[0]
-            mujoco.mj_step(model, data, sim.n_steps)
+        bare = bare_stepping(prep)
         bare()
         b = min(timeit.repeat(bare, number=1, repeat=reps, timer=timer))
         print(f"{name:22s} run {1e3 * wall:6.2f} ms, bare mj_step {1e3 * b:6.2f} ms: "

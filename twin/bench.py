@@ -60,18 +60,10 @@ def closed_loop(reps: int) -> dict:
     run(prep)                                     # warm-up (first-call costs, caches)
     wall = _best(lambda: run(prep), reps)
     n = sim.n_steps
-
-    model = prep.plant.model                      # the same compiled model, bare
-    data = mujoco.MjData(model)
-    model.opt.timestep = sim.dt_physics
-
-    def bare():
-        mujoco.mj_resetData(model, data)
-        data.qpos[prep.plant.qadr] = sim.x0[0]
-        mujoco.mj_step(model, data, n)
+    bare = bare_stepping(prep)                    # the same compiled model, bare
     bare()
     bare_wall = _best(bare, reps)
-    integ = mujoco.mjtIntegrator(model.opt.integrator).name
+    integ = mujoco.mjtIntegrator(prep.plant.model.opt.integrator).name
     return {"real_time_factor": sim.duration / wall, "overhead_ratio": wall / bare_wall,
             "steps_per_second": n / wall, "run_wall_time_s": wall, "bare_wall_time_s": bare_wall,
             "bare_steps_per_second": n / bare_wall, "n_steps": n, "dt_physics": sim.dt_physics,
@@ -83,8 +75,10 @@ CONTROLLER_RUNS = ("sine_pid", "sine_tsmc_sign", "sine_tsmc_sat", "sine_fsmc",
                    "sine_fsmc_worm_layer")
 
 
-def _bare(prep, reps: int) -> float:
-    """Best wall time of mujoco.mj_step(model, data, n) on the run's compiled model."""
+def bare_stepping(prep):
+    """A function stepping the run's compiled model bare: ``mujoco.mj_step(model, data, n)``
+    from x0, the same integrator, step and step count, on a data of its own (what the
+    overhead ratios divide by; tools/fsmc_percall.py times it on other clocks)."""
     import mujoco
     sim = prep.scenario.sim
     model = prep.plant.model
@@ -95,8 +89,7 @@ def _bare(prep, reps: int) -> float:
         mujoco.mj_resetData(model, data)
         data.qpos[prep.plant.qadr] = sim.x0[0]
         mujoco.mj_step(model, data, sim.n_steps)
-    bare()
-    return _best(bare, reps)
+    return bare
 
 
 def per_controller(reps: int) -> dict:
@@ -108,10 +101,12 @@ def per_controller(reps: int) -> dict:
     for name in CONTROLLER_RUNS:
         prep = prepare(load_scenario(PAPER / f"{name}.toml"))
         run(prep)
+        stepping = bare_stepping(prep)
+        stepping()
         wall = bare = float("inf")
         for _ in range(reps):      # interleaved with the bare stepping it is compared with
             wall = min(wall, _best(lambda: run(prep), 1))
-            bare = min(bare, _bare(prep, 1))
+            bare = min(bare, _best(stepping, 1))
         out[f"{name}_overhead_ratio"] = wall / bare
         out[f"{name}_real_time_factor"] = prep.scenario.sim.duration / wall
     # one control period by hand over Twin.step, against the same period inside runner.run

@@ -179,8 +179,8 @@ class LiveRun:
         t, th, w = cols["t"], cols["theta"], cols["theta_dot"]
         ref, ref_dot, _ = tw.task.setpoint(t)
         cols["theta_ref"], cols["theta_ref_dot"] = ref, ref_dot
-        cut = tw.task.cutting_torque(t)   # by time: a batch may span a live twin's windows
-        tlt = der.mgd * np.cos(th) + cut - der.viscous * w
+        # the cutting torque by time, not by row index: a batch may span a live twin's windows
+        tlt = tw.load_torque(th, w, tw.task.cutting_torque(t))
         cols["tau_load"] = tlt
         cols["p_loss"] = gear.loss_power(cols["mode"], w, der.i_b * cols["tau_m"], tlt)
 

@@ -152,11 +152,10 @@ class Twin:
         self._loop = (plant.model, d, d.qpos, d.qvel, d.ctrl, plant.qadr, plant.dof,
                       plant.i_motor, plant.i_cut, der.mgd, der.viscous, der.i_b,
                       self.torque_limit, plant.gear.mode, self._rest_mode, mujoco.mj_step,
-                      plant.set_mode, *self.range, self._has_cut, self._cutl, self._TH, self._W,
-                      self._MODE, N, self.n_sub, self.dt, plant, d.warning.number,
+                      plant.set_mode, *self.range, self._cutl, self._TH, self._W, self._MODE,
+                      N, self.n_sub, self.dt, plant, d.warning.number,
                       bytes(d.warning.number.nbytes), self._TAU.append, self._THM.append,
-                      self.encoder, self._Measurement, self._xd, self._xdd, self._xddd,
-                      self.dt_control, math.inf if self.unbounded else N)
+                      math.inf if self.unbounded else N)
         self._th, self._w = d.qpos.item(plant.qadr), d.qvel.item(plant.dof)
         self._cth = cos(self._th)
         self._ready = True
@@ -184,9 +183,8 @@ class Twin:
             self.done = True
             return self._last_obs
         (m, d, qpos, qvel, ctrlv, qa, va, im, icut, mgd, visc, ib, lim, rule, rest, mj_step,
-         set_mode, lo, hi, has_cut, cutl, TH, W, MODE, N, nsub, dt, plant, warned,
-         calm, tau_append, thm_append, encoder, Measurement, XD, XDD, XDDD, dtc,
-         end) = self._loop
+         set_mode, lo, hi, cutl, TH, W, MODE, N, nsub, dt, plant, warned, calm, tau_append,
+         thm_append, end) = self._loop
         if self._i >= N:      # an unbounded run's window is full and nobody took it: drop it
             self.flush()
         tau = lim if tau > lim else (-lim if tau < -lim else tau)
@@ -195,7 +193,7 @@ class Twin:
         i = self._i
         if tau_cut is not None:
             self._hold_cut(i, float(tau_cut))
-        has_cut = self._has_cut
+        has_cut = self._has_cut      # may change: an outside cutting torque (tau_cut)
         self._i_last = i
         th, w, cth = self._th, self._w, self._cth
         ctrlv[im] = tau
@@ -254,13 +252,7 @@ class Twin:
         self.done = i >= end
         if self.done and k * nsub != N:
             return self._observe_at_end()
-        j = k - self._k0
-        # the observation at the new control instant (_observe, inlined: it runs every step)
-        thm, wm = encoder(th, w)
-        self._thm = thm
-        self._last_obs = obs = Observation(k * dtc, Measurement(thm, wm, XD[j], XDD[j], XDDD[j]),
-                                           th, w, cur)
-        return obs
+        return self._observe()
 
     def flush(self) -> None:
         """Drop the rows held so far (an unbounded run: whoever keeps them takes
@@ -273,6 +265,11 @@ class Twin:
         self._TAU.clear()
         self._THM.clear()
         self._TCMD.clear()
+
+    def load_torque(self, theta, theta_dot, cut=0.0):
+        """τ_lt = m g d cos θ + τ_cut − b θ̇ (Nm): the torque on the gear (vectorised)."""
+        der = self.plant.derived
+        return der.mgd * np.cos(theta) + cut - der.viscous * theta_dot
 
     @property
     def window_periods(self) -> int:
@@ -371,7 +368,7 @@ class Twin:
             THM[n] = self.encoder.quantize(th)
         else:
             THM[n] = th
-        TLT = der.mgd * np.cos(TH) + (self.cut[:n + 1] if self._has_cut else 0.0) - der.viscous * W
+        TLT = self.load_torque(TH, W, self.cut[:n + 1] if self._has_cut else 0.0)
         MODE = np.asarray(self._MODE[:n + 1], dtype=np.int8)
         tb_n = der.i_b * TAU[n]
         MODE[n] = (self._rest_mode(th, tb_n, TLT[n]) if w == 0.0 else gear.mode(w, tb_n, TLT[n]))[0]
@@ -399,8 +396,11 @@ def _step_with_events(plant, th0, w0, t0, dt, tb, cut, rest, lo=-math.inf, hi=ma
     der = plant.derived
     mgd, visc = der.mgd, der.viscous
 
+    def tlt(th, w):       # τ_lt (scalar: load_torque's formula, on Python floats)
+        return mgd * math.cos(th) + cut - visc * w
+
     def phi(th, w):
-        return gear.power_flow(tb, mgd * math.cos(th) + cut - visc * w)
+        return gear.power_flow(tb, tlt(th, w))
 
     def trial(h):
         qpos[qa], qvel[va], d.time = th, w, t
@@ -436,11 +436,11 @@ def _step_with_events(plant, th0, w0, t0, dt, tb, cut, rest, lo=-math.inf, hi=ma
     try:
         for _ in range(8):   # a step holds at most a few events
             if w == 0.0:
-                mode, sigma = rest(th, tb, mgd * math.cos(th) + cut)
+                mode, sigma = rest(th, tb, tlt(th, 0.0))
             else:
                 sigma = 1.0 if w > 0.0 else -1.0
                 mode = forced if forced is not None else \
-                    gear.mode(w, tb, mgd * math.cos(th) + cut - visc * w)[0]
+                    gear.mode(w, tb, tlt(th, w))[0]
             forced = None
             plant.set_mode(mode)
             th1, w1 = trial(left)
@@ -457,7 +457,7 @@ def _step_with_events(plant, th0, w0, t0, dt, tb, cut, rest, lo=-math.inf, hi=ma
                     else:
                         found.append((root(lambda h, e=end: trial(h)[0] - e, th - end,
                                            th1 - end, left), "end", end))
-            if w1 * sigma > 0.0 and gear.mode(w1, tb, mgd * math.cos(th1) + cut - visc * w1)[0] != mode:
+            if w1 * sigma > 0.0 and gear.mode(w1, tb, tlt(th1, w1))[0] != mode:
                 found.append((root(lambda h: phi(*trial(h)), phi(th, w), phi(th1, w1), left),
                               "switch", None))
             if not found:
