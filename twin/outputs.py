@@ -58,9 +58,7 @@ def write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None, writer=
     except OSError as e:
         if writer is not None:
             writer.abort()
-        print(f"error: {one_line(e.filename or out)}: cannot write ({one_line(e.strerror or e)})",
-              file=sys.stderr)
-        return EXIT_WRITE
+        return cannot_write(e, out)
     print_summary(result, met, out, rrd)
     if result.status == "interrupted":
         print(f"interrupted: {result.message}", file=sys.stderr)
