@@ -89,11 +89,11 @@ def test_the_graph_sees_the_imports_that_matter():
     # guards the test above against a parser that sees nothing: known edges must be found,
     # function-level and relative imports included
     g = graph()
-    assert "twin.io" in g["twin.cli"]                    # module level
-    assert "twin.sweep" in g["twin.cli"]                 # inside cmd_sweep
+    assert "twin.outputs.files" in g["twin.cli"]                    # module level
+    assert "twin.studies.sweep" in g["twin.cli"]                 # inside cmd_sweep
     assert "controllers.base" in g["controllers.fsmc"]   # relative: from .base import ...
-    assert "twin.io" in g["twin.sweep"]
-    assert not {"twin.cli", "twin.bench"} & g["twin.sweep"]
+    assert "twin.outputs.files" in g["twin.studies.sweep"]
+    assert not {"twin.cli", "twin.studies.bench"} & g["twin.studies.sweep"]
 
 
 def test_find_cycle_finds_one():

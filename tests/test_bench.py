@@ -15,7 +15,8 @@ import subprocess
 
 import pytest
 
-from twin import bench, cli
+from twin import cli
+from twin.studies import bench
 
 # the figures of each part, as report() and --json give them
 PARTS = {

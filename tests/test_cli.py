@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-import twin.io
-import twin.runner
+import twin.outputs.files
+import twin.core.runner
 from twin.cli import main
-from twin.params import PlantParams
-from twin.scenario import to_toml
+from twin.core.params import PlantParams
+from twin.core.scenario import to_toml
 
 try:                                   # tests/ as a package or as a plain directory
     from tests.junk import insert_junk
@@ -202,7 +202,7 @@ def test_unwritable_out_exits_2_before_the_run(tmp_path, capsys, monkeypatch):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a directory")
     ran = []
-    monkeypatch.setattr(twin.runner, "run", lambda *a, **k: ran.append(1))
+    monkeypatch.setattr(twin.core.runner, "run", lambda *a, **k: ran.append(1))
     for out in (blocker / "out", blocker / "deeper" / "out", blocker):
         rc, _, err = cli(capsys, "run", p, "--out", out)
         assert rc == 2
@@ -215,7 +215,7 @@ def test_unwritable_rrd_exits_2_before_the_run(tmp_path, capsys, monkeypatch):
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
     ran = []
-    monkeypatch.setattr(twin.runner, "run", lambda *a, **k: ran.append(1))
+    monkeypatch.setattr(twin.core.runner, "run", lambda *a, **k: ran.append(1))
     out = tmp_path / "out"
     for rrd in (blocker / "run.rrd", tmp_path):
         rc, _, err = cli(capsys, "run", p, "--out", out, "--rrd", rrd)
@@ -263,7 +263,7 @@ def test_cli_never_prints_a_traceback_for_junk_scenarios(edits):
         tmp = pathlib.Path(tmp)
         p = tmp / "junk.toml"
         p.write_text(to_toml(d))
-        mp.setattr(twin.runner, "run", lambda *a, **k: (_ for _ in ()).throw(ReachedRun()))
+        mp.setattr(twin.core.runner, "run", lambda *a, **k: (_ for _ in ()).throw(ReachedRun()))
         err = io.StringIO()
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
             try:
@@ -466,26 +466,26 @@ def test_open_loop_sysid_visits_every_mesh_mode(tmp_path, capsys):
 
 def test_failed_replace_leaves_the_previous_file_and_no_temp_file(tmp_path, monkeypatch):
     target = tmp_path / "metrics.json"
-    twin.io.write_atomic(target, "old\n")
+    twin.outputs.files.write_atomic(target, "old\n")
 
     def boom(src, dst):
         raise OSError(28, "No space left on device")
     monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(OSError):
-        twin.io.write_atomic(target, "new\n")
+        twin.outputs.files.write_atomic(target, "new\n")
     assert target.read_text() == "old\n"
     assert os.listdir(tmp_path) == ["metrics.json"]
 
 
 def test_failed_write_leaves_the_previous_file_and_no_temp_file(tmp_path, monkeypatch):
     target = tmp_path / "timeseries.csv"
-    twin.io.write_atomic(target, "old\n")
+    twin.outputs.files.write_atomic(target, "old\n")
 
     def boom(fd):
         raise OSError(5, "Input/output error")
     monkeypatch.setattr(os, "fsync", boom)
     with pytest.raises(OSError):
-        twin.io.write_atomic(target, b"new\n" * 1000)
+        twin.outputs.files.write_atomic(target, b"new\n" * 1000)
     assert target.read_text() == "old\n"
     assert os.listdir(tmp_path) == ["timeseries.csv"]
 
@@ -495,7 +495,7 @@ def test_interrupted_write_removes_the_temp_file(tmp_path, monkeypatch):
         raise KeyboardInterrupt
     monkeypatch.setattr(os, "fsync", interrupt)
     with pytest.raises(KeyboardInterrupt):
-        twin.io.write_atomic(tmp_path / "x.csv", "data")
+        twin.outputs.files.write_atomic(tmp_path / "x.csv", "data")
     assert os.listdir(tmp_path) == []
 
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from twin.runner import simulate
+from twin.core.runner import simulate
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from scipy.optimize import brentq
 
-from twin.runner import simulate
+from twin.core.runner import simulate
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-import twin.io
+import twin.outputs.files
 from twin.cli import EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED, EXIT_WRITE, main
-from twin.runner import simulate
-from twin.scenario import to_toml
+from twin.core.runner import simulate
+from twin.core.scenario import to_toml
 
 try:                                   # tests/ as a package or as a plain directory
     from tests.conftest import MU_LOCK
@@ -229,11 +229,11 @@ def test_write_all_atomic_writes_every_file_or_none(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "fsync", lambda fd: (_ for _ in ()).throw(OSError(errno.EIO, "EIO"))
                         if next(n) == 3 else real(fd))
     with pytest.raises(OSError):
-        twin.io.write_all_atomic(files)
+        twin.outputs.files.write_all_atomic(files)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in files)
     assert all(p.read_text() == "old" for p in files)
     monkeypatch.setattr(os, "fsync", real)
-    twin.io.write_all_atomic(files)
+    twin.outputs.files.write_all_atomic(files)
     assert [p.read_text() for p in files] == [f"new {j}" for j in range(4)]
 
 

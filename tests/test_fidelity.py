@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings, strategies as st
 
-from twin.runner import prepare, simulate
-from twin.wormgear import EnergyCreatingMeshWarning
+from twin.core.runner import prepare, simulate
+from twin.core.wormgear import EnergyCreatingMeshWarning
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle

@@ -1,4 +1,4 @@
-"""The FMI 2.0 co-simulation FMU (twin/fmu.py, twin/fmu_slave.py, ``a-axis fmu``), run with
+"""The FMI 2.0 co-simulation FMU (twin/faces/fmu.py, twin/faces/fmu_slave.py, ``a-axis fmu``), run with
 fmpy: it validates, and its θ on a torque schedule is the θ of ``a-axis run`` with the open-loop
 controller on the same schedule; parameters, the cutting-torque input and the embedded
 controller give what the twin gives for the same scenario."""
@@ -20,9 +20,9 @@ fmpy = pytest.importorskip("fmpy")
 pytest.importorskip("pythonfmu")
 from fmpy.validation import validate_fmu                # noqa: E402
 
-from twin.runner import simulate                          # noqa: E402
-from twin.scenario import load_scenario, to_toml          # noqa: E402
-from twin.twin import Twin                                # noqa: E402
+from twin.core.runner import simulate                          # noqa: E402
+from twin.core.scenario import load_scenario, to_toml          # noqa: E402
+from twin.core.twin import Twin                                # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSID = ROOT / "scenarios" / "examples" / "open_loop_sysid.toml"
@@ -336,7 +336,7 @@ def test_a_cutting_torque_from_outside_on_an_unbounded_twin():
 
 
 def test_importing_twin_does_not_import_the_fmi_packages():
-    code = ("import sys, twin, twin.cli, twin.runner, twin.twin; "
+    code = ("import sys, twin, twin.cli, twin.core.runner, twin.core.twin; "
             "print(any(m in sys.modules for m in ('pythonfmu', 'fmpy')))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env=ENV)

@@ -198,9 +198,9 @@ def test_fast_basis_matches_the_textbook_formula_and_the_generic_loop():
 # ---- the scenarios: the ranking each variant is kept for ---------------------------------
 
 def _metrics(name, x0=None, ideal=False):
-    from twin.metrics import compute
-    from twin.runner import simulate
-    from twin.scenario import from_dict, read_toml
+    from twin.core.metrics import compute
+    from twin.core.runner import simulate
+    from twin.core.scenario import from_dict, read_toml
     raw = read_toml(ROOT / "scenarios" / "paper" / f"sine_{name}.toml")
     raw.pop("expect", None)
     if x0 is not None:

@@ -1,4 +1,4 @@
-"""The Gymnasium environment (twin.gym, AAxis-v0): the API checks, determinism, domain
+"""The Gymnasium environment (twin.faces.gym, AAxis-v0): the API checks, determinism, domain
 randomisation of the true plant only, episode ends, the reward, vector envs, the sampler."""
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from hypothesis import given, settings, strategies as st
 gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-import twin.gym as tg  # noqa: E402
+import twin.faces.gym as tg  # noqa: E402
 from twin.resources import scenario_dir  # noqa: E402
-from twin.runner import simulate  # noqa: E402
-from twin.scenario import load_scenario  # noqa: E402
+from twin.core.runner import simulate  # noqa: E402
+from twin.core.scenario import load_scenario  # noqa: E402
 
 SHORT = {"name": "gym-check", "sim": {"duration": 0.5, "x0": [0.5, 0.0]},
          "reference": {"kind": "sine", "amplitude": 0.5, "omega": math.pi}}
@@ -217,7 +217,7 @@ def test_the_chattering_weight_subtracts_the_applied_torque_change():
 
 
 def test_the_chattering_penalty_sums_to_the_chattering_metric_times_the_duration():
-    from twin.metrics import compute
+    from twin.core.metrics import compute
     ep0 = run_episode(tg.AAxisEnv(SHORT), pd)
     env = tg.AAxisEnv(SHORT, chattering_weight=1.0)
     env.reset()

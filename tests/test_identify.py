@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from twin import cli
-from twin.excite import design
-from twin.runner import simulate
-from twin.scenario import from_dict, load_scenario
+from twin.studies.excite import design
+from twin.core.runner import simulate
+from twin.core.scenario import from_dict, load_scenario
 
 try:
     from tests import oracle
@@ -154,8 +154,8 @@ def test_a_jittered_log_is_resampled_and_still_close(tmp_path, experiment):
 
 
 def test_windows_start_at_rest_exactly_where_the_axis_is_at_rest(experiment):
-    from twin.identify import make_windows, noise_level
-    from twin.identify_log import Log, control_grid
+    from twin.studies.identify import make_windows, noise_level
+    from twin.studies.identify_log import Log, control_grid
     dt = 0.005
     sched = schedule_on(experiment, dt)
     t = np.arange(round(6.0 / dt) + 1) * dt

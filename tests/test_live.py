@@ -30,7 +30,7 @@ try:
 except ImportError:  # run from inside tests/
     from test_recording import Recording, _csv_column
 
-from twin import recording  # noqa: E402
+from twin.outputs import recording  # noqa: E402
 
 # entity -> the Result attributes of its columns (the layout docs/recording.md describes)
 PLANT_SERIES_ATTRS = {path: [a for a, _, _ in series]
@@ -154,9 +154,9 @@ def test_a_streamed_run_reaches_rerun_with_the_numbers_of_its_file_and_csv(
 
 
 def test_a_streamed_run_without_a_file_and_the_python_api(rerun_server, monkeypatch):
-    """``twin.live.live_run`` from Python, paced at 4 × real time (so that the rows go in
+    """``twin.faces.live.live_run`` from Python, paced at 4 × real time (so that the rows go in
     many batches): the stream holds the Result's rows exactly, batch boundaries included."""
-    from twin.live import live_run
+    from twin.faces.live import live_run
     url, saved, server = rerun_server
     batches = []
     plant = recording.Recorder.plant
@@ -182,7 +182,7 @@ def test_a_streamed_run_without_a_file_and_the_python_api(rerun_server, monkeypa
 
 
 def _scenario(duration):
-    from twin.scenario import load_scenario
+    from twin.core.scenario import load_scenario
     return load_scenario(SINE_FSMC, {"sim.duration": duration,
                                      "metrics.settle_time": duration / 4})
 
@@ -273,7 +273,8 @@ def test_bad_live_options_exit_2_before_running(tmp_path, capsys):
 def test_a_plain_run_has_no_logging_observer(monkeypatch, tmp_path):
     """Without live sinks or pacing the run gets only the stop check: no rows are kept,
     nothing is sent (LiveRun is never built)."""
-    from twin import cli, live
+    from twin import cli
+    from twin.faces import live
     built = []
     monkeypatch.setattr(live.LiveRun, "__init__",
                         lambda self, *a, **k: built.append(1) or None)
@@ -331,8 +332,8 @@ def test_a_stop_request_ends_the_run_after_whole_control_periods():
     """In process: SIGINT inside ``stopping()`` only sets the flag; the run ends after the
     period in which the flag is seen, its Result holding exactly the periods done, the same
     numbers as the same run left to go on (up to there), status interrupted."""
-    from twin.live import Stop, stopping
-    from twin.runner import prepare, run
+    from twin.faces.live import Stop, stopping
+    from twin.core.runner import prepare, run
     sc = _scenario(1.0)
     full = run(prepare(sc))
     prep = prepare(sc)

@@ -9,11 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from twin.io import timeseries_csv
-from twin.metrics import METRIC_NAMES, check_expect, compute
-from twin.result import Result
-from twin.runner import simulate
-from twin.scenario import from_dict
+from twin.outputs.files import timeseries_csv
+from twin.core.metrics import METRIC_NAMES, check_expect, compute
+from twin.core.result import Result
+from twin.core.runner import simulate
+from twin.core.scenario import from_dict
 
 CONTRACT_KEYS = ("status", "max_abs_error", "rms_error", "max_abs_speed_error",
                  "rms_speed_error", "chattering", "max_abs_torque", "wall_time_s",

@@ -1,4 +1,4 @@
-"""Checks of the MJCF (models/a_axis) and of twin.inertia, against Table 4 typed in here."""
+"""Checks of the MJCF (models/a_axis) and of twin.core.inertia, against Table 4 typed in here."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twin import inertia
+from twin.core import inertia
 
 try:                                   # tests/ as a package or as a plain directory
     from tests.conftest import (ALPHA_DEG, D, G, I_B, I_WG, J_B1, J_B2, J_C, J_E, J_F, J_G0, J_M,

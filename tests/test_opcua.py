@@ -1,4 +1,4 @@
-"""The OPC UA server (twin/opcua.py, ``a-axis serve``), driven by asyncua's own Client over the
+"""The OPC UA server (twin/faces/opcua.py, ``a-axis serve``), driven by asyncua's own Client over the
 loopback: a PD controller in the test process clocks the twin in lockstep and gets exactly
 simulate()'s run; bad writes and calls are refused with status codes and change nothing;
 anonymous sessions cannot write to a server that requires a login. Every wait has a timeout."""
@@ -23,8 +23,8 @@ asyncua = pytest.importorskip("asyncua")
 from asyncua import Client, ua                          # noqa: E402
 
 from controllers import Measurement                      # noqa: E402
-from twin.opcua import Auth, AxisServer, serve_until      # noqa: E402
-from twin.runner import prepare, simulate                 # noqa: E402
+from twin.faces.opcua import Auth, AxisServer, serve_until      # noqa: E402
+from twin.core.runner import prepare, simulate                 # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 20.0      # s, for any one wait on the server
@@ -341,7 +341,7 @@ def test_serve_writes_the_run_when_stopped_by_a_signal(tmp_path, sig):
     assert rc == 0, err
     ts = np.genfromtxt(tmp_path / "out" / "timeseries.csv", delimiter=",", names=True,
                        dtype=None, encoding="utf-8")
-    from twin.scenario import load_scenario
+    from twin.core.scenario import load_scenario
     ref = simulate(load_scenario(scen, ["sim.duration=0.5", "metrics.settle_time=0.2"]))
     assert np.array_equal(ts["theta"], ref.theta)       # repr-precise floats in the file
     met = json.loads((tmp_path / "out" / "metrics.json").read_text())
@@ -406,7 +406,7 @@ def test_serve_refuses_bad_options_before_binding_anything(args, what, tmp_path)
 
 
 def test_importing_twin_does_not_import_asyncua():
-    code = ("import sys, twin, twin.cli, twin.runner, twin.twin; "
+    code = ("import sys, twin, twin.cli, twin.core.runner, twin.core.twin; "
             "print('asyncua' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env={**os.environ, "PYTHONPATH": str(ROOT)})

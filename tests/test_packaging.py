@@ -102,7 +102,7 @@ def test_installed_twin_runs_from_an_empty_directory(installed, tmp_path):
     _, target, env = installed
     work = tmp_path / "empty"
     work.mkdir()
-    where = _run([sys.executable, "-c", "import twin, controllers, twin.plant as p; "
+    where = _run([sys.executable, "-c", "import twin, controllers, twin.core.plant as p; "
                   "print(twin.__file__); print(controllers.__file__); print(p.MODEL_XML)"],
                  work, env)
     assert where.returncode == 0, where.stderr
@@ -115,7 +115,7 @@ def test_installed_twin_runs_from_an_empty_directory(installed, tmp_path):
     met = json.loads((work / "runs" / "outside" / "metrics.json").read_text())
     # the same run as from this tree: the same model and scenario defaults got installed
     from twin import simulate
-    from twin.metrics import compute
+    from twin.core.metrics import compute
     here = compute(simulate(tomllib.loads(SCENARIO)))
     assert met["status"] == "ok" and met["max_abs_error"] == here["max_abs_error"]
 
@@ -185,7 +185,7 @@ def test_scenarios_copy_keeps_the_folders_and_sweeps_find_their_base(tmp_path, c
     assert main(["scenarios", "--copy", str(dest)]) == 0
     for rel in _shipped_scenarios():
         assert (dest / rel).read_bytes() == (ROOT / "scenarios" / rel).read_bytes()
-    from twin.sweep import load_sweep
+    from twin.studies.sweep import load_sweep
     sw = load_sweep(dest / "sweeps" / "robustness.toml")
     assert sw.base_path == (dest / "paper" / "sine_tsmc_sat.toml").resolve()
 

@@ -1,4 +1,4 @@
-"""The MuJoCo plant (twin/plant.py): parameter overrides go through the MJCF and change what
+"""The MuJoCo plant (twin/core/plant.py): parameter overrides go through the MJCF and change what
 the docs/model.md formulas say they change, the load block sits where MuJoCo's own gravity gives
 τ_l = m g d cos θ, the per-mode gains reproduce eq. 1, and the mesh options behave."""
 
@@ -13,11 +13,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin import inertia
-from twin.params import PlantParams
-from twin.plant import Plant
-from twin.runner import simulate
-from twin.wormgear import BACK, FWD, STUCK, EnergyCreatingMeshWarning
+from twin.core import inertia
+from twin.core.params import PlantParams
+from twin.core.plant import Plant
+from twin.core.runner import simulate
+from twin.core.wormgear import BACK, FWD, STUCK, EnergyCreatingMeshWarning
 
 try:                                   # tests/ as a package or as a plain directory
     from tests import oracle

@@ -20,10 +20,10 @@ import pytest
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from twin import recording  # noqa: E402
-from twin.io import write_run  # noqa: E402
-from twin.runner import simulate  # noqa: E402
-from twin.scenario import load_scenario  # noqa: E402
+from twin.outputs import recording  # noqa: E402
+from twin.outputs.files import write_run  # noqa: E402
+from twin.core.runner import simulate  # noqa: E402
+from twin.core.scenario import load_scenario  # noqa: E402
 
 try:                                   # tests/ as a package or as a plain directory
     from tests.conftest import I_B, I_WG
@@ -260,9 +260,9 @@ def _limited(code, limit_bytes, *args, timeout=120):
 
 
 WRITE = ("import sys\n"
-         "from twin.runner import simulate\n"
-         "from twin.scenario import load_scenario\n"
-         "from twin.recording import write_rrd\n"
+         "from twin.core.runner import simulate\n"
+         "from twin.core.scenario import load_scenario\n"
+         "from twin.outputs.recording import write_rrd\n"
          f"r = simulate(load_scenario({str(SINE_FSMC)!r}, {{'sim.duration': 3.0}}))\n"
          "try:\n"
          "    write_rrd(r, sys.argv[1])\n"
@@ -510,7 +510,7 @@ def test_open_loop_run_without_controller_signals_records(tmp_path):
 
 # ------------------------------------------------------------------ the 3D scene
 
-# the rigid groups, written out independently of twin.recording: entity -> its bodies, and
+# the rigid groups, written out independently of twin.outputs.recording: entity -> its bodies, and
 # for the motor shafts the body giving the frame and the ratio (the worm turns by i_wg·θ, the
 # motor by i_b·i_wg·θ)
 GROUPS = {

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from twin.errors import ScenarioError
-from twin.scenario import (THETA_RANGE, Scenario, apply_override, from_dict, load_scenario,
+from twin.core.scenario import (THETA_RANGE, Scenario, apply_override, from_dict, load_scenario,
                            parse_value, read_toml, to_toml)
 
 try:                                   # tests/ as a package or as a plain directory
@@ -104,7 +104,7 @@ def test_every_shipped_scenario_file_loads(path):
 
 @pytest.mark.parametrize("name", ["a b", "a\n", "run!", "a/b", "ä", ""])
 def test_name_pattern_rejects_partial_matches(name):
-    from twin.scenario import NAME_RE
+    from twin.core.scenario import NAME_RE
     # sweep.py uses NAME_RE.match, the loader fullmatch: both must reject these
     assert not NAME_RE.match(name) and not NAME_RE.fullmatch(name)
 

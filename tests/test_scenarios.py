@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twin import metrics
-from twin.io import timeseries_csv
-from twin.runner import simulate
-from twin.scenario import load_scenario
+from twin.core import metrics
+from twin.outputs.files import timeseries_csv
+from twin.core.runner import simulate
+from twin.core.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = sorted(p for p in (ROOT / "scenarios").rglob("*.toml") if "sweeps" not in p.parts)

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from twin import cli
-from twin.scenario import read_toml, to_toml
-from twin.sweep_dask import Progress
-from twin.sweep_file import load_sweep
+from twin.core.scenario import read_toml, to_toml
+from twin.studies.sweep_dask import Progress
+from twin.studies.sweep_file import load_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper"

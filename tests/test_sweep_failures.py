@@ -24,11 +24,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from twin import cli
-from twin import sweep_results
+from twin.studies import sweep_results
 from twin.errors import ScenarioError
-from twin.sweep_dask import execute, run_one
-from twin.sweep_file import Sweep, load_sweep
-from twin.sweep_results import cell
+from twin.studies.sweep_dask import execute, run_one
+from twin.studies.sweep_file import Sweep, load_sweep
+from twin.studies.sweep_results import cell
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_sweep import A_AXIS, base_file, rows, sweep, sweep_file  # noqa: E402
@@ -96,8 +96,8 @@ def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
 
 def test_a_full_disk_when_the_summary_is_written_is_exit_1_and_resume_writes_it(
         tmp_path, capsys, monkeypatch, whole):
-    from twin import io as twin_io
-    from twin import sweep_summary
+    from twin.outputs import files as twin_io
+    from twin.studies import sweep_summary
     f = small(tmp_path)
     out = tmp_path / "out"
     real = twin_io.write_atomic
@@ -432,7 +432,7 @@ def test_an_exception_while_preparing_a_run_is_that_runs_error_row(tmp_path, mon
 
 
 def test_run_one_never_raises_on_plant_values_that_break_the_model(tmp_path):
-    from twin.scenario import read_toml
+    from twin.core.scenario import read_toml
     raw = read_toml(base_file(tmp_path))
     raw.setdefault("plant", {})
     for mu in (10.740735804101815, 15.0, 1e300):       # a zero denominator, negative inertia

@@ -1,4 +1,4 @@
-"""The task's profiles, one class per kind (twin/references.py, twin/disturbances.py), against
+"""The task's profiles, one class per kind (twin/core/references.py, twin/core/disturbances.py), against
 their formulas in docs/formats.md written out again here; and the field metadata the scenario
 reader is driven by."""
 
@@ -10,13 +10,13 @@ import math
 import numpy as np
 import pytest
 
-from twin import scenario
-from twin.disturbances import (DISTURBANCES, NoDisturbance, RandomDisturbance, SineDisturbance,
+from twin.core import scenario
+from twin.core.disturbances import (DISTURBANCES, NoDisturbance, RandomDisturbance, SineDisturbance,
                                StepsDisturbance)
-from twin.params import PlantParams
-from twin.references import REFERENCES, HoldReference, SineReference, StepReference
-from twin.scenario import from_dict
-from twin.task import Task
+from twin.core.params import PlantParams
+from twin.core.references import REFERENCES, HoldReference, SineReference, StepReference
+from twin.core.scenario import from_dict
+from twin.core.task import Task
 
 T = np.arange(0, 2001) * 0.005          # 10 s at the default physics step
 

@@ -22,9 +22,9 @@ from controllers.base import Param, nonnegative, positive, search_range
 from controllers.fsmc import FSMC
 from controllers.pid import PID
 from twin import cli
-from twin.metrics import compute
-from twin.runner import simulate
-from twin.scenario import from_dict, read_toml, to_toml
+from twin.core.metrics import compute
+from twin.core.runner import simulate
+from twin.core.scenario import from_dict, read_toml, to_toml
 
 optuna = pytest.importorskip("optuna")
 
@@ -137,7 +137,7 @@ def test_a_sweep_that_varies_only_the_controller_is_refused(tmp_path, capsys):
 def test_without_optuna_twin_imports_and_tune_says_what_is_missing(tmp_path):
     sc = scenario_file(tmp_path)
     code = ("import sys; sys.modules['optuna'] = None\n"      # import optuna -> ImportError
-            "import twin, twin.cli, twin.tune, twin.runner\n"
+            "import twin, twin.cli, twin.studies.tune, twin.core.runner\n"
             f"sys.exit(twin.cli.main(['tune', {str(sc)!r}, '--params', 'kp', '--out', "
             f"{str(tmp_path / 'o')!r}]))\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
@@ -262,7 +262,7 @@ def test_resume_of_another_search_is_refused(searched, tmp_path, capsys):
 
 
 def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, capsys):
-    from twin import tune as tune_mod
+    from twin.studies import tune as tune_mod
     sc = scenario_file(tmp_path)
     su = tune_mod.setup(str(sc), "kp,kd", trials=8, seed=2)
     out = tmp_path / "i"
@@ -345,7 +345,7 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
 
 def test_outputs_that_cannot_be_written_exit_1_and_resume_writes_them(tmp_path, capsys,
                                                                       monkeypatch):
-    from twin import tune_report
+    from twin.studies import tune_report
     sc = scenario_file(tmp_path)
     out = tmp_path / "full"
     argv = ("--params", "kp", "--trials", "3", "--workers", "1")
@@ -381,7 +381,8 @@ def test_weighted_objective_is_the_documented_sum_and_its_minimum_is_best(tmp_pa
 
 
 def test_max_chattering_picks_the_lowest_error_within_it(searched, tmp_path, capsys):
-    from twin import tune as tune_mod, tune_report
+    from twin.studies import tune as tune_mod
+    from twin.studies import tune_report
     sc, (first, _) = searched
     rs = [r for r in rows(first / "trials.csv") if r["status"] == "ok"]
     limit = float(np.median([float(r["chattering"]) for r in rs]))

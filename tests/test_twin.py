@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import twin
-from twin.runner import simulate
-from twin.twin import Twin
+from twin.core.runner import simulate
+from twin.core.twin import Twin
 
 try:
     from tests import oracle

@@ -14,11 +14,11 @@ import time
 import numpy as np
 import pytest
 
-import twin.twin
-from twin.io import RunWriter, timeseries_csv
-from twin.runner import prepare, run
-from twin.scenario import to_toml
-from twin.twin import Twin
+import twin.core.twin
+from twin.outputs.files import RunWriter, timeseries_csv
+from twin.core.runner import prepare, run
+from twin.core.scenario import to_toml
+from twin.core.twin import Twin
 
 BASE = {"name": "live", "sim": {"duration": 1.0, "x0": [0.5, 0.0]},
         "reference": {"kind": "sine", "amplitude": 0.5, "omega": math.pi},
@@ -33,7 +33,7 @@ def unbounded(d=BASE):
 
 @pytest.fixture
 def small_window(monkeypatch):
-    monkeypatch.setattr(twin.twin, "WINDOW_PERIODS", WINDOW)
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
 
 
 def test_an_unbounded_twin_follows_the_bounded_trajectory_across_its_windows(small_window):
@@ -139,6 +139,6 @@ def test_a_live_twin_streams_its_rows_to_disk_and_stops_on_sigint(tmp_path):
 
 def test_a_run_that_nothing_can_stop_is_refused():
     from twin.errors import ScenarioError
-    from twin.runner import simulate
+    from twin.core.runner import simulate
     with pytest.raises(ScenarioError, match="inf runs until stopped"):
         simulate(unbounded())

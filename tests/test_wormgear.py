@@ -1,4 +1,4 @@
-"""The worm-gear mesh on its own (twin/wormgear.py, no MuJoCo): the derived numbers of
+"""The worm-gear mesh on its own (twin/core/wormgear.py, no MuJoCo): the derived numbers of
 docs/model.md, the erratum (the paper's literal case list would make the mesh a power
 source), the rest rule against the independent oracle, and the parameter checks."""
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from twin.wormgear import (BACK, FWD, MODE_NAMES, STUCK, EnergyCreatingMeshWarning, WormGear,
+from twin.core.wormgear import (BACK, FWD, MODE_NAMES, STUCK, EnergyCreatingMeshWarning, WormGear,
                            mesh_coefficients)
 
 try:                                   # tests/ as a package or as a plain directory

@@ -20,8 +20,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import controllers  # noqa: E402
-from twin.runner import prepare, simulate  # noqa: E402
-from twin.scenario import from_dict, read_toml  # noqa: E402
+from twin.core.runner import prepare, simulate  # noqa: E402
+from twin.core.scenario import from_dict, read_toml  # noqa: E402
 
 KINDS = [k for k in ("fsmc", "fsmc_worm_layer", "fsmc_robust", "tsmc_sat") if k in controllers.KINDS]
 
@@ -102,9 +102,9 @@ def whole_runs(reps: int, timer) -> None:
     """runner.run of each paper sine scenario against bare mj_step of the same compiled model
     (same integrator, step and step count), best of `reps`, with `timer`: the figure of
     `a-axis bench`'s "per controller" lines, on the chosen clock."""
-    from twin.bench import bare_stepping
-    from twin.runner import run
-    from twin.scenario import load_scenario
+    from twin.studies.bench import bare_stepping
+    from twin.core.runner import run
+    from twin.core.scenario import load_scenario
     for name in ("sine_tsmc_sat", "sine_fsmc", "sine_fsmc_worm_layer", "sine_fsmc_robust"):
         path = ROOT / "scenarios" / "paper" / f"{name}.toml"
         if not path.exists():

@@ -13,7 +13,7 @@ The structural readings of the law (`controllers.fsmc.Reading`) are not scenario
 this script is where they are combined. The runs are single-process (about 10 s for
 `readings`, 15 s for `starts`, a few minutes for `gap`). Numbers: max |e| = max |θ − x_d| on
 t >= 2 s, in rad; chattering = total variation of τ_m per second on that window, in Nm/s
-(twin/metrics.py); M = machine conditions (the scenario defaults), I = idealised (ideal
+(twin/core/metrics.py); M = machine conditions (the scenario defaults), I = idealised (ideal
 sensors, no torque limit, as `a-axis reproduce` builds them).
 """
 from __future__ import annotations
@@ -28,10 +28,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from controllers.fsmc import FSMC, LITERAL, VARIANTS, WORM_LAYER, Reading  # noqa: E402
-from twin.io import write_atomic  # noqa: E402
-from twin.metrics import compute  # noqa: E402
-from twin.runner import nominal_plant, prepare, simulate  # noqa: E402
-from twin.scenario import from_dict, read_toml  # noqa: E402
+from twin.outputs.files import write_atomic  # noqa: E402
+from twin.core.metrics import compute  # noqa: E402
+from twin.core.runner import nominal_plant, prepare, simulate  # noqa: E402
+from twin.core.scenario import from_dict, read_toml  # noqa: E402
 
 BASE = ROOT / "scenarios" / "paper" / "sine_tsmc_sat.toml"   # the paper's sine, x(0) = [0.5, 0]
 IDEAL = {"sensors": {"velocity": "ideal", "encoder_step_deg": 0.0}, "plant": {"torque_limit": 0.0}}

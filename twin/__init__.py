@@ -16,15 +16,15 @@ __all__ = ["simulate", "Twin", "Observation", "Result", "load_scenario", "Scenar
 
 def __getattr__(name):  # lazy: importing twin must not import mujoco
     if name == "simulate":
-        from twin.runner import simulate
+        from twin.core.runner import simulate
         return simulate
     if name in ("Twin", "Observation"):
-        from twin import twin as _twin
+        from twin.core import twin as _twin
         return getattr(_twin, name)
     if name == "Result":
-        from twin.result import Result
+        from twin.core.result import Result
         return Result
     if name in ("load_scenario", "Scenario"):
-        from twin import scenario
+        from twin.core import scenario
         return getattr(scenario, name)
     raise AttributeError(name)

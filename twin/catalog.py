@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 
 from twin.errors import ScenarioError
-from twin.io import write_atomic
+from twin.outputs.files import write_atomic
 from twin.resources import SCENARIO_GROUPS, scenario_files
 
 DESCRIPTION_WIDTH = 90    # characters of the description shown in the listing

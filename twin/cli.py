@@ -1,5 +1,5 @@
 """The ``a-axis`` command line (docs/formats.md): the parser, ``a-axis run``, and the other
-commands handed to their modules. The exit statuses are twin.outputs' (re-exported here)."""
+commands handed to their modules. The exit statuses are twin.outputs.report' (re-exported here)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import warnings
 from pathlib import Path
 
 from twin.errors import ScenarioError
-from twin.io import check_writable
-from twin.outputs import (EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED,  # noqa: F401
+from twin.outputs.files import check_writable
+from twin.outputs.report import (EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED,  # noqa: F401
                           EXIT_EXPECT, EXIT_INTERRUPTED, EXIT_OK, EXIT_WRITE, cannot_write,
                           fail, one_line, write_outputs)
 
@@ -24,8 +24,8 @@ def _warning_line(message, category, filename, lineno, line=None):
 
 def _user_controller(cls, spec: str, sc):
     """Build ``cls(nominal=..., dt=..., **[controller] parameters)``; ScenarioError if it fails."""
-    from twin.plant import MODEL_XML, Plant
-    from twin.runner import default_plant, nominal_plant
+    from twin.core.plant import MODEL_XML, Plant
+    from twin.core.runner import default_plant, nominal_plant
     src = sc.source
     try:
         plant = Plant(sc.plant) if sc.controller.nominal == "plant" else \
@@ -58,7 +58,7 @@ def load_user_controller(spec: str, source: str):
 
 
 def cmd_run(args) -> int:
-    from twin.runner import run
+    from twin.core.runner import run
 
     # Warnings raised while checking (e.g. an energy-creating mesh) are shown only once the
     # input is accepted: bad input gets its one error line and nothing else.
@@ -73,10 +73,10 @@ def cmd_run(args) -> int:
     if math.isinf(sc.sim.duration):       # a live twin: rows streamed to disk as it runs
         return _run_unbounded(sc, prep, out, sinks, args.realtime, progress)
     if sinks.live or args.realtime is not None:
-        from twin import live
+        from twin.faces import live
         return live.cli_run(sc, prep, out, rrd, writing_rrd, sinks, args.realtime, progress,
                             write_outputs)
-    from twin.live import stopping
+    from twin.faces.live import stopping
     with stopping() as stop:      # SIGINT/SIGTERM end the run after the current period
         result = run(prep, progress=progress, observer=stop)
     return write_outputs(sc, result, out, rrd, writing_rrd)
@@ -84,11 +84,11 @@ def cmd_run(args) -> int:
 
 def _run_unbounded(sc, prep, out, sinks, realtime, progress) -> int:
     """``sim.duration = inf`` (with --realtime): until Ctrl-C/SIGTERM; timeseries.csv grows a
-    window at a time (twin.io.RunWriter), memory holds one window."""
+    window at a time (twin.outputs.files.RunWriter), memory holds one window."""
     import functools
 
-    from twin import live
-    from twin.io import RunWriter
+    from twin.faces import live
+    from twin.outputs.files import RunWriter
     try:
         writer = RunWriter(out)
     except OSError as e:
@@ -123,8 +123,8 @@ def _tty_progress(name: str, duration: float):
 
 def _check_run(args):
     """Everything a run needs, checked before it starts; a ScenarioError is returned."""
-    from twin.runner import prepare
-    from twin.scenario import load_scenario
+    from twin.core.runner import prepare
+    from twin.core.scenario import load_scenario
 
     try:
         sets = list(args.set) + ([f"sim.duration={args.duration}"]
@@ -158,7 +158,7 @@ def _check_run(args):
             if rrd.exists() and not rrd.is_file():   # a device or a pipe: never replaced
                 raise ScenarioError("--rrd", f"{rrd} exists and is not a regular file", src)
             try:  # before the run: a missing recorder must not cost the run
-                from twin.recording import writing_rrd
+                from twin.outputs.recording import writing_rrd
             except ImportError as e:
                 raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
                                     src) from None
@@ -168,8 +168,8 @@ def _check_run(args):
 
 
 def _sinks(args, rrd, src):
-    """The live options of ``a-axis run``, checked (twin.live.Sinks); ScenarioError if bad."""
-    from twin.live import Sinks
+    """The live options of ``a-axis run``, checked (twin.faces.live.Sinks); ScenarioError if bad."""
+    from twin.faces.live import Sinks
     rt = args.realtime
     if rt is not None and not (math.isfinite(rt) and rt > 0):
         raise ScenarioError("--realtime", f"must be a positive factor (simulated s per wall "
@@ -182,7 +182,7 @@ def _sinks(args, rrd, src):
     if args.serve is not None:
         if not 0 < args.serve < 65536:
             raise ScenarioError("--serve", f"port must be 1-65535, got {args.serve}", src)
-        from twin.live import port_in_use
+        from twin.faces.live import port_in_use
         busy = port_in_use(args.serve)
         if busy:
             raise ScenarioError("--serve", f"cannot listen on port {args.serve} ({busy})", src)
@@ -190,27 +190,27 @@ def _sinks(args, rrd, src):
 
 
 def cmd_serve(args) -> int:
-    from twin.serve import main as serve_main
+    from twin.faces.serve import main as serve_main
     return serve_main(args)
 
 
 def cmd_fmu(args) -> int:
-    from twin.fmu import main as fmu_main
+    from twin.faces.fmu import main as fmu_main
     return fmu_main(args)
 
 
 def cmd_identify(args) -> int:
-    from twin.identify_report import main as identify_main
+    from twin.studies.identify_report import main as identify_main
     return identify_main(args)
 
 
 def cmd_excite(args) -> int:
-    from twin.excite import main as excite_main
+    from twin.studies.excite import main as excite_main
     return excite_main(args)
 
 
 def cmd_reproduce(args) -> int:
-    from twin.reproduce import main as reproduce_main
+    from twin.studies.reproduce import main as reproduce_main
     return reproduce_main(args)
 
 
@@ -223,17 +223,17 @@ def cmd_scenarios(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from twin.sweep import main as sweep_main
+    from twin.studies.sweep import main as sweep_main
     return sweep_main(args)
 
 
 def cmd_tune(args) -> int:
-    from twin.tune import main as tune_main
+    from twin.studies.tune import main as tune_main
     return tune_main(args)
 
 
 def cmd_bench(args) -> int:
-    from twin.bench import main as bench_main
+    from twin.studies.bench import main as bench_main
     return bench_main(args)
 
 

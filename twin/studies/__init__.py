@@ -1,0 +1,1 @@
+"""The studies built on many runs: sweeps, tuning, identification, excitation, reproduction, benchmark."""

@@ -1,0 +1,237 @@
+"""Running a sweep's scenarios on Dask: a local cluster or one at a scheduler, a bounded number
+of runs in flight, each run's metrics handed back as it finishes, and a cluster failure (not a
+run's) stopping the sweep as a whole."""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping
+
+from twin.errors import ScenarioError, TwinError
+
+IN_FLIGHT_PER_THREAD = 4   # runs queued per worker thread: keeps workers busy, memory bounded
+MIN_IN_FLIGHT = 16
+
+
+class ClusterFailure(TwinError, RuntimeError):
+    """The cluster, not a run, failed (scheduler lost, futures cancelled, a worker killed more
+    often than Dask retries): the runs it took are not results, a resume reruns them."""
+
+
+def run_one(raw: dict) -> dict:
+    """Validate, prepare, run and measure one scenario (on a worker); never raises: whatever
+    goes wrong with this run's values is this run's status and message."""
+    from twin.core import metrics
+    from twin.errors import SimulationDiverged
+    from twin.core.runner import prepare, run
+    from twin.core.scenario import from_dict
+    try:
+        result = run(prepare(from_dict(raw)))
+        met = metrics.compute(result)
+        if met.get("status") != "ok":
+            met["error"] = met.get("message") or result.message or "diverged"
+        return met
+    except ScenarioError as e:
+        return {"status": "error", "error": f"{e.where}: {e.why}"}
+    except SimulationDiverged as e:
+        return {"status": "diverged", "error": str(e) or "diverged"}
+    except Exception as e:  # a bug or a numerical failure in one run must not stop the sweep
+        return error_metrics(e)
+
+
+def error_metrics(e: BaseException) -> dict:
+    return {"status": "error", "error": f"{type(e).__name__}: {e}"}
+
+
+@contextlib.contextmanager
+def _quiet_distributed():
+    """distributed logs (to stderr) what the sweep itself reports in one line, e.g. a lost
+    scheduler, with tracebacks: silence it while the sweep's client lives."""
+    # its loggers carry their own levels (distributed.client, ...): switch logging off as a
+    # whole (the twin logs nothing itself) rather than one logger
+    old = logging.root.manager.disable
+    logging.disable(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logging.disable(old)
+
+
+def _check_address(scheduler: str, source) -> None:
+    """A scheduler address Dask can reach from other processes (tcp:// or tls://, host and
+    port), checked before any Client is made."""
+    from distributed.comm import parse_address, parse_host_port
+    try:
+        proto, loc = parse_address(scheduler, strict=True)
+        if proto not in ("tcp", "tls"):
+            raise ValueError(f"protocol {proto!r} (expected tcp:// or tls://)")
+        host, _ = parse_host_port(loc)
+        if not host:
+            raise ValueError("no host")
+    except (ValueError, TypeError) as e:
+        raise ScenarioError("--scheduler", f"not a Dask scheduler's address {scheduler!r} "
+                            f"(e.g. tcp://host:8786): {e}", source) from None
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None = None, workers: int | None = None,
+                source: str | None = None):
+    """A distributed.Client: on a LocalCluster of worker processes, or at ``scheduler``
+    (ScenarioError if that is not an address Dask can connect to)."""
+    from distributed import Client, LocalCluster
+    with _quiet_distributed():
+        if scheduler is not None:
+            _check_address(scheduler, source)
+            try:
+                client = Client(scheduler, timeout="10s")
+            except (OSError, TimeoutError, ValueError, TypeError) as e:
+                # the half-made Client is finalised now, here: collected later inside another
+                # thread's start, its close() waits on the loop this thread holds (a hang)
+                gc.collect()
+                raise ScenarioError("--scheduler", f"cannot connect to {scheduler!r} (a Dask "
+                                    f"scheduler's address, e.g. tcp://host:8786): {e}",
+                                    source) from None
+            try:
+                yield client
+            finally:
+                client.close()
+            return
+        n = workers or os.cpu_count() or 1
+        # Ctrl-C reaches the whole process group: the workers start with SIGINT ignored (an
+        # ignored signal stays ignored across exec, and Python then installs no
+        # KeyboardInterrupt handler), so only this process handles it, keeps the finished rows
+        # and closes the cluster.
+        old = _ignore_sigint()
+        try:
+            # no dashboard; the scheduler's HTTP server (always started) on a free loopback
+            # port, not 8787: another cluster there would cost a warning on stderr
+            cluster = LocalCluster(n_workers=n, processes=True, threads_per_worker=1,
+                                   dashboard_address=None, silence_logs=logging.CRITICAL,
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        finally:
+            _restore_sigint(old)
+        client = Client(cluster)
+        try:
+            yield client
+        finally:
+            client.close()
+            cluster.close()
+
+
+def _ignore_sigint():
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _restore_sigint(old) -> None:
+    import signal
+    if old is not None:
+        signal.signal(signal.SIGINT, old)
+
+
+def execute(client, tasks: Mapping[int, dict] | Iterable[tuple[int, dict]],
+            on_result: Callable[[int, dict], None], on_start: Callable[[], None] | None = None,
+            in_flight: int | None = None) -> None:
+    """Run ``tasks`` ((run, scenario dict) pairs, or a mapping run -> scenario dict) on
+    ``client``, calling ``on_result(run, metrics)`` in the order they finish. At most
+    ``in_flight`` runs are submitted at a time (default: a few per worker thread), and the
+    tasks are taken from the iterable only as they are submitted, so a lazy iterable is never
+    held whole. A run that cannot be had from the cluster raises ClusterFailure, after
+    cancelling the runs still in flight."""
+    from distributed import as_completed
+    pairs = iter(tasks.items() if isinstance(tasks, Mapping) else tasks)
+    if in_flight is None:
+        threads = sum(client.nthreads().values())
+        in_flight = max(IN_FLIGHT_PER_THREAD * threads, MIN_IN_FLIGHT)
+    token = os.urandom(4).hex()   # keys unique to this call: a rerun never reuses old results
+    running: dict = {}
+
+    def submit_next():
+        for r, raw in pairs:
+            fut = client.submit(run_one, raw, key=f"a-axis-run-{r}-{token}")
+            running[fut] = r
+            return fut
+        return None
+
+    if on_start is not None:
+        on_start()
+    done = as_completed()
+    try:
+        for _ in range(in_flight):
+            fut = submit_next()
+            if fut is None:
+                break
+            done.add(fut)
+        for fut in done:
+            r = running.pop(fut)
+            try:
+                met = fut.result()
+            except BaseException as e:   # cancelled, lost, killed worker: not this run's result
+                if isinstance(e, (KeyboardInterrupt, SystemExit)):
+                    raise
+                reason = getattr(e, "reason", None)   # distributed's FutureCancelledError
+                raise ClusterFailure(f"run {r} cancelled: {reason}" if reason else
+                                     f"run {r}: {type(e).__name__}: {e}") from None
+            fut.release()
+            on_result(r, met)
+            nxt = submit_next()
+            if nxt is not None:
+                done.add(nxt)
+    finally:
+        if running:
+            with contextlib.suppress(Exception):
+                client.cancel(list(running))
+
+
+class Progress:
+    """Runs done, failures, ETA on stderr: in place (\\r) on a TTY, a line every ~10 % else."""
+
+    def __init__(self, total: int, done: int = 0, stream=None):
+        self.total, self.done0, self.done, self.failed = total, done, done, 0
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.t0 = time.perf_counter()
+        self._next_decile = (10 * done // max(total, 1) + 1)
+        self._last = 0.0
+        self._closed = False
+
+    def start(self) -> None:
+        """The clock of the ETA starts when the runs are submitted (after the cluster is up)."""
+        self.t0 = time.perf_counter()
+
+    def text(self) -> str:
+        el = time.perf_counter() - self.t0
+        new = self.done - self.done0
+        left = self.total - self.done
+        eta = f"{left * el / new:.0f} s" if new else "?"
+        pct = 100.0 * self.done / max(self.total, 1)
+        return (f"sweep: {self.done}/{self.total} runs ({pct:.0f} %), {self.failed} failed, "
+                f"{el:.1f} s elapsed, ETA {eta}")
+
+    def update(self, failed: bool) -> None:
+        self.done += 1
+        self.failed += int(failed)
+        now = time.perf_counter()
+        if self.tty:
+            if now - self._last > 0.1 or self.done == self.total:
+                self._last = now
+                self.stream.write("\r" + self.text() + "\x1b[K")
+                self.stream.flush()
+        elif 10 * self.done >= self._next_decile * self.total:
+            self._next_decile = 10 * self.done // self.total + 1
+            self.stream.write(self.text() + "\n")
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty and self.done > self.done0 and not self._closed:
+            self.stream.write("\n")
+            self.stream.flush()
+        self._closed = True
