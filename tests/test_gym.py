@@ -23,18 +23,23 @@ from twin.core.scenario import load_scenario  # noqa: E402
 
 SHORT = {"name": "gym-check", "sim": {"duration": 0.5, "x0": [0.5, 0.0]},
          "reference": {"kind": "sine", "amplitude": 0.5, "omega": math.pi}}
-LIMIT = 50.0          # Nm, the motor's torque limit (MJCF ctrlrange)
+LIMIT = 50.0          # Nm, the motor's torque limit (MJCF ctrlrange): the torque of action 1
 ROBUSTNESS = str(scenario_dir("sweeps") / "robustness.toml")
-# check_env's advice for any action Box other than [-1, 1] (ours is the torque in Nm), its note
-# that make() wraps the env, and that without make() it cannot try the "ansi" render mode: the
-# only warnings allowed
-EXPECTED_WARNINGS = ("symmetric and normalized", "different from the unwrapped",
-                     "not having a spec")
+# check_env's note that make() wraps the env, and that without make() it cannot try the "ansi"
+# render mode: the only warnings allowed
+EXPECTED_WARNINGS = ("different from the unwrapped", "not having a spec")
+RANGE = (math.radians(-120.0), math.radians(30.0))     # rad, the MJCF joint range
 
 
 def pd(obs, kp=400.0, kd=40.0):
-    """A PD law on the observation (float32 action)."""
-    return np.array([kp * (obs[2] - obs[0]) + kd * (obs[3] - obs[1])], dtype=np.float32)
+    """A PD law on the observation (Nm), as a normalised float32 action."""
+    return np.array([(kp * (obs[2] - obs[0]) + kd * (obs[3] - obs[1])) / LIMIT],
+                    dtype=np.float32)
+
+
+def act(tau):
+    """The action of a torque in Nm (the default scale: 1 = 50 Nm)."""
+    return np.array([tau / LIMIT], dtype=np.float32)
 
 
 def x_d(t):
@@ -57,8 +62,8 @@ def run_episode(env, policy, **reset_kw):
 class Replay:
     """An open-loop controller object replaying a recorded action sequence (for simulate)."""
 
-    def __init__(self, actions):
-        self.actions = [float(a[0]) for a in actions]
+    def __init__(self, actions, scale=LIMIT):
+        self.actions = [float(a[0]) * scale for a in actions]
         self.k = 0
 
     def reset(self):
@@ -93,7 +98,7 @@ def test_check_env_passes_on_the_env_and_through_make():
                                        plant_sampler=ROBUSTNESS).unwrapped))
 
 
-TORQUES = st.lists(st.floats(-LIMIT, LIMIT, width=32), min_size=1, max_size=40)
+TORQUES = st.lists(st.floats(-1.0, 1.0, width=32), min_size=1, max_size=40)
 
 
 @settings(max_examples=30, deadline=None)
@@ -104,8 +109,12 @@ def test_any_torque_sequence_within_the_box_keeps_the_observation_in_its_space(t
     assert obs in env.observation_space
     for tau in taus:
         obs, r, term, trunc, info = env.step(np.array([tau], dtype=np.float32))
-        assert obs in env.observation_space and r <= 0.0 and not term
+        assert obs in env.observation_space and r <= 0.0
         assert info["mode"] in ("stuck", "fwd", "back") and abs(info["tau_m"]) <= LIMIT
+        assert info["tau_m"] == np.float32(tau).item() * LIMIT
+        if term:     # only by leaving the range
+            assert info["status"] == "left_range" and not RANGE[0] < info["theta"] < RANGE[1]
+            break
 
 
 def test_the_default_is_the_papers_sine_with_a_torque_box_of_the_motor_limit():
@@ -115,7 +124,8 @@ def test_the_default_is_the_papers_sine_with_a_torque_box_of_the_motor_limit():
     assert (sc.sim.duration, sc.sim.dt_control, sc.sim.x0) == (10.0, 0.01, (0.5, 0.0))
     a = env.action_space
     assert a.shape == (1,) and a.dtype == np.float32
-    assert a.low[0] == -LIMIT and a.high[0] == LIMIT
+    assert a.low[0] == -1.0 and a.high[0] == 1.0 and env.unwrapped.torque_scale == LIMIT
+    assert env.spec.max_episode_steps == 1000
     obs, info = env.reset(seed=0)
     q = math.radians(1e-4)                                   # the encoder step
     expect = [round(0.5 / q) * q, 0.0, 0.0, 0.5 * math.pi, 0.0]
@@ -125,8 +135,13 @@ def test_the_default_is_the_papers_sine_with_a_torque_box_of_the_motor_limit():
 
 def test_an_unlimited_plant_gets_the_documented_action_bound():
     env = tg.AAxisEnv({**SHORT, "plant": {"torque_limit": 0.0}})
-    assert env.action_space.high[0] == tg.UNLIMITED_TORQUE_BOUND == 500.0
-    assert tg.AAxisEnv(SHORT, torque_bound=20.0).action_space.high[0] == 20.0
+    assert env.torque_scale == tg.UNLIMITED_TORQUE_BOUND == 500.0
+    assert env.action_space.high[0] == 1.0
+    scaled = tg.AAxisEnv(SHORT, torque_bound=20.0)
+    assert scaled.torque_scale == 20.0
+    scaled.reset()
+    assert scaled.step(np.array([0.75], dtype=np.float32))[4]["tau_m"] == 15.0
+    assert scaled.step(np.array([-3.0], dtype=np.float32))[4]["tau_m"] == -LIMIT  # saturated
 
 
 def test_the_observation_is_a_fresh_float32_array_of_the_encoder_and_the_reference():
@@ -136,7 +151,7 @@ def test_the_observation_is_a_fresh_float32_array_of_the_encoder_and_the_referen
     prev_enc = float(obs[0])
     seen = [obs]
     for k in range(1, 20):
-        obs, _, _, _, info = env.step(np.array([30.0 * math.cos(k)], dtype=np.float32))
+        obs, _, _, _, info = env.step(np.array([0.6 * math.cos(k)], dtype=np.float32))
         t = info["t"]
         assert obs.dtype == np.float32 and obs.shape == (5,) and obs in env.observation_space
         enc = math.floor(info["theta"] / q + 0.5) * q
@@ -157,7 +172,9 @@ def test_the_observation_is_a_fresh_float32_array_of_the_encoder_and_the_referen
                                                             "x0": [0.5, 0.0]}}, 25)])
 def test_an_episode_is_duration_over_dt_control_steps_truncated_at_the_end(scenario, n):
     env = gym.make("AAxis-v0", **({} if scenario is None else {"scenario": scenario}))
-    ep = run_episode(env, pd, seed=1)
+    # no torque: the self-locking gear holds the axis at x0 = 0.5 rad, inside the range
+    ep = run_episode(env, lambda obs: np.zeros(1, dtype=np.float32), seed=1)
+    assert all(i["theta"] == 0.5 for i in ep["info"])
     assert len(ep["reward"]) == n
     assert ep["end"][-1] == (False, True)
     assert all(e == (False, False) for e in ep["end"][:-1])
@@ -171,28 +188,35 @@ def test_a_nan_action_terminates_the_episode_as_diverged():
     obs, r, term, trunc, info = env.step(np.array([np.nan], dtype=np.float32))
     assert (term, trunc) == (True, False)
     assert info["status"] == "diverged" and "nan" in info["message"]
-    assert math.isfinite(r) and np.all(np.isfinite(obs))
+    assert r == pytest.approx(-env.error_bound * 49, rel=1e-12) and np.all(np.isfinite(obs))
 
 
-def test_a_state_leaving_the_bounds_terminates_the_episode():
-    # no torque limit: 500 Nm at the motor spins the axis past |θ| = 1e3 rad within 5 s
-    env = tg.AAxisEnv({**SHORT, "sim": {"duration": 5.0, "x0": [0.5, 0.0]},
-                       "plant": {"torque_limit": 0.0}})
-    ep = run_episode(env, lambda obs: np.array([500.0], dtype=np.float32))
-    assert ep["end"][-1] == (True, False) and ep["info"][-1]["status"] == "diverged"
+@pytest.mark.parametrize("push, end", [(1.0, 1), (-1.0, 0)])
+def test_leaving_the_joint_range_terminates_the_episode_at_the_bounds_cost(push, end):
+    env = tg.AAxisEnv({**SHORT, "sim": {"duration": 5.0, "x0": [0.5, 0.0]}})
+    assert env.range == pytest.approx(RANGE, abs=1e-15)
+    # the largest |θ − x_d| inside the range: the sine's extremes against the far end
+    assert env.error_bound == pytest.approx(0.5 - RANGE[0], abs=1e-12)
+    ep = run_episode(env, lambda obs: np.array([push], dtype=np.float32))
+    k = len(ep["reward"])
     last = ep["info"][-1]
-    assert abs(last["theta"]) >= 1e3 or abs(last["theta_dot"]) >= 1e3
-    assert all(abs(i["theta"]) < 1e3 and abs(i["theta_dot"]) < 1e3 for i in ep["info"][:-1])
-    assert len(ep["reward"]) < 500 and all(math.isfinite(r) for r in ep["reward"])
+    assert ep["end"][-1] == (True, False) and last["status"] == "left_range"
+    assert not RANGE[0] < last["theta"] < RANGE[1] and "left the range" in last["message"]
+    assert all(RANGE[0] < i["theta"] < RANGE[1] for i in ep["info"][:-1])
+    # the bound for the last period and each of the 500 - k it did not run
+    assert ep["reward"][-1] == pytest.approx(-env.error_bound * (500 - k + 1), rel=1e-12)
+    for r, info in zip(ep["reward"][:-1], ep["info"][1:-1]):
+        assert r == pytest.approx(-abs(info["theta"] - x_d(info["t"])), abs=1e-12)
+    # staying the whole episode at the bound costs as much: leaving never pays
+    assert sum(ep["reward"]) <= -env.error_bound * (500 - k + 1)
+    assert k < 500
 
 
-def test_a_mujoco_warning_terminates_the_episode():
-    # no torque limit: MuJoCo discards a control beyond 1e10 (and warns)
-    env = tg.AAxisEnv({**SHORT, "plant": {"torque_limit": 0.0}})
-    env.reset()
-    obs, r, term, trunc, info = env.step(np.array([1e30], dtype=np.float32))
-    assert (term, trunc) == (True, False) and info["status"] == "diverged"
-    assert "MuJoCo warned" in info["message"] and math.isfinite(r)
+def test_an_end_stop_at_the_range_also_ends_the_episode():
+    env = tg.AAxisEnv({**SHORT, "plant": {"joint_limit": True}})
+    ep = run_episode(env, lambda obs: np.array([1.0], dtype=np.float32))
+    assert ep["end"][-1] == (True, False) and ep["info"][-1]["status"] == "left_range"
+    assert ep["info"][-1]["theta"] == pytest.approx(RANGE[1], abs=1e-12)   # on the stop
 
 
 # -- the reward -----------------------------------------------------------------------------------
@@ -203,11 +227,11 @@ def test_the_reward_is_minus_the_true_tracking_error():
 
 
 def test_the_chattering_weight_subtracts_the_applied_torque_change():
-    actions = [np.array([v], dtype=np.float32) for v in (10.0, -20.0, 80.0, 60.0, -5.0, -5.0)]
+    actions = [act(v) for v in (10.0, -20.0, 80.0, 60.0, -5.0, -5.0)]
     plain, weighted = tg.AAxisEnv(SHORT), tg.AAxisEnv(SHORT, chattering_weight=0.1)
     plain.reset()
     weighted.reset()
-    applied = [min(max(float(a[0]), -LIMIT), LIMIT) for a in actions]   # 80, 60 -> 50 Nm
+    applied = [min(max(float(a[0]) * LIMIT, -LIMIT), LIMIT) for a in actions]   # 80, 60 -> 50
     for k, a in enumerate(actions):
         r0 = plain.step(a)[1]
         r1, info = weighted.step(a)[1::3]
@@ -256,7 +280,7 @@ def test_plant_options_change_the_true_plant_only_and_equal_simulate_with_those_
         (sc0.sim, sc0.reference, sc0.sensors, sc0.disturbance)
     assert env.observation_space == space
     assert ep["info"][0]["plant"] == over
-    # the same actions through simulate() of the scenario file with those [plant] overrides
+    # the same actions (in Nm) through simulate() of the scenario file with those overrides
     r = simulate({**SHORT, "plant": over}, controller=Replay(ep["action"]))
     nsub = tw.n_sub
     assert np.array_equal([i["theta"] for i in ep["info"]], r.theta[::nsub])
@@ -307,7 +331,7 @@ def test_a_sampler_from_a_dict_draws_as_the_file():
         assert s.draw(i)["plant"] == {k: f.draw(i)["plant"][k] for k in ("mu", "J_s")}
     with pytest.raises(ValueError, match=r'vary\."plant\.muu"'):
         tg.plant_sampler({"vary": {"plant.muu": {"dist": "uniform", "low": 0, "high": 1}}})
-    with pytest.raises(ValueError, match="low <= high"):
+    with pytest.raises(ValueError, match="low > high"):
         tg.plant_sampler({"vary": {"plant.mu": {"dist": "uniform", "low": 1, "high": 0}}})
     with pytest.raises(ValueError, match="no random plant"):
         tg.plant_sampler({"vary": {"sim.duration": [1.0]}})
@@ -327,14 +351,14 @@ def test_an_env_with_a_sampler_draws_its_plant_from_the_seeded_np_random():
 # -- vector envs and the package ------------------------------------------------------------------
 @pytest.mark.parametrize("mode, kw", [("sync", {}), ("async", {"context": "spawn"})])
 def test_make_vec_runs_the_envs_side_by_side(mode, kw):
-    single = run_episode(tg.AAxisEnv(SHORT), lambda o: np.array([5.0], dtype=np.float32))
+    single = run_episode(tg.AAxisEnv(SHORT), lambda o: np.array([-0.4], dtype=np.float32))
     v = gym.make_vec("AAxis-v0", num_envs=2, vectorization_mode=mode, vector_kwargs=kw,
                      scenario=SHORT)
     try:
         obs, _ = v.reset(seed=[1, 2])
         assert obs.shape == (2, 5) and obs.dtype == np.float32
         for k in range(50):
-            obs, r, term, trunc, info = v.step(np.full((2, 1), 5.0, dtype=np.float32))
+            obs, r, term, trunc, info = v.step(np.full((2, 1), -0.4, dtype=np.float32))
             assert np.array_equal(obs[0], single["obs"][k + 1]) and np.array_equal(obs[1], obs[0])
             assert r.tolist() == [single["reward"][k]] * 2
         assert trunc.tolist() == [True, True] and term.tolist() == [False, False]
@@ -351,3 +375,53 @@ def test_import_twin_does_not_import_gymnasium():
 def test_default_scenario_names_the_papers_sine_file():
     p = tg.default_scenario()
     assert p.is_file() and load_scenario(p).name == "sine_tsmc_sat"
+
+
+# -- actions the environment refuses ----------------------------------------------------------------
+@pytest.mark.parametrize("action, what", [
+    (np.zeros((1, 1), dtype=np.float32), r"shape \(1,\).*got shape \(1, 1\)"),
+    (np.zeros(2, dtype=np.float32), r"got shape \(2,\)"),
+    (True, "dtype bool"), (np.array([True]), "dtype bool"),
+    (0.5 + 1j, "dtype complex"), (np.array([0.5 + 0j]), "dtype complex"),
+    ("0.5", "dtype <U3"), ([[0.5]], r"got shape \(1, 1\)")])
+def test_an_action_of_another_shape_or_a_non_real_dtype_is_a_value_error(action, what):
+    env = tg.AAxisEnv(SHORT)
+    env.reset()
+    with pytest.raises(ValueError, match=what):
+        env.step(action)
+    assert env.twin.time == 0.0                     # nothing was stepped
+    # what is accepted: the Box's own, a plain number, an integer array, a list
+    for a in (np.array([0.5], dtype=np.float32), 0.5, np.array([0]), [0.25],
+              np.float64(0.5)):
+        assert env.step(a)[4]["tau_m"] == float(np.asarray(a).reshape(-1)[0]) * LIMIT
+
+
+# -- errors across processes ----------------------------------------------------------------------
+def test_a_scenario_error_pickles_whole():
+    import pickle
+    from twin.errors import PlantError, ScenarioError
+    e = ScenarioError("plant.mu", "must be >= 0, got -1", "sweep.toml")
+    back = pickle.loads(pickle.dumps(e))
+    assert type(back) is ScenarioError and str(back) == str(e) == "sweep.toml: plant.mu: must be >= 0, got -1"
+    assert (back.where, back.why, back.file) == ("plant.mu", "must be >= 0, got -1", "sweep.toml")
+    # re-raised from an instance, as gymnasium's AsyncVectorEnv does: type(e)(e)
+    again = ScenarioError(back)
+    assert (again.where, again.why, again.file, str(again)) == (e.where, e.why, e.file, str(e))
+    p = pickle.loads(pickle.dumps(PlantError("plant.mu, plant.J_m", "not usable")))
+    assert (p.key, p.why, str(p)) == ("plant.mu, plant.J_m", "not usable", "not usable")
+
+
+BAD_SAMPLER = {"seed": 0, "vary": {"plant.mu": {"dist": "uniform", "low": -2.0, "high": -1.0}}}
+
+
+@pytest.mark.parametrize("mode, kw", [("sync", {}), ("async", {}), ("async", {"context": "spawn"})])
+def test_a_samplers_bad_value_in_a_vector_env_surfaces_its_message(mode, kw):
+    from twin.errors import ScenarioError
+    v = gym.make_vec("AAxis-v0", num_envs=2, vectorization_mode=mode, vector_kwargs=kw,
+                     scenario=SHORT, plant_sampler=BAD_SAMPLER)
+    try:
+        with pytest.raises(ScenarioError, match=r"reset\(options\): plant\.mu: must be >= 0") as e:
+            v.reset(seed=1)
+        assert e.value.where == "plant.mu" and e.value.file == "reset(options)"
+    finally:
+        v.close()

@@ -15,11 +15,17 @@ class TwinError(Exception):
 class ScenarioError(TwinError, ValueError):
     """Bad input in a scenario or sweep file (exit status 2)."""
 
-    def __init__(self, where: str, why: str, file: str | None = None):
+    def __init__(self, where, why: str | None = None, file: str | None = None):
+        if why is None and isinstance(where, ScenarioError):
+            # re-raised from an instance (gymnasium's AsyncVectorEnv raises ``type(e)(e)``)
+            where, why, file = where.where, where.why, where.file
         self.file = file
         self.where = where
         self.why = why
         super().__init__(self.line())
+
+    def __reduce__(self):      # pickles whole (a worker process's error reaches its parent)
+        return type(self), (self.where, self.why, self.file)
 
     def line(self) -> str:
         return f"{self.file or '<input>'}: {self.where}: {self.why}"
@@ -42,6 +48,9 @@ class PlantError(TwinError, ValueError):
         self.key = key
         self.why = why
         super().__init__(why)
+
+    def __reduce__(self):
+        return type(self), (self.key, self.why)
 
 
 class SimulationDiverged(TwinError, ArithmeticError):

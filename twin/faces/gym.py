@@ -4,17 +4,21 @@ A thin layer on :class:`twin.core.twin.Twin`: an action is the motor torque held
 period (``Twin.step``), the observation is what the drive's controller sees at the next
 control instant. Details, bounds and domain randomisation: ``docs/gym.md``.
 
-- Action: ``Box([-L], [L], float32)``, the motor torque in Nm; L is the scenario plant's torque
-  limit (±50 Nm by default), or ``torque_bound`` (default 500 Nm when the plant has none). The
-  twin saturates at the plant's limit, whatever the Box says.
+- Action: ``Box([-1], [1], float32)``, the motor torque as a fraction of L (Nm): the scenario
+  plant's torque limit (50 Nm by default), or ``torque_bound`` (default 500 Nm when the plant
+  has none). The twin saturates at the plant's limit. Any other shape than (1,) (or a plain
+  number), or a bool, complex or non-numeric action, is a ValueError.
 - Observation: float32 ``[θ_enc rad, θ̇_est rad/s, x_d rad, ẋ_d rad/s, ẍ_d rad/s²]`` (the
   encoder angle, the velocity estimate and the reference), a new array every call.
 - Reward: ``−|θ − x_d|`` (rad; θ the true angle at the new control instant), minus
   ``chattering_weight · |τ_k − τ_{k−1}|`` (per Nm of change of the applied torque between two
-  consecutive control periods; none on the first).
-- ``truncated`` at the scenario's duration (``duration / dt_control`` steps), ``terminated``
-  when the run diverges (a non-finite torque, |θ| ≥ THETA_MAX, |θ̇| ≥ OMEGA_MAX, or a MuJoCo
-  warning: ``Twin.status``).
+  consecutive control periods; none on the first). On the step that ends an episode early,
+  ``−error_bound`` (rad: the largest error possible inside the range) for this period and
+  every one left: leaving never pays.
+- ``truncated`` at the scenario's duration (``duration / dt_control`` steps; the registration's
+  TimeLimit is 1000 steps), ``terminated`` when θ leaves the open joint range (the MJCF's,
+  [−120°, +30°]) or the run diverges (a non-finite torque, |θ| ≥ THETA_MAX, |θ̇| ≥ OMEGA_MAX,
+  or a MuJoCo warning: ``Twin.status``).
 - ``reset(seed, options={"plant": {...}})`` rebuilds the *true* plant with those ``[plant]``
   overrides (the scenario's reference, sim and sensors are kept); :func:`plant_sampler` draws
   such options from a sweep file's random ``[vary]`` keys.
@@ -39,15 +43,18 @@ import numpy as np
 
 from twin.errors import ScenarioError
 from twin.core.params import PlantParams
-from twin.core.scenario import as_scenario, from_dict
+from twin.core.sampler import parse_dist, parse_seed
+from twin.core.scenario import as_scenario, from_dict, read_toml
 from twin.core.twin import OMEGA_MAX, THETA_MAX, Twin
 from twin.core.wormgear import MODE_NAMES
 
 ENV_ID = "AAxis-v0"
-UNLIMITED_TORQUE_BOUND = 500.0   # Nm: the action Box when the plant has no torque limit
+MAX_EPISODE_STEPS = 1000         # the registration's TimeLimit: the default scenario's 10 s / 0.01 s
+UNLIMITED_TORQUE_BOUND = 500.0   # Nm: the torque of action ±1 when the plant has no torque limit
 REF_BOUND_MIN = 1.0              # rad, rad/s, rad/s²: the least observation bound of x_d, ẋ_d, ẍ_d
 PLANT_CACHE = 8                  # compiled plants (twins) kept per env, by their parameters
 OPTION_KEYS = ("plant",)
+LEFT_RANGE = "left_range"        # info["status"] when the axis left its range
 
 
 def default_scenario():
@@ -58,12 +65,6 @@ def default_scenario():
     return scenario_dir("paper") / "sine_tsmc_sat.toml"
 
 
-def _sweep_api():
-    """The sweep file module's public draw API (the one place twin.faces.gym imports it)."""
-    from twin.studies.sweep_file import DISTS, Dist, load_sweep
-    return load_sweep, Dist, DISTS
-
-
 class AAxisEnv(gym.Env):
     """The A-axis twin of ``scenario`` (a Scenario, dict or path; default the paper's sine).
 
@@ -71,8 +72,9 @@ class AAxisEnv(gym.Env):
     periods),
     ``plant_sampler`` (a sweep file or dict for :func:`plant_sampler`, or a callable
     ``rng -> {"plant": {...}}``: every reset without ``options["plant"]`` draws the true plant
-    from it with the env's seeded ``np_random``), ``torque_bound`` (Nm, the action Box; default
-    the plant's torque limit), ``render_mode`` None or "ansi" (one line of text per call).
+    from it with the env's seeded ``np_random``), ``torque_bound`` (Nm, the torque of action
+    ±1; default the plant's torque limit), ``render_mode`` None or "ansi" (one line of text per
+    call).
     """
 
     metadata = {"render_modes": ["ansi"]}
@@ -101,15 +103,26 @@ class AAxisEnv(gym.Env):
         lim = self._base.torque_limit
         if torque_bound is None:
             torque_bound = lim if math.isfinite(lim) else UNLIMITED_TORQUE_BOUND
-        if not (isinstance(torque_bound, (int, float)) and 0.0 < torque_bound < math.inf):
+        if not (isinstance(torque_bound, (int, float)) and not isinstance(torque_bound, bool)
+                and 0.0 < torque_bound < math.inf):
             raise ValueError(f"torque_bound must be a finite number > 0 (Nm), got {torque_bound!r}")
-        b = np.float32(torque_bound)
-        self.action_space = spaces.Box(-b, b, shape=(1,), dtype=np.float32)
+        self.torque_scale = float(torque_bound)      # Nm per unit of action
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         hi = self._obs_bound()
         self.observation_space = spaces.Box(-hi, hi, dtype=np.float32)
+        self.range = self._base.plant.joint_range    # rad: the A-axis range (the MJCF joint's)
+        self.error_bound = self._error_bound()
         self._obs = None
         self._tau_prev = None
         self._tau = 0.0
+
+    def _error_bound(self) -> float:
+        """The largest |θ − x_d| (rad) the axis can have inside its range over the episode:
+        the reward of each period an episode ends early (left the range or diverged)."""
+        tw = self._base
+        xd = tw.task.setpoint(np.arange(tw.n_control + 1) * tw.dt_control)[0]
+        lo, hi = self.range
+        return float(max(np.max(hi - xd), np.max(xd - lo)))
 
     def _obs_bound(self) -> np.ndarray:
         """|θ_enc| < THETA_MAX (+ one encoder step) until the run diverges; the velocity estimate
@@ -136,35 +149,51 @@ class AAxisEnv(gym.Env):
         self.twin = self._twin_for(overrides or {})
         obs = self.twin.reset()
         self._obs, self._tau_prev, self._tau = obs, None, 0.0
+        self._periods_left = self.twin.n_control
         info = self._info(obs)
         info["plant"] = dict(overrides or {})
         return np.array(obs.measurement, dtype=np.float32), info
 
     def step(self, action):
-        try:
-            (tau,) = action           # the Box's shape (1,) (unpacking: a quarter of asarray)
-        except TypeError:
-            tau = action              # a plain number
-        except ValueError:
-            raise ValueError(f"the action is one motor torque (Nm), got shape "
-                             f"{np.shape(action)}") from None
-        tau = float(tau)
+        tau = self._action(action) * self.torque_scale
         tw = self.twin
         obs = tw.step(tau)
         self._obs = obs
         m = obs.measurement
-        reward = -abs(obs.theta - m.x_d)
-        if reward != reward:          # a NaN state (diverged): the divergence bound instead
-            reward = -THETA_MAX
         lim = tw.torque_limit
         tau = lim if tau > lim else (-lim if tau < -lim else tau)    # as applied
+        lo, hi = self.range
+        left = tw.status == "ok" and not lo < obs.theta < hi
+        terminated = left or tw.status == "diverged"
+        if terminated:     # the error bound for this period and every one the episode loses
+            reward = -self.error_bound * self._periods_left
+        else:
+            reward = -abs(obs.theta - m.x_d)
+        self._periods_left -= 1
         if self.chattering_weight and self._tau_prev is not None and tau == tau:
             reward -= self.chattering_weight * abs(tau - self._tau_prev)
         self._tau_prev = self._tau = tau
-        terminated = tw.status == "diverged"
         truncated = tw.done and not terminated
-        return (np.array(m, dtype=np.float32), float(reward), terminated, truncated,
-                self._info(obs))
+        info = self._info(obs)
+        if left:
+            info["status"] = LEFT_RANGE
+            info["message"] = (f"θ = {obs.theta:.6g} rad left the range [{lo:.6g}, {hi:.6g}] "
+                               f"rad at t = {obs.t:.4f} s")
+        return np.array(m, dtype=np.float32), float(reward), terminated, truncated, info
+
+    @staticmethod
+    def _action(action) -> float:
+        """The normalised torque of an action: shape (1,) (or a plain number), real."""
+        if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f":
+            return action.item(0)         # the Box's own (the fast path)
+        a = np.asarray(action)
+        if a.dtype.kind not in "fiu":
+            raise ValueError(f"the action is a real number (the normalised motor torque in "
+                             f"[-1, 1]), got one of dtype {a.dtype}")
+        if a.shape not in ((), (1,)):
+            raise ValueError(f"the action has shape (1,) (one normalised motor torque), got "
+                             f"shape {a.shape}")
+        return float(a.reshape(-1)[0])
 
     def render(self):
         if self.render_mode != "ansi" or self._obs is None:
@@ -248,21 +277,17 @@ class PlantSampler:
 
 def plant_sampler(sweep) -> PlantSampler:
     """A :class:`PlantSampler` from a sweep file (path) or the dict of one's content
-    (``{"seed": 1, "vary": {"plant.mu": {"dist": "uniform", "low": 0.1, "high": 0.2}}}``; a
-    dict needs no ``base``). Only the random ``plant.*`` keys are drawn.
+    (``{"seed": 1, "vary": {"plant.mu": {"dist": "uniform", "low": 0.1, "high": 0.2}}}``).
+    Only its ``seed`` and its random ``plant.*`` keys are read (and checked, as ``a-axis
+    sweep`` checks them); the rest (its base, grid keys, other sections) is not used.
     """
-    load_sweep, Dist, DISTS = _sweep_api()
     if isinstance(sweep, (str, Path)):
-        sw = load_sweep(sweep)
-        plant = {k[len("plant."):]: d for k, d in sw.random.items() if k.startswith("plant.")}
-        ignored = [k for k in sw.keys if not (k.startswith("plant.") and k in sw.random)]
-        return PlantSampler(plant, sw.seed, str(sweep), ignored)
-    if not isinstance(sweep, dict):
+        src, sweep = str(sweep), read_toml(sweep)
+    elif isinstance(sweep, dict):
+        src = "<dict>"
+    else:
         raise TypeError(f"expected a sweep file or dict, not {type(sweep).__name__}")
-    src = "<dict>"
-    seed = sweep.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ScenarioError("seed", f"expected an integer >= 0, got {seed!r}", src)
+    seed = parse_seed(sweep, src)
     vary = sweep.get("vary", {})
     if not isinstance(vary, dict):
         raise ScenarioError("vary", "expected a table of \"section.key\" = {dist = ...}", src)
@@ -276,20 +301,7 @@ def plant_sampler(sweep) -> PlantSampler:
         name = key[len("plant."):]
         if name not in known:
             raise ScenarioError(w, f"unknown plant key {name!r}", src)
-        kind = spec.get("dist")
-        if kind not in DISTS:
-            raise ScenarioError(f"{w}.dist", f"unknown distribution {kind!r} "
-                                f"(known: {', '.join(DISTS)})", src)
-        if set(spec) != {"dist", *DISTS[kind]}:
-            raise ScenarioError(w, f"dist = {kind!r} takes exactly {', '.join(DISTS[kind])}", src)
-        a, b = (spec[k] for k in DISTS[kind])
-        for k, v in zip(DISTS[kind], (a, b)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ScenarioError(f"{w}.{k}", f"expected a finite number, got {v!r}", src)
-        if (kind == "uniform" and a > b) or (kind == "normal" and b < 0):
-            raise ScenarioError(w, "needs low <= high" if kind == "uniform" else "needs std >= 0",
-                                src)
-        dists[name] = Dist(kind, float(a), float(b))
+        dists[name] = parse_dist(spec, w, src)
     return PlantSampler(dists, seed, src, ignored)
 
 
@@ -306,4 +318,5 @@ def _as_sampler(spec):
 
 
 if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="twin.faces.gym:AAxisEnv")
+    gym.register(id=ENV_ID, entry_point="twin.faces.gym:AAxisEnv",
+                 max_episode_steps=MAX_EPISODE_STEPS)

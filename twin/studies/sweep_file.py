@@ -22,33 +22,16 @@ import copy
 import hashlib
 import json
 import math
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from twin.errors import ScenarioError
+from twin.core.sampler import parse_dist, parse_seed
 from twin.core.scenario import NAME_RE, SECTIONS, apply_override, from_dict, read_toml
 
 SWEEP_KEYS = ("name", "description", "base", "runs", "seed", "vary", "controller_params")
-DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std")}
 TABLE_SECTIONS = tuple(s for s in SECTIONS if s not in ("name", "description"))
 FORMAT = 1   # of sweep.json; part of the hash
-
-
-@dataclass(frozen=True)
-class Dist:
-    """A random [vary] key: uniform(low, high) or normal(mean, std)."""
-    kind: str
-    a: float
-    b: float
-
-    def draw(self, seed: int, i: int, key: str) -> float:
-        rng = np.random.default_rng([seed, i, zlib.crc32(key.encode("utf-8"))])
-        if self.kind == "uniform":
-            return float(rng.uniform(self.a, self.b))
-        return float(rng.normal(self.a, self.b))
 
 
 @dataclass(frozen=True)
@@ -131,6 +114,21 @@ def load_sweep(path: str | Path) -> Sweep:
     def bad(where, why):
         return ScenarioError(where, why, src)
 
+    name, desc, runs = _header(raw, bad)
+    seed = parse_seed(raw, src)
+    base_path, base_raw, base = _base(raw, src, bad)
+    grid, random = _vary(raw.get("vary", {}), src, bad)
+    cp = _controller_params(raw.get("controller_params", {}), grid, base, bad)
+    resolved = {"format": FORMAT, "sweep": raw, "base": base_raw}
+    digest = hashlib.sha256(json.dumps(resolved, sort_keys=True, default=str).encode()).hexdigest()
+    sw = Sweep(name, desc, src, base_path, base_raw, runs, seed, tuple(raw.get("vary", {})),
+               grid, random, cp, digest)
+    _check_runs(sw, bad)
+    return sw
+
+
+def _header(raw: dict, bad) -> tuple[str, str, int]:
+    """The sweep's known keys, name, description and runs."""
     for k in raw:
         if k not in SWEEP_KEYS:
             raise bad(k, f"unknown key (allowed: {', '.join(SWEEP_KEYS)})")
@@ -147,10 +145,11 @@ def load_sweep(path: str | Path) -> Sweep:
         raise bad("runs", f"expected an integer, got {runs!r}")
     if runs < 1:
         raise bad("runs", f"must be >= 1, got {runs}")
-    seed = raw.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise bad("seed", f"expected an integer >= 0, got {seed!r}")
+    return name, desc, runs
 
+
+def _base(raw: dict, src: str, bad):
+    """The base scenario: its path, its content as parsed and as validated."""
     if "base" not in raw:
         raise bad("base", "required key missing (the base scenario file, relative to this file)")
     if not isinstance(raw["base"], str):
@@ -160,8 +159,11 @@ def load_sweep(path: str | Path) -> Sweep:
         raise bad("base", f"{raw['base']!r}: no such file ({base_path})")
     base_raw = read_toml(base_path)
     base = from_dict(copy.deepcopy(base_raw), str(base_path))   # a bad base names the base file
+    return base_path, base_raw, base
 
-    vary = raw.get("vary", {})
+
+def _vary(vary, src: str, bad) -> tuple[dict, dict]:
+    """The [vary] table: grid keys (key -> tuple of values) and random keys (key -> Dist)."""
     if not isinstance(vary, dict):
         raise bad("vary", "expected a table of \"section.key\" = list or {dist = ...}")
     grid, random = {}, {}
@@ -177,12 +179,15 @@ def load_sweep(path: str | Path) -> Sweep:
                 raise bad(w, "empty list: a grid key needs at least one value")
             grid[key] = tuple(spec)
         elif isinstance(spec, dict):
-            random[key] = _dist(spec, w, bad)
+            random[key] = parse_dist(spec, w, src)
         else:
             raise bad(w, f"expected a list (grid) or {{dist = \"uniform\" | \"normal\", ...}}, "
                       f"got {spec!r}")
+    return grid, random
 
-    cp = raw.get("controller_params", {})
+
+def _controller_params(cp, grid: dict, base, bad) -> dict:
+    """The [controller_params.<kind>] tables, each of a kind the sweep runs."""
     if not isinstance(cp, dict):
         raise bad("controller_params", "expected tables [controller_params.<kind>]")
     import controllers
@@ -197,40 +202,7 @@ def load_sweep(path: str | Path) -> Sweep:
                       f"(it runs {', '.join(sorted(map(str, run_kinds)))})")
         if not isinstance(params, dict):
             raise bad(w, "expected a table of parameters")
-
-    resolved = {"format": FORMAT, "sweep": raw, "base": base_raw}
-    digest = hashlib.sha256(json.dumps(resolved, sort_keys=True, default=str).encode()).hexdigest()
-    sw = Sweep(name, desc, src, base_path, base_raw, runs, seed, tuple(vary), grid, random,
-               {k: dict(v) for k, v in cp.items()}, digest)
-    _check_runs(sw, bad)
-    return sw
-
-
-def _dist(spec: dict, w: str, bad) -> Dist:
-    kind = spec.get("dist")
-    if kind is None:
-        raise bad(w, "a random key needs dist = \"uniform\" (low, high) or \"normal\" (mean, std)")
-    if kind not in DISTS:
-        raise bad(f"{w}.dist", f"unknown distribution {kind!r} (known: {', '.join(DISTS)})")
-    names = DISTS[kind]
-    for k in spec:
-        if k != "dist" and k not in names:
-            raise bad(f"{w}.{k}", f"unknown key for dist = {kind!r} (allowed: dist, "
-                      f"{', '.join(names)})")
-    vals = []
-    for k in names:
-        if k not in spec:
-            raise bad(f"{w}.{k}", f"required for dist = {kind!r}")
-        v = spec[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise bad(f"{w}.{k}", f"expected a finite number, got {v!r}")
-        vals.append(float(v))
-    a, b = vals
-    if kind == "uniform" and a > b:
-        raise bad(w, f"low > high ({a:g} > {b:g})")
-    if kind == "normal" and b < 0:
-        raise bad(f"{w}.std", f"must be >= 0, got {b:g}")
-    return Dist(kind, a, b)
+    return {k: dict(v) for k, v in cp.items()}
 
 
 def _check_runs(sw: Sweep, bad) -> None:
