@@ -341,3 +341,246 @@ def test_importing_twin_does_not_import_the_fmi_packages():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env=ENV)
     assert r.stdout.strip() == "False", r.stderr
+
+
+# -- the FMI 2.0 state machine, through fmpy's low-level FMU2Slave -----------------------------
+_LOG: list = []          # (instance name, status, message) of every FMU instance here
+_CALLBACKS = []
+
+
+def _callbacks():
+    """One set of callbacks for all instances (fmpy's logger proxy, which formats the
+    message's arguments, is one per process): messages are told apart by instance name."""
+    if not _CALLBACKS:
+        from ctypes import byref
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+        from fmpy.logging import addLoggerProxy
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(lambda env, name, status, cat, msg:
+                                           _LOG.append((name.decode(), status, msg.decode())))
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(cb))
+        _CALLBACKS.append(cb)
+    return _CALLBACKS[0]
+
+
+class Slave:
+    """An instance of the FMU driven call by call, its log messages kept as (status, text)."""
+
+    def __init__(self, fmu, where):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        md = read_model_description(str(fmu))
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        self.name = where.name
+        self.s = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(where)),
+                           modelIdentifier=md.coSimulation.modelIdentifier, instanceName=self.name)
+        self.s.instantiate(callbacks=_callbacks(), loggingOn=True)
+
+    @property
+    def log(self):
+        return [(s, m) for n, s, m in _LOG if n == self.name]
+
+    def call(self, name, *args):
+        """The status of one call (0 ok, 2 discard, 3 error, 4 fatal) and the log it wrote."""
+        from fmpy.fmi1 import FMICallException
+        n = len(self.log)
+        try:
+            getattr(self.s, name)(*args)
+            status = 0
+        except FMICallException as e:
+            status = int(str(e).split("status ")[1].split()[0])
+        return status, [m for _, m in self.log[n:]], [s for s, _ in self.log[n:]]
+
+    def start(self, stop=None, start=0.0):
+        assert self.call("setupExperiment", None, start, stop)[0] == 0
+        assert self.call("enterInitializationMode")[0] == 0
+        assert self.call("exitInitializationMode")[0] == 0
+
+    def real(self, name):
+        return self.s.getReal([self.vr[name]])[0]
+
+    def steps(self, n, h=0.01, t0=0.0, tau=20.0):
+        out = []
+        for k in range(n):
+            self.s.setReal([self.vr["tau_m"]], [tau])
+            assert self.call("doStep", t0 + k * h, h)[0] == 0
+            out.append(self.real("theta"))
+        return out
+
+    def close(self):
+        self.call("terminate")
+        self.s.freeInstance()
+
+
+@pytest.fixture
+def slave(built, tmp_path):
+    made = []
+
+    def make():
+        made.append(Slave(built[0], tmp_path / f"unzip{len(made)}"))
+        return made[-1]
+    yield make
+    for s in made:
+        s.close()
+
+
+def reference_theta(slave, n, **kw):
+    s = slave()
+    s.start(stop=n * 0.01)
+    return s.steps(n, **kw)
+
+
+def test_an_infinite_stop_time_runs_until_stopped_and_terminates(slave):
+    s = slave()
+    status, log, _ = s.call("setupExperiment", None, 0.0, math.inf)
+    assert status == 0 and log == []
+    assert s.call("enterInitializationMode")[0] == 0 and s.call("exitInitializationMode")[0] == 0
+    # past the scenario's duration (1.2 s) and the twin's window of 2000 physics steps (10 s)
+    theta = s.steps(1100)
+    assert theta[:50] == reference_theta(slave, 50)
+    assert s.real("theta") == theta[-1] and math.isfinite(theta[-1])
+    assert s.call("terminate")[0] == 0
+
+
+def test_a_fixed_parameter_set_after_initialization_is_refused_and_changes_nothing(slave):
+    ref = reference_theta(slave, 40)
+    s = slave()
+    s.start(stop=0.4)
+    first = s.steps(20)
+    status, log, levels = s.call("setReal", [s.vr["plant.mu"]], [0.3])
+    # pythonfmu 0.7 returns fmi2OK from setReal (see docs/fmu.md); the refusal is in the log
+    assert status == 0 and levels == [3] and "plant.mu is a fixed parameter" in log[0]
+    assert s.real("plant.mu") == 0.15
+    assert first + s.steps(20, t0=0.2) == ref            # the run is the run without the set
+    # before exitInitializationMode it is taken
+    p = slave()
+    assert p.call("setupExperiment", None, 0.0, 0.4)[0] == 0
+    assert p.call("setReal", [p.vr["plant.mu"]], [0.3])[1] == []
+    assert p.call("enterInitializationMode")[0] == 0 and p.call("exitInitializationMode")[0] == 0
+    assert p.real("plant.mu") == 0.3 and p.steps(40) != ref
+
+
+def test_setting_an_output_is_refused_and_changes_nothing(slave):
+    s = slave()
+    s.start(stop=0.4)
+    s.steps(5)
+    before = s.real("theta")
+    status, log, levels = s.call("setReal", [s.vr["theta"]], [3.0])
+    assert status == 0 and levels == [3] and "theta is an output" in log[0]
+    assert s.real("theta") == before
+    status, log, levels = s.call("setReal", [99999], [1.0])         # no such variable
+    assert levels == [3] and "value reference 99999" in log[0]
+    assert s.steps(5, t0=0.05) == reference_theta(slave, 10)[5:]
+
+
+@pytest.mark.parametrize("h, why", [(math.nan, "not a finite number"), (-0.01, "not a finite"),
+                                    (math.inf, "not a finite"), (0.0075, "whole number")])
+def test_a_step_of_a_bad_size_is_discarded_with_its_reason_and_the_run_goes_on(slave, h, why):
+    s = slave()
+    s.start(stop=0.4)
+    s.steps(3)
+    status, log, levels = s.call("doStep", 0.03, h)
+    assert status == 2 and levels == [2] and why in log[0]
+    assert s.steps(7, t0=0.03) == reference_theta(slave, 10)[3:]
+
+
+def test_a_step_past_the_stop_time_or_off_the_slaves_time_is_discarded(slave):
+    s = slave()
+    s.start(stop=0.1)
+    s.steps(8)
+    status, log, _ = s.call("doStep", 0.08, 0.03)
+    assert status == 2 and "past the stop time (0.1 s)" in log[0]
+    status, log, _ = s.call("doStep", 0.09, 0.01)
+    assert status == 2 and "not the slave's time 0.08" in log[0]
+    assert s.steps(2, t0=0.08) and s.call("doStep", 0.1, 0.01)[0] == 2
+
+
+def test_a_stop_time_before_the_start_time_is_refused_and_no_step_is_taken(slave):
+    s = slave()
+    status, log, levels = s.call("setupExperiment", None, 1.0, 0.5)
+    assert status == 0 and levels == [3] and "stopTime 0.5 s is not after startTime 1.0 s" in log[0]
+    s.call("enterInitializationMode")
+    s.call("exitInitializationMode")
+    status, log, _ = s.call("doStep", 1.0, 0.01)
+    assert status == 2 and "error state (fmi2SetupExperiment: stopTime 0.5" in log[0]
+
+
+def test_a_step_before_initialization_or_after_reset_is_discarded(slave):
+    s = slave()
+    status, log, _ = s.call("doStep", 0.0, 0.01)
+    assert status == 2 and "in state instantiated" in log[0]
+    s.start(stop=0.4)
+    s.steps(3)
+    assert s.call("reset")[0] == 0
+    status, log, _ = s.call("doStep", 0.03, 0.01)
+    assert status == 2 and "in state instantiated" in log[0]
+    status, log, _ = s.call("doStep", 0.0, 0.01)
+    assert status == 2
+    # initialised again, it runs from the start
+    s.start(stop=0.4)
+    assert s.steps(10) == reference_theta(slave, 10)
+    s.call("terminate")
+    status, log, _ = s.call("doStep", 0.1, 0.01)
+    assert status == 2 and "after fmi2Terminate" in log[0], (status, log)
+
+
+def test_a_parameter_the_twin_refuses_is_an_error_state_not_a_crash(slave):
+    s = slave()
+    assert s.call("setupExperiment", None, 0.0, 0.4)[0] == 0
+    assert s.call("setReal", [s.vr["plant.mu"]], [-1.0])[0] == 0
+    s.call("enterInitializationMode")
+    status, log, levels = s.call("exitInitializationMode")
+    assert status == 0 and 3 in levels and any("plant.mu" in m for m in log)
+    status, log, _ = s.call("doStep", 0.0, 0.01)
+    assert status == 2 and "cannot be built" in log[0]
+
+
+# -- the documented host: a Python with numpy and mujoco only ----------------------------------
+HOST_PACKAGES = ["numpy", "mujoco>=4,<5"]    # docs/fmu.md; fmpy only drives the FMU here
+
+
+@pytest.fixture(scope="module")
+def minimal_python(tmp_path_factory):
+    """A fresh virtual environment holding exactly the documented host packages (and fmpy);
+    skipped only when it cannot be made (no venv module, or PyPI out of reach)."""
+    venv = tmp_path_factory.mktemp("host") / "venv"
+    r = subprocess.run([sys.executable, "-m", "venv", str(venv)], capture_output=True,
+                       text=True, timeout=300)
+    if r.returncode != 0:
+        pytest.skip(f"cannot create a virtual environment: {r.stderr.strip()[-200:]}")
+    py = venv / "bin" / "python"
+    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check",
+                        *HOST_PACKAGES, "fmpy"], capture_output=True, text=True, timeout=900)
+    if r.returncode != 0:
+        pytest.skip(f"cannot install {HOST_PACKAGES} + fmpy offline: {r.stderr.strip()[-300:]}")
+    return py
+
+
+def test_the_fmu_runs_in_a_python_with_only_numpy_and_mujoco(built, minimal_python, tmp_path):
+    fmu, _ = built
+    code = ("import sys, fmpy, numpy as np\n"
+            "inp = np.array([(0.0, 30.0), (0.5, 30.0)], dtype=[('time', 'f8'), ('tau_m', 'f8')])\n"
+            f"r = fmpy.simulate_fmu({str(fmu)!r}, stop_time=0.5, output_interval=0.01, input=inp,"
+            " output=['theta'])\n"
+            "print(repr(float(r['theta'][-1])), sys.modules['twin'].__file__)\n"
+            "print(sorted(m for m in ('tomli_w', 'scipy', 'dask', 'rerun', 'matplotlib', "
+            "'gymnasium') if m in sys.modules))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    r = subprocess.run([str(minimal_python), "-c", code], capture_output=True, text=True,
+                       cwd=tmp_path, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    first, second = r.stdout.strip().splitlines()[-2:]
+    theta, where = first.split()
+    assert Path(where).parts[-3:] == ("resources", "twin", "__init__.py")
+    assert second == "[]"                       # none of the twin's other dependencies
+    ref = simulate({**load_scenario(SYSID).to_dict(), "controller": {
+        "kind": "open_loop", "torque": [[0.0, 30.0]]}, "sim": {"duration": 0.5}})
+    assert float(theta) == ref.theta[-1]
+    # and the environment lacks them (not merely unimported)
+    missing = subprocess.run([str(minimal_python), "-c", "import tomli_w"], capture_output=True,
+                             text=True, env=env, timeout=60)
+    assert missing.returncode != 0 and "No module named 'tomli_w'" in missing.stderr

@@ -19,8 +19,6 @@ from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-import tomli_w
-
 from twin.core.disturbances import DISTURBANCES, Disturbance, NoDisturbance
 from twin.errors import ScenarioError
 from twin.core.params import PlantParams, param
@@ -464,7 +462,9 @@ def _split_set(text: str, source: str):
 
 # -- writing ------------------------------------------------------------------------------------
 def to_toml(d: dict) -> str:
-    """A scenario (or sweep) dict as TOML text, by tomli-w."""
+    """A scenario (or sweep) dict as TOML text, by tomli-w (imported here: reading a scenario,
+    as the FMU does in its host's Python, needs only tomllib)."""
+    import tomli_w
     return tomli_w.dumps(d)
 
 

@@ -156,7 +156,8 @@ def main(args) -> int:
     from twin.core.runner import prepare
     from twin.core.scenario import load_scenario
     try:
-        sc = load_scenario(args.scenario, args.set)
+        # an FMU computes no metrics: their window must not refuse a duration (--set)
+        sc = load_scenario(args.scenario, [*args.set, "metrics.settle_time=0"])
         src = sc.source
         try:
             import pythonfmu  # noqa: F401  (the builder, needed now)
