@@ -584,3 +584,35 @@ def test_the_fmu_runs_in_a_python_with_only_numpy_and_mujoco(built, minimal_pyth
     missing = subprocess.run([str(minimal_python), "-c", "import tomli_w"], capture_output=True,
                              text=True, env=env, timeout=60)
     assert missing.returncode != 0 and "No module named 'tomli_w'" in missing.stderr
+
+
+def test_a_host_without_mujoco_is_told_so_in_the_fmus_log(built, minimal_python, tmp_path):
+    fmu, _ = built
+    code = ("import sys\n"
+            "sys.modules['mujoco'] = None      # the host lacks it\n"
+            "import fmpy, numpy as np\n"
+            "log = []\n"
+            "r = fmpy.simulate_fmu(%r, stop_time=0.1, output_interval=0.01, debug_logging=True,"
+            " logger=lambda c, n, s, cat, m: log.append((s, m.decode())))\n"
+            "print(r['time'][-1]); print([m for s, m in log if s == 3][0])\n") % str(fmu)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    r = subprocess.run([str(minimal_python), "-c", code], capture_output=True, text=True,
+                       cwd=tmp_path, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    last_time, message = r.stdout.strip().splitlines()[-2:]
+    assert float(last_time) == 0.0                      # no step taken (fmi2Discard)
+    assert message.startswith("the FMU needs numpy and mujoco 4.x in the Python that runs it")
+    assert str(minimal_python.parent) in message and "mujoco" in message.split(": ", 1)[1]
+
+
+def test_fmu_builds_a_scenario_whose_metrics_window_a_shorter_run_would_empty(tmp_path):
+    # step_pid's metrics.settle_time is 2 s: a 2 s run leaves no error window, but an FMU
+    # computes no metrics
+    out = tmp_path / "pid.fmu"
+    r = cli("fmu", str(ROOT / "scenarios" / "paper" / "step_pid.toml"), "--with-controller",
+            "--set", "sim.duration=2", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    assert validate_fmu(str(out)) == []
+    run = cli("run", str(ROOT / "scenarios" / "paper" / "step_pid.toml"), "--set",
+              "sim.duration=2", "--out", str(tmp_path / "run"))
+    assert run.returncode == 2 and "metrics.settle_time" in run.stderr   # a run does
