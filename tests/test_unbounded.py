@@ -16,6 +16,7 @@ import pytest
 
 import twin.core.twin
 from twin.outputs.files import RunWriter, timeseries_csv
+from twin.core.loop import ClosedLoop
 from twin.core.runner import prepare, run
 from twin.core.scenario import to_toml
 from twin.core.twin import Twin
@@ -38,17 +39,19 @@ def small_window(monkeypatch):
 
 def test_an_unbounded_twin_follows_the_bounded_trajectory_across_its_windows(small_window):
     periods = 4 * WINDOW + 11
-    bounded = Twin({**BASE, "sim": {**BASE["sim"], "duration": periods * 0.01}})
-    live = Twin(unbounded())
-    assert live.unbounded and live.window_periods == WINDOW and live.n_steps is None
+    bounded = ClosedLoop(Twin({**BASE, "sim": {**BASE["sim"], "duration": periods * 0.01}}))
+    live = ClosedLoop(Twin(unbounded()))
+    tw = live.twin
+    assert tw.unbounded and tw.window_periods == WINDOW and tw.n_steps is None
     a, b = bounded.reset(), live.reset()
     for k in range(periods):
         tau = 30.0 * math.sin(0.05 * k) - 40.0 * (a.theta - a.measurement.x_d)
         a, b = bounded.step(tau), live.step(tau)
         assert (b.t, b.theta, b.theta_dot, b.measurement) == (a.t, a.theta, a.theta_dot,
                                                               a.measurement), k
-        assert len(live._TAU) <= WINDOW and len(live._TH) == WINDOW * live.n_sub + 1
-    assert bounded.done and not live.done and live.time == pytest.approx(periods * 0.01)
+        # the twin holds no more than one window of rows (the plant drops a full one)
+        assert len(tw.history()["t"]) <= WINDOW * tw.n_sub + 1
+    assert bounded.done and not live.done and tw.time == pytest.approx(periods * 0.01)
 
 
 def test_the_windows_handed_on_make_up_the_bounded_run_row_for_row(small_window, tmp_path):

@@ -43,6 +43,3 @@ class PlantError(TwinError, ValueError):
         self.why = why
         super().__init__(why)
 
-
-class SimulationDiverged(TwinError, ArithmeticError):
-    """The simulated state became non-finite or left any physical bound."""

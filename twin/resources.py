@@ -45,11 +45,6 @@ def model_dir() -> Path:
     return src / "a_axis" if src is not None else _installed("models", "a_axis")
 
 
-def model_xml() -> Path:
-    """The MJCF file of the A-axis, ``a_axis.xml``."""
-    return model_dir() / "a_axis.xml"
-
-
 def scenario_dir(group: str) -> Path:
     """The folder of one group of shipped scenarios (``paper``, ``examples`` or ``sweeps``)."""
     if group not in SCENARIO_GROUPS:

@@ -1,33 +1,32 @@
-"""The steppable twin: reset, command a motor torque, advance one control period, observe.
+"""The steppable plant: reset, hold a motor torque over physics steps, read the state and rows.
 
-Everything that runs the plant is a loop over :class:`Twin`: ``simulate`` with a controller
-object, the Gymnasium environment, live and real-time runs, the OPC UA server, the FMU and the
-calibration. One control period is ``n_sub`` physics steps of MuJoCo (RK4) with the torque
-held (zero-order hold), saturated by the torque limit, through the lossy worm-gear mesh.
+:class:`Twin` is the A-axis of a scenario (its compiled plant and its task) and nothing of the
+drive: what a control period does (the controller, the encoder, saturation, the setpoint) is
+:class:`twin.core.loop.ClosedLoop`'s, which every face drives. A hold is ``n`` physics steps of
+MuJoCo (RK4) with the torque constant (zero-order hold) through the lossy worm-gear mesh.
 
 Per physics step the only Python work is one call of the power-flow rule
 (``WormGear.mode``: a few float operations; the gains are written into the model only when
 the mode changes), the check after the step, and storing the state into preallocated lists.
 When a step carries θ̇ or the mesh torque through zero, or θ onto an end of the range, it is
-redone in sub-steps that end exactly at the event (``_step_with_events``): a stop taken a step
-late would shift the whole trajectory.
+redone in sub-steps that end exactly at the event (:mod:`twin.core.events`).
 """
 
 from __future__ import annotations
 
 import math
-from math import cos, isfinite
+from math import cos
 from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
-from twin.errors import PlantError, ScenarioError
+from twin.core.events import step_with_events
 from twin.core.plant import Plant
 from twin.core.scenario import Scenario, as_scenario
-from twin.core.sensors import Encoder
 from twin.core.task import Task
-from twin.core.wormgear import BACK, FWD, STUCK
+from twin.core.wormgear import STUCK
+from twin.errors import PlantError, ScenarioError
 
 WINDOW_PERIODS = 2000   # control periods an unbounded twin holds before flushing (20 s at 0.01 s)
 THETA_MAX = 1e3     # rad: beyond this (or non-finite) the run has diverged
@@ -46,13 +45,12 @@ def _hear_mujoco() -> None:
         mujoco.set_mju_user_warning(heard)
 
 
-class Observation(NamedTuple):
-    """What a control instant shows: the controller's view and the true state."""
+class PlantState(NamedTuple):
+    """The true state after a hold."""
 
-    t: float                  # s, the control instant
-    measurement: object       # controllers.Measurement: encoder θ, velocity estimate, x_d, ẋ_d, ẍ_d
-    theta: float              # rad, true A-axis angle
-    theta_dot: float          # rad/s, true
+    t: float                  # s
+    theta: float              # rad, A-axis angle
+    theta_dot: float          # rad/s
     mode: int                 # mesh mode of the last physics step (twin.core.wormgear.MODE_NAMES)
 
 
@@ -67,12 +65,12 @@ def build_plant(sc: Scenario) -> Plant:
 
 
 class Twin:
-    """One A-axis: a scenario's plant, sensors and task, stepped one control period at a time.
+    """One A-axis: a scenario's plant and task, stepped one hold at a time.
 
     ``Twin(scenario)`` takes a Scenario, a parsed dict or a path (as ``simulate``); ``plant``
-    reuses an already compiled :class:`twin.core.plant.Plant` of that scenario. ``reset()`` must be
-    called before the first ``step``. ``done`` is true once the scenario's duration is reached
-    or the run has diverged (``status``, ``message``).
+    reuses an already compiled :class:`twin.core.plant.Plant` of that scenario. ``reset()``
+    must be called before the first ``step``. ``done`` is true once the scenario's duration
+    is reached or the run has diverged (``status``, ``message``).
     """
 
     def __init__(self, scenario, plant=None):
@@ -82,7 +80,7 @@ class Twin:
         self.plant = plant if plant is not None else build_plant(sc)
         self.task = Task.of(sc)
         sim = sc.sim
-        self.dt, self.dt_control, self.n_sub = sim.dt_physics, sim.dt_control, sim.n_sub
+        self.dt_physics, self.dt_control, self.n_sub = sim.dt_physics, sim.dt_control, sim.n_sub
         # sim.duration = inf: a twin that runs until stopped, holding one window of rows at a
         # time (flush() hands it on); else the whole run is one window
         self.unbounded = math.isinf(sim.duration)
@@ -99,8 +97,6 @@ class Twin:
         self._window(0, 0)
         self._has_cut = (sc.disturbance.kind != "none") if self.unbounded else \
             bool(np.any(self.cut))
-        der = self.plant.derived
-        self.torque_limit = der.torque_limit if der.torque_limit is not None else math.inf
         # the A-axis range as a rigid end stop (plant.joint_limit), else unbounded
         self.range = self.plant.joint_range if sc.plant.joint_limit else (-math.inf, math.inf)
         self._ready = False
@@ -111,27 +107,22 @@ class Twin:
         """The profiles of the window that starts after i0 physics steps (k0 periods)."""
         N, K = self._N, self._K
         self._i0, self._k0 = i0, k0
-        self.t_rows = (i0 + np.arange(N + 1)) * self.dt
+        self.t_rows = (i0 + np.arange(N + 1)) * self.dt_physics
         self.t_control = (k0 + np.arange(K)) * self.dt_control
         # Python floats for the controller: arithmetic on numpy scalars is several times slower
         xd, xdd, xddd = self.task.setpoint((k0 + np.arange(K + 1)) * self.dt_control)
-        # in place: the step loop holds these lists
         self._xd[:], self._xdd[:], self._xddd[:] = xd.tolist(), xdd.tolist(), xddd.tolist()
         self.cut = self.task.cutting_torque(self.t_rows)
-        self._cutl[:] = self.cut.tolist()
+        self._cutl[:] = self.cut.tolist()      # in place: the step loop holds this list
 
     # -- the interface -------------------------------------------------------------------------
-    def reset(self, x0=None) -> Observation:
+    def reset(self, x0=None) -> PlantState:
         """Start again at t = 0 from ``x0`` = (θ rad, θ̇ rad/s), default the scenario's."""
-        from controllers import Measurement
-        self._Measurement = Measurement
         th0, w0 = (self.scenario.sim.x0 if x0 is None else x0)
         th0, w0 = float(th0), float(w0)
         plant = self.plant
-        plant.model.opt.timestep = self.dt
+        plant.model.opt.timestep = self.dt_physics
         plant.reset(th0, w0)
-        s = self.scenario.sensors
-        self.encoder = Encoder(s.encoder_step_deg, s.velocity, self.dt_control)
         if self._i0 or self._k0:
             self._window(0, 0)
         N = self._N
@@ -139,120 +130,120 @@ class Twin:
         self._TH = [0.0] * (N + 1)
         self._W = [0.0] * (N + 1)
         self._MODE = [0] * (N + 1)
-        self._TAU: list[float] = []    # per control period: applied (saturated) torque
-        self._THM: list[float] = []    # per control period: the encoder value it was based on
-        self._TCMD: list[float] = []   # per control period: the command as given
-        self._i = 0                    # physics steps done
-        self._k = 0                    # control periods done
-        self._i_last = 0               # first physics row of the last step
+        self._TAU: list[float] = []    # per hold: the torque held (Nm)
+        self._HOLD: list[int] = []     # per hold: its first physics row
+        self._i = 0                    # physics steps done (in this window)
         self.status, self.message = "ok", ""
         d = plant.data
-        der = plant.derived
-        # everything the step loop reads, gathered once (no attribute look-ups per step)
-        self._loop = (plant.model, d, d.qpos, d.qvel, d.ctrl, plant.qadr, plant.dof,
-                      plant.i_motor, plant.i_cut, der.mgd, der.viscous, der.i_b,
-                      self.torque_limit, plant.gear.mode, self._rest_mode, mujoco.mj_step,
-                      plant.set_mode, *self.range, self._cutl, self._TH, self._W, self._MODE,
-                      N, self.n_sub, self.dt, plant, d.warning.number,
-                      bytes(d.warning.number.nbytes), self._TAU.append, self._THM.append,
-                      math.inf if self.unbounded else N)
+        self._warned, self._calm = d.warning.number, bytes(d.warning.number.nbytes)
         self._th, self._w = d.qpos.item(plant.qadr), d.qvel.item(plant.dof)
         self._cth = cos(self._th)
+        self._steps = self._stepper()
         self._ready = True
         self.done = N <= 0
-        return self._observe()
+        return self.observe()
 
-    def step(self, tau_m: float, tau_cut: float | None = None) -> Observation:
-        """Hold the motor torque ``tau_m`` (Nm, saturated) for one control period.
+    def step(self, tau_m: float, tau_cut: float | None = None, n: int | None = None
+             ) -> PlantState:
+        """Hold the motor torque ``tau_m`` (Nm, as given: saturation is the loop's) for ``n``
+        physics steps (default one control period, ``n_sub``), fewer if the run ends first.
 
-        ``tau_cut`` (Nm), when given, is the cutting torque on the gear over this period in
-        place of the scenario's (an input from outside, as the FMU's).
-
-        Returns the observation at the next control instant. A non-finite command ends the
-        run as diverged, as does a state leaving |θ| < THETA_MAX, |θ̇| < OMEGA_MAX.
+        ``tau_cut`` (Nm), when given, is the cutting torque on the gear over this hold in
+        place of the scenario's (an input from outside, as the FMU's). A state leaving
+        |θ| < THETA_MAX, |θ̇| < OMEGA_MAX, or a warning of MuJoCo, ends the run as diverged.
         """
         if self.done:
             raise RuntimeError(f"the run is over ({self.status}): call reset()"
                                if self._ready else "Twin.step() before reset()")
         tau = float(tau_m)
-        k = self._k
-        self._TCMD.append(tau)
-        if not isfinite(tau):
-            self.status = "diverged"
-            self.message = f"controller returned {tau} at t = {k * self.dt_control:.4f} s"
-            self.done = True
-            return self._last_obs
-        (m, d, qpos, qvel, ctrlv, qa, va, im, icut, mgd, visc, ib, lim, rule, rest, mj_step,
-         set_mode, lo, hi, cutl, TH, W, MODE, N, nsub, dt, plant, warned, calm, tau_append,
-         thm_append, end) = self._loop
-        if self._i >= N:      # an unbounded run's window is full and nobody took it: drop it
+        if not math.isfinite(tau):
+            raise ValueError(f"the motor torque must be finite, got {tau}")
+        if self._i >= self._N:   # an unbounded run's window is full and nobody took it: drop it
             self.flush()
-        tau = lim if tau > lim else (-lim if tau < -lim else tau)
-        tau_append(tau)
-        thm_append(self._thm)
         i = self._i
+        n = self.n_sub if n is None else int(n)
+        n = min(n, self._N - i)
+        self._TAU.append(tau)
+        self._HOLD.append(i)
         if tau_cut is not None:
-            self._hold_cut(i, float(tau_cut))
-        has_cut = self._has_cut      # may change: an outside cutting torque (tau_cut)
-        self._i_last = i
-        th, w, cth = self._th, self._w, self._cth
-        ctrlv[im] = tau
-        tb = ib * tau
-        cur = plant.mode
-        known = False      # the mode for (th, w) is known from the check after the last step
-        c = 0.0
-        for _ in range(nsub if N - i >= nsub else N - i):
-            if has_cut:
-                c = cutl[i]
-                ctrlv[icut] = c
-                known = False
-            if not known:
-                tlt = mgd * cth + c - visc * w
-                mode, sigma = rest(th, tb, tlt) if w == 0.0 else rule(w, tb, tlt)
-                if mode != cur:
-                    set_mode(mode)
-                    cur = mode
-            TH[i] = th; W[i] = w; MODE[i] = mode
-            mj_step(m, d)
-            if mode == STUCK:
-                qpos[qa] = th       # exactly at rest (gravity of balanced parts cancels
-                qvel[va] = 0.0      # only to rounding)
-                known = True        # the same state and inputs: stuck again
-            else:
-                th1, w1 = qpos.item(qa), qvel.item(va)
-                cth1 = cos(th1)
-                # An event inside the step (θ̇ through zero, θ onto an end, or the mesh torque
-                # through zero: the mesh changes between fwd and back) is redone exactly from
-                # the saved state; otherwise the rule at the new state gives this mode again.
-                if w1 * sigma <= 0.0 or not lo <= th1 <= hi or \
-                        rule(w1, tb, mgd * cth1 + c - visc * w1)[0] != mode:
-                    _step_with_events(plant, th, w, (self._i0 + i) * dt, dt, tb, c, rest,
-                                      lo, hi)
-                    th1, w1 = qpos.item(qa), qvel.item(va)
-                    cth1 = cos(th1)
-                    cur = plant.mode
-                    known = False
-                else:
-                    known = True
-                th, w, cth = th1, w1, cth1
-            i += 1
+            self._hold_cut(i, n, float(tau_cut))
+        i, th, w, cth = self._steps(tau, i, n, self._has_cut, self._th, self._w, self._cth)
         self._i, self._th, self._w, self._cth = i, th, w, cth
-        self._k = k = k + 1
-        if warned.tobytes() != calm or not (abs(w) < OMEGA_MAX and abs(th) < THETA_MAX):
+        if self._warned.tobytes() != self._calm or not (abs(w) < OMEGA_MAX and
+                                                        abs(th) < THETA_MAX):
             # MuJoCo discards a bad input or resets a bad state (and warns): what follows
             # would not be the plant's
+            t = self.time
             self.status = "diverged"
-            t = (self._i0 + i) * dt
-            self.message = self._mujoco_complaint(warned, t) if warned.tobytes() != calm else (
-                f"state left the bounds at t = {t:.4f} s "
-                f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
+            self.message = self._mujoco_complaint(t) if self._warned.tobytes() != self._calm \
+                else (f"state left the bounds at t = {t:.4f} s "
+                      f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
             self.done = True
-            self._last_obs = self._last_obs._replace(t=t, theta=th, theta_dot=w)
-            return self._last_obs
-        self.done = i >= end
-        if self.done and k * nsub != N:
-            return self._observe_at_end()
-        return self._observe()
+        elif not self.unbounded:
+            self.done = i >= self._N
+        return self.observe()
+
+    def _stepper(self):
+        """The per-step loop, with everything it reads bound once (closure cells read as
+        fast as locals): ``steps(tau, i, n, has_cut, th, w, cth) -> (i, th, w, cth)`` runs n
+        physics steps from row i holding the motor torque tau."""
+        plant = self.plant
+        m, d = plant.model, plant.data
+        qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
+        qa, va, imotor, icut = plant.qadr, plant.dof, plant.i_motor, plant.i_cut
+        der = plant.derived
+        mgd, visc, i_b, dt = der.mgd, der.viscous, der.i_b, self.dt_physics
+        rule, rest, set_mode, mj_step = plant.gear.mode, self._rest_mode, plant.set_mode, \
+            mujoco.mj_step
+        lo, hi = self.range
+        cutl, TH, W, MODE = self._cutl, self._TH, self._W, self._MODE
+
+        def steps(tau, i, n, has_cut, th, w, cth):
+            ctrl[imotor] = tau
+            tb = i_b * tau
+            i_end = i + n
+            i0 = self._i0
+            cur = plant.mode
+            known = False   # the mode for (th, w) is known from the check after the last step
+            c = 0.0
+            while i < i_end:
+                if has_cut:
+                    c = cutl[i]
+                    ctrl[icut] = c
+                    known = False
+                if not known:
+                    tlt = mgd * cth + c - visc * w          # τ_lt, as load_torque()
+                    mode, sigma = rest(th, tb, tlt) if w == 0.0 else rule(w, tb, tlt)
+                    if mode != cur:
+                        set_mode(mode)
+                        cur = mode
+                TH[i] = th; W[i] = w; MODE[i] = mode
+                mj_step(m, d)
+                if mode == STUCK:
+                    qpos[qa] = th       # exactly at rest (gravity of balanced parts cancels
+                    qvel[va] = 0.0      # only to rounding)
+                    known = True        # the same state and inputs: stuck again
+                else:
+                    th1, w1 = qpos.item(qa), qvel.item(va)
+                    cth1 = cos(th1)
+                    # An event inside the step (θ̇ through zero, θ onto an end, or the mesh
+                    # torque through zero: the mesh changes between fwd and back) is redone
+                    # exactly from the saved state; otherwise the rule at the new state gives
+                    # this mode again.
+                    if w1 * sigma <= 0.0 or not lo <= th1 <= hi or \
+                            rule(w1, tb, mgd * cth1 + c - visc * w1)[0] != mode:
+                        step_with_events(plant, th, w, (i0 + i) * dt, dt, tb, c, rest, lo, hi)
+                        th1, w1 = qpos.item(qa), qvel.item(va)
+                        cth1 = cos(th1)
+                        cur = plant.mode
+                        known = False
+                    else:
+                        known = True
+                    th, w, cth = th1, w1, cth1
+                i += 1
+            return i, th, w, cth
+
+        return steps
 
     def flush(self) -> None:
         """Drop the rows held so far (an unbounded run: whoever keeps them takes
@@ -260,16 +251,34 @@ class Twin:
         first row of the next window. Memory stays bounded however long the run goes."""
         if not self.unbounded:
             raise RuntimeError("only an unbounded twin (sim.duration = inf) flushes its rows")
-        self._window(self._i0 + self._i, self._k)
-        self._i = self._i_last = 0
+        i = self._i0 + self._i
+        self._window(i, i // self.n_sub)
+        self._i = 0
         self._TAU.clear()
-        self._THM.clear()
-        self._TCMD.clear()
+        self._HOLD.clear()
+
+    def observe(self) -> PlantState:
+        """The true state now."""
+        return PlantState(self.time, self._th, self._w, self.plant.mode)
 
     def load_torque(self, theta, theta_dot, cut=0.0):
         """τ_lt = m g d cos θ + τ_cut − b θ̇ (Nm): the torque on the gear (vectorised)."""
         der = self.plant.derived
         return der.mgd * np.cos(theta) + cut - der.viscous * theta_dot
+
+    def reference(self, k: int) -> tuple[float, float, float]:
+        """(x_d rad, ẋ_d rad/s, ẍ_d rad/s²) at control instant k (of the current window)."""
+        j = k - self._k0
+        return self._xd[j], self._xdd[j], self._xddd[j]
+
+    def end(self, status: str, message: str) -> None:
+        """End the run here with ``status`` (e.g. "diverged": a command that is not finite)."""
+        self.status, self.message, self.done = status, message, True
+
+    @property
+    def applied_torque(self) -> float:
+        """The motor torque of the last hold (Nm; 0 before the first)."""
+        return self._TAU[-1] if self._TAU else 0.0
 
     @property
     def window_periods(self) -> int:
@@ -279,7 +288,12 @@ class Twin:
     @property
     def time(self) -> float:
         """Simulated time of the current state (s)."""
-        return (self._i0 + self._i) * self.dt
+        return (self._i0 + self._i) * self.dt_physics
+
+    @property
+    def steps_done(self) -> int:
+        """Physics steps done since reset."""
+        return self._i0 + self._i
 
     @property
     def state(self) -> tuple[float, float, int]:
@@ -287,50 +301,27 @@ class Twin:
         return self._th, self._w, self.plant.mode
 
     def rows(self) -> dict[str, np.ndarray]:
-        """The physics-step rows of the last step (for logging): the state at the start of each
+        """The physics-step rows of the last hold (for logging): the state at the start of each
         physics step with the torque and mode applied on it."""
-        a, b = self._i_last, self._i
-        tau = self._TAU[-1] if self._TAU else 0.0
+        a = self._HOLD[-1] if self._HOLD else 0
+        b = self._i
         return {"t": self.t_rows[a:b].copy(), "theta": np.array(self._TH[a:b]),
-                "theta_dot": np.array(self._W[a:b]), "tau_m": np.full(b - a, tau),
+                "theta_dot": np.array(self._W[a:b]),
+                "tau_m": np.full(b - a, self.applied_torque),
                 "mode": np.array(self._MODE[a:b], dtype=np.int8)}
 
     # -- internals -----------------------------------------------------------------------------
-    def _observe(self) -> Observation:
-        k, th, w = self._k, self._th, self._w
-        thm, wm = self.encoder(th, w)
-        self._thm = thm
-        j = k - self._k0
-        obs = Observation(k * self.dt_control,
-                          self._Measurement(thm, wm, self._xd[j], self._xdd[j], self._xddd[j]),
-                          th, w, self.plant.mode)
-        self._last_obs = obs
-        return obs
-
-    @staticmethod
-    def _mujoco_complaint(warned, t: float) -> str:
-        names = [mujoco.mjtWarning(j).name for j in np.flatnonzero(warned)]
+    def _mujoco_complaint(self, t: float) -> str:
+        names = [mujoco.mjtWarning(j).name for j in np.flatnonzero(self._warned)]
         said = f": {_MUJOCO_SAID[-1]}" if _MUJOCO_SAID else ""
         return f"MuJoCo warned ({', '.join(names)}) in the step ending at t = {t:.4f} s{said}"
 
-    def _observe_at_end(self) -> Observation:
-        """The last observation of a run whose duration ends inside a control period: at the
-        end time, not at the control instant after it."""
-        t = self.time
-        th, w = self._th, self._w
-        thm, wm = self.encoder(th, w)
-        self._thm = thm
-        xd, xdd, xddd = (float(a[0]) for a in self.task.setpoint(np.array([t])))
-        self._last_obs = Observation(t, self._Measurement(thm, wm, xd, xdd, xddd), th, w,
-                                     self.plant.mode)
-        return self._last_obs
-
-    def _hold_cut(self, i: int, c: float) -> None:
-        """The cutting torque c (Nm) on the physics steps of the coming period (the last period
-        also on the final row, for history)."""
+    def _hold_cut(self, i: int, n: int, c: float) -> None:
+        """The cutting torque c (Nm) on the n physics steps from row i (the last hold of the
+        window also on its final row, for history)."""
         N = self._N                  # rows of the window (the whole run when bounded)
-        j = i + self.n_sub if i + self.n_sub < N else N + 1
-        self._cutl[i:j] = [c] * (j - i)      # the same list object the step loop holds
+        j = i + n if i + n < N else N + 1
+        self._cutl[i:j] = [c] * (j - i)      # the same list object the step loop reads
         self.cut[i:j] = c
         self._has_cut = True
 
@@ -344,9 +335,9 @@ class Twin:
 
     # -- the whole run -------------------------------------------------------------------------
     def history(self) -> dict[str, np.ndarray]:
-        """Every physics row so far (t_0 … t_i): the arrays a Result is made of.
+        """Every physics row of the window so far (t_0 … t_i): the plant's columns of a Result.
 
-        The final row holds the current state with the last input repeated; its mode comes
+        The final row holds the current state with the last torque repeated; its mode comes
         from its own state by the same rule as every step.
         """
         plant = self.plant
@@ -357,125 +348,29 @@ class Twin:
         W = self._W[:n + 1]
         TH[n], W[n] = th, w
         TH, W = np.asarray(TH), np.asarray(W)
-        nsub = self.n_sub
-        nk = len(self._TAU)
-        TAU = np.repeat(np.asarray(self._TAU, dtype=float), nsub)[:n + 1] if nk else np.zeros(n + 1)
-        THM = np.repeat(np.asarray(self._THM, dtype=float), nsub)[:n + 1] if nk else TH.copy()
-        if len(TAU) < n + 1:  # the final row repeats the last input
-            TAU = np.append(TAU, TAU[-1] if len(TAU) else 0.0)
-            THM = np.append(THM, THM[-1] if len(THM) else TH[-1])
-        if math.isfinite(th):
-            THM[n] = self.encoder.quantize(th)
-        else:
-            THM[n] = th
+        TAU = self.held(n + 1)
         TLT = self.load_torque(TH, W, self.cut[:n + 1] if self._has_cut else 0.0)
         MODE = np.asarray(self._MODE[:n + 1], dtype=np.int8)
         tb_n = der.i_b * TAU[n]
-        MODE[n] = (self._rest_mode(th, tb_n, TLT[n]) if w == 0.0 else gear.mode(w, tb_n, TLT[n]))[0]
+        MODE[n] = (self._rest_mode(th, tb_n, TLT[n]) if w == 0.0 else
+                   gear.mode(w, tb_n, TLT[n]))[0]
         t = self.t_rows[:n + 1]
         ref, ref_dot, _ = self.task.setpoint(t)
         return {"t": t, "theta": TH, "theta_dot": W, "theta_ref": ref, "theta_ref_dot": ref_dot,
-                "theta_meas": THM, "tau_m": TAU, "mode": MODE, "tau_load": TLT,
-                "p_loss": gear.loss_power(MODE, W, der.i_b * TAU, TLT),
-                "tau_cmd": np.asarray(self._TCMD)}
+                "tau_m": TAU, "mode": MODE, "tau_load": TLT,
+                "p_loss": gear.loss_power(MODE, W, der.i_b * TAU, TLT)}
+
+    def held(self, rows: int) -> np.ndarray:
+        """The torque held on each of the first ``rows`` physics rows of the window (Nm); rows
+        past the last hold repeat its torque (0 before any)."""
+        return per_row(self._TAU, self._HOLD, rows, 0.0)
 
 
-def _step_with_events(plant, th0, w0, t0, dt, tb, cut, rest, lo=-math.inf, hi=math.inf):
-    """Redo one physics step from (th0, w0) in sub-steps that end at its events.
-
-    Events: θ̇ reaching zero (a stop: θ̇ := 0, then the band rule), θ reaching an end of the
-    range [lo, hi] (a rigid end stop: θ := the end, θ̇ := 0; pushed on, the axis stays), and
-    the power-flow function φ = J_g τ_b − A τ_lt changing sign while moving (fwd <-> back).
-    Each is located by regula falsi on the sub-step length (the functions are smooth and
-    nearly linear over one step); when several fall in one sub-step the earliest is taken.
-    ``rest(th, tb, tlt)`` is the twin's mode rule at rest (with the end stop).
-    """
-    m, d = plant.model, plant.data
-    qpos, qvel, qa, va = d.qpos, d.qvel, plant.qadr, plant.dof
-    gear = plant.gear
-    der = plant.derived
-    mgd, visc = der.mgd, der.viscous
-
-    def tlt(th, w):       # τ_lt (scalar: load_torque's formula, on Python floats)
-        return mgd * math.cos(th) + cut - visc * w
-
-    def phi(th, w):
-        return gear.power_flow(tb, tlt(th, w))
-
-    def trial(h):
-        qpos[qa], qvel[va], d.time = th, w, t
-        m.opt.timestep = h
-        mujoco.mj_step(m, d)
-        return float(qpos[qa]), float(qvel[va])
-
-    def root(f_of_h, f0, f1, h1):
-        """Regula falsi (Illinois) for f(h) = 0 on (0, h1), f0, f1 of opposite signs."""
-        lo_, flo, hi_, fhi = 0.0, f0, h1, f1
-        h, side = h1 * f0 / (f0 - f1), 0
-        for _ in range(30):
-            fh = f_of_h(h)
-            if fh == 0.0 or hi_ - lo_ <= 1e-15 * h1:
-                break
-            if (fh > 0.0) == (flo > 0.0):
-                lo_, flo = h, fh
-                if side == -1:
-                    fhi *= 0.5
-                side = -1
-            else:
-                hi_, fhi = h, fh
-                if side == 1:
-                    flo *= 0.5
-                side = 1
-            if abs(fh) <= 1e-14 * (abs(f0) + abs(f1)):
-                break
-            h = lo_ + (hi_ - lo_) * flo / (flo - fhi)
-        return h
-
-    th, w, t, left = th0, w0, t0, dt
-    forced = None
-    try:
-        for _ in range(8):   # a step holds at most a few events
-            if w == 0.0:
-                mode, sigma = rest(th, tb, tlt(th, 0.0))
-            else:
-                sigma = 1.0 if w > 0.0 else -1.0
-                mode = forced if forced is not None else \
-                    gear.mode(w, tb, tlt(th, w))[0]
-            forced = None
-            plant.set_mode(mode)
-            th1, w1 = trial(left)
-            if mode == STUCK:
-                qpos[qa], qvel[va] = th, 0.0
-                return
-            found = []   # (h, kind, limit) of each event inside the sub-step
-            if w1 * sigma <= 0.0:
-                found.append((root(lambda h: trial(h)[1], w, w1, left), "stop", None))
-            for end, out in ((hi, 1.0), (lo, -1.0)):
-                if (th1 - end) * out > 0.0:        # the sub-step ends beyond this end
-                    if (th - end) * out >= 0.0:    # already there, moving out: stop now
-                        found.append((0.0, "end", end))
-                    else:
-                        found.append((root(lambda h, e=end: trial(h)[0] - e, th - end,
-                                           th1 - end, left), "end", end))
-            if w1 * sigma > 0.0 and gear.mode(w1, tb, tlt(th1, w1))[0] != mode:
-                found.append((root(lambda h: phi(*trial(h)), phi(th, w), phi(th1, w1), left),
-                              "switch", None))
-            if not found:
-                return
-            h, kind, end = min(found)
-            th1, w1 = trial(h) if h > 0.0 else (th, w)
-            if kind == "stop":
-                w1 = 0.0
-            elif kind == "end":
-                th1, w1 = end, 0.0
-            else:
-                forced = BACK if mode == FWD else FWD
-            qpos[qa], qvel[va] = th1, w1
-            th, w, t, left = th1, w1, t + h, left - h
-            if left <= 1e-12 * dt:
-                qpos[qa], qvel[va], d.time = th, w, t
-                return
-        qpos[qa], qvel[va], d.time = th, w, t
-    finally:
-        m.opt.timestep = dt
-
+def per_row(values: list, starts: list, rows: int, before: float) -> np.ndarray:
+    """A value per row from values held from each start row on (``before`` if none)."""
+    if not values:
+        return np.full(rows, before)
+    counts = np.diff(np.append(np.asarray(starts, dtype=np.int64), rows))
+    counts[-1] = max(counts[-1], 0)
+    out = np.repeat(np.asarray(values, dtype=float), counts)
+    return out[:rows]

@@ -128,35 +128,18 @@ class AAxis(Fmi2Slave):
             return self._fail(f"a step of {step_size!r} s from t = {tw.time:.6g} s goes past "
                               f"the end of the experiment ({tw.n_steps * self.dt:.6g} s)"
                               if tw.status == "ok" else f"the twin diverged: {tw.message}")
-        cut = float(self.tau_cut)
-        step = tw.step
+        loop = self._loop
+        command = None if self.with_controller else float(self.tau_m)
         if self.with_controller:
-            ctrl, enc, every = self._ctrl, self._encoder, self._every
-            M = self._Measurement
-            xd = float(self.x_d)
-            tau = self._tau
-            for _ in range(n):
-                if self._i % every == 0:
-                    thm, wm = enc(self._th, self._w)
-                    tau = float(ctrl((self._i // every) * self.dt_control,
-                                     M(thm, wm, xd, 0.0, 0.0)))
-                obs = step(tau, cut)
-                self._i += 1
-                self._th, self._w = obs.theta, obs.theta_dot
-                if tw.done:
-                    break
-            self._tau = self.tau_m = tau
-        else:
-            tau = float(self.tau_m)
-            for _ in range(n):
-                obs = step(tau, cut)
-                if tw.done:
-                    break
-            self._i += n
+            loop.setpoint = float(self.x_d)
+        obs = loop.advance(n, command, float(self.tau_cut))
+        self._i = tw.steps_done
+        if self.with_controller:
+            self.tau_m = loop.command
         self.theta, self.theta_dot = obs.theta, obs.theta_dot
-        self.theta_meas = obs.measurement.theta
+        self.theta_meas = loop.measured_angle
         self.mode = int(obs.mode)
-        if tw.status != "ok":
+        if loop.status != "ok":
             return self._fail(f"the twin diverged: {tw.message}")
         return True
 
@@ -172,11 +155,9 @@ class AAxis(Fmi2Slave):
         here = str(Path(__file__).resolve().parent)
         if "twin" not in sys.modules and here not in sys.path:
             sys.path.insert(0, here)
-        from controllers import Measurement
+        from twin.core.loop import ClosedLoop
         from twin.core.runner import prepare
         from twin.core.scenario import as_scenario
-        from twin.core.sensors import Encoder
-        from twin.core.twin import Twin
 
         d = dict(self._scenario)
         plant = {k.split(".", 1)[1]: v for k, v in self._values.items() if k.startswith("plant.")}
@@ -188,22 +169,13 @@ class AAxis(Fmi2Slave):
         d.pop("expect", None)
         d["metrics"] = {**d.get("metrics", {}), "settle_time": 0.0}
         d["sim"] = {**d["sim"], "duration": n * self.dt}
-        sc = as_scenario(d)
+        self._loop = loop = ClosedLoop.of(prepare(as_scenario(d)))
+        self._twin = tw = loop.twin
+        obs = loop.reset()
         if self.with_controller:
-            prep = prepare(sc)
-            self._ctrl = prep.controller
-            self._ctrl.reset()
-            self._encoder = Encoder(sc.sensors.encoder_step_deg, sc.sensors.velocity,
-                                    sc.sim.dt_control)
-            self._every = sc.sim.n_sub
-            self._Measurement = Measurement
-            self._tau = 0.0
-        one = as_scenario({**d, "sim": {**d["sim"], "dt_control": self.dt}})
-        self._twin = tw = Twin(one)
-        obs = tw.reset()
+            loop.setpoint = float(self.x_d)
         self._i = 0
-        self._th, self._w = obs.theta, obs.theta_dot
         self.theta, self.theta_dot = obs.theta, obs.theta_dot
-        self.theta_meas = obs.measurement.theta
+        self.theta_meas = loop.measured_angle
         self.mode = int(obs.mode)
         self._dirty = False

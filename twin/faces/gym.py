@@ -40,6 +40,7 @@ import numpy as np
 from twin.errors import ScenarioError
 from twin.core.params import PlantParams
 from twin.core.scenario import as_scenario, from_dict
+from twin.core.loop import ClosedLoop
 from twin.core.twin import OMEGA_MAX, THETA_MAX, Twin
 from twin.core.wormgear import MODE_NAMES
 
@@ -98,7 +99,8 @@ class AAxisEnv(gym.Env):
         self.twin = self._base
         self.metadata = {**self.metadata, "render_fps": 1.0 / self._base.dt_control}
 
-        lim = self._base.torque_limit
+        self.loop = ClosedLoop(self._base)
+        lim = self.loop.torque_limit
         if torque_bound is None:
             torque_bound = lim if math.isfinite(lim) else UNLIMITED_TORQUE_BOUND
         if not (isinstance(torque_bound, (int, float)) and 0.0 < torque_bound < math.inf):
@@ -134,7 +136,8 @@ class AAxisEnv(gym.Env):
         if overrides is None and self._sampler is not None:
             overrides = self._sampler(self.np_random)["plant"]
         self.twin = self._twin_for(overrides or {})
-        obs = self.twin.reset()
+        self.loop = ClosedLoop(self.twin)
+        obs = self.loop.reset()
         self._obs, self._tau_prev, self._tau = obs, None, 0.0
         info = self._info(obs)
         info["plant"] = dict(overrides or {})
@@ -148,19 +151,20 @@ class AAxisEnv(gym.Env):
         except ValueError:
             raise ValueError(f"the action is one motor torque (Nm), got shape "
                              f"{np.shape(action)}") from None
+        loop = self.loop
         tau = float(tau)
-        tw = self.twin
-        obs = tw.step(tau)
+        obs = loop.step(tau)
         self._obs = obs
         m = obs.measurement
         reward = -abs(obs.theta - m.x_d)
         if reward != reward:          # a NaN state (diverged): the divergence bound instead
             reward = -THETA_MAX
-        lim = tw.torque_limit
-        tau = lim if tau > lim else (-lim if tau < -lim else tau)    # as applied
+        if math.isfinite(tau):
+            tau = loop.applied_torque      # as applied (saturated)
         if self.chattering_weight and self._tau_prev is not None and tau == tau:
             reward -= self.chattering_weight * abs(tau - self._tau_prev)
         self._tau_prev = self._tau = tau
+        tw = loop.twin
         terminated = tw.status == "diverged"
         truncated = tw.done and not terminated
         return (np.array(m, dtype=np.float32), float(reward), terminated, truncated,

@@ -27,8 +27,8 @@ from asyncua import Server, ua
 from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
 from asyncua.server.user_managers import UserManager
 
-from twin.core.runner import Prepared, result_of
-from twin.core.twin import Twin
+from twin.core.loop import ClosedLoop
+from twin.core.runner import Prepared
 from twin.core.wormgear import MODE_NAMES
 
 DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/a-axis/"
@@ -149,19 +149,12 @@ class AxisServer:
         self.factor = float(realtime) if realtime is not None else 1.0
         self.pacer = None                           # twin.faces.realtime.Pacer of the current run
         self.auth = auth
-        self.twin = Twin(prep.scenario, prep.plant)
-        ctrl = prep.controller
-        self.ctrl = ctrl
-        self.sig_names = tuple(getattr(ctrl, "signals", ()) or ())
-        self._internals = getattr(ctrl, "internals", None) if self.sig_names else None
-        self._nan_row = (math.nan,) * len(self.sig_names)
-        der = self.twin.plant.derived
-        self.torque_limit = der.torque_limit if der.torque_limit is not None else math.inf
+        self.loop = ClosedLoop.of(prep)
+        self.twin = self.loop.twin
+        self.torque_limit = self.loop.torque_limit     # Nm (inf: unlimited)
         self.setpoint_range = tuple(self.twin.plant.joint_range)
         self.source = "scenario"
         self.torque_command = 0.0
-        self.setpoint: float | None = None     # written by a client, else the scenario's
-        self.applied = 0.0                     # Nm, the torque of the last period (saturated)
         self.k = 0                             # control periods since the last reset
         self.epoch = 0                         # resets so far
         self.refused: list[str] = []           # why writes were refused (the server's log)
@@ -171,12 +164,23 @@ class AxisServer:
         self._reset()
 
     # -- the twin ------------------------------------------------------------------------------
+    @property
+    def setpoint(self) -> float | None:
+        """rad, written by a client (else None: the scenario's reference)."""
+        return self.loop.setpoint
+
+    @setpoint.setter
+    def setpoint(self, x: float | None) -> None:
+        self.loop.setpoint = x
+
+    @property
+    def applied(self) -> float:
+        """Nm, the torque of the last period (saturated)."""
+        return self.loop.applied_torque
+
     def _reset(self) -> None:
-        self.obs = self.twin.reset()
-        self.ctrl.reset()
-        self.sig_rows: list = []
+        self.obs = self.loop.reset()
         self.setpoint = None
-        self.applied = 0.0
         self.k = 0
         self.epoch += 1
         self._wall = 0.0
@@ -186,51 +190,30 @@ class AxisServer:
         """Run up to ``n`` control periods (fewer once the run is done); the number run.
 
         The inputs cannot change during the call (the server's event loop runs it whole), so
-        the source, the command and the setpoint are read once."""
-        twin, step = self.twin, self.twin.step
-        internals, rows = self._internals, self.sig_rows
-        obs = self.obs
+        the source and the command are read once."""
+        loop = self.loop
+        command = self.torque_command if self.source == "external" else None
         done = 0
         t0 = time.perf_counter()
-        if self.source == "external":
-            tau = self.torque_command
-            while done < n and not twin.done:
-                obs = step(tau)
-                done += 1
-            if internals is not None:
-                rows.extend([self._nan_row] * done)
-        else:
-            ctrl, sp = self.ctrl, self.setpoint
-            M = type(obs.measurement)
-            tau = 0.0
-            while done < n and not twin.done:
-                m = obs.measurement
-                if sp is not None:
-                    m = M(m.theta, m.theta_dot, sp, 0.0, 0.0)
-                tau = float(ctrl(obs.t, m))
-                if internals is not None:
-                    rows.append(internals())
-                obs = step(tau)
-                done += 1
-        if done:
-            lim = self.torque_limit
-            self.applied = lim if tau > lim else (-lim if tau < -lim else tau)
+        while done < n and not loop.done:
+            loop.step(command)
+            done += 1
         self.k += done
-        self.obs = obs
+        self.obs = loop.obs
         self._wall += time.perf_counter() - t0
         return done
 
     def status_text(self) -> str:
-        tw = self.twin
-        if tw.status != "ok":
-            return f"{tw.status}: {tw.message}"
-        return "done" if tw.done else "running"
+        loop = self.loop
+        if loop.status != "ok":
+            return f"{loop.status}: {loop.message}"
+        return "done" if loop.done else "running"
 
     def result(self):
         """The Result of the run since the last Reset (up to where it stands). Its wall time
         is the twin's own computing time in lockstep, the paced time in real time."""
         wall = self.pacer.t_wall if self.pacer is not None else self._wall
-        return result_of(self.twin, self.prep, self.sig_rows, self.sig_names, wall)
+        return self.loop.result(wall)
 
     def timing(self) -> dict:
         """How the run was clocked, for metrics.json: in real time, the pacing figures of
@@ -398,7 +381,7 @@ class AxisServer:
             return ua.CallMethodResult(StatusCode=ua.StatusCode(ua.StatusCodes.BadInvalidArgument),
                                        InputArgumentResults=[
                                            ua.StatusCode(ua.StatusCodes.BadOutOfRange)])
-        if self.twin.done:
+        if self.loop.done:
             return ua.StatusCode(ua.StatusCodes.BadInvalidState)  # call Reset()
         k = self.advance(n)
         await self._publish()
@@ -414,7 +397,7 @@ class AxisServer:
         dt = self.twin.dt_control
         epoch = None
         while not stop.is_set():
-            if self.twin.done:
+            if self.loop.done:
                 await _wait(stop, 0.05)
                 continue
             if self.epoch != epoch:

@@ -95,6 +95,7 @@ def bare_stepping(prep):
 def per_controller(reps: int) -> dict:
     from twin.core.runner import prepare, run
     from twin.core.scenario import load_scenario
+    from twin.core.loop import ClosedLoop
     from twin.core.twin import Twin
 
     out = {}
@@ -111,13 +112,14 @@ def per_controller(reps: int) -> dict:
         out[f"{name}_real_time_factor"] = prep.scenario.sim.duration / wall
     # one control period by hand over Twin.step, against the same period inside runner.run
     prep = prepare(load_scenario(PAPER / "sine_tsmc_sat.toml"))
-    twin, ctrl = Twin(prep.scenario, prep.plant), prep.controller
+    loop, ctrl = ClosedLoop(Twin(prep.scenario, prep.plant)), prep.controller
+    twin = loop.twin
 
     def by_hand():
-        obs = twin.reset()
+        obs = loop.reset()
         ctrl.reset()
-        while not twin.done:
-            obs = twin.step(ctrl(obs.t, obs.measurement))
+        while not loop.done:
+            obs = loop.step(ctrl(obs.t, obs.measurement))
     by_hand()
     run(prep)
     periods = twin.n_control

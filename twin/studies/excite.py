@@ -19,6 +19,7 @@ import numpy as np
 
 from twin.core.plant import Plant
 from twin.core.params import PlantParams
+from twin.core.loop import ClosedLoop
 from twin.core.twin import Twin
 
 DT = 0.001          # s, the schedule's time resolution (and the design simulation's step)
@@ -64,7 +65,7 @@ class _Designer:
         self.sc = {"name": "excite-design", "sim": {"duration": 6.0, "dt_physics": DT,
                                                     "dt_control": DT},
                    "sensors": {"encoder_step_deg": 0.0, "velocity": "ideal"}}
-        self.tw = Twin(self.sc, plant)
+        self.tw = ClosedLoop(Twin(self.sc, plant))
 
     def move(self, th0: float, phases, tau_end: float):
         """From rest at th0: each (torque Nm, periods) of ``phases``, then tau_end until θ̇

@@ -31,6 +31,7 @@ from twin.studies.identify_log import Grid, Log, control_grid
 from twin.core.plant import Plant, model_defaults
 from twin.core.references import HoldReference
 from twin.core.scenario import Scenario, SensorConfig, SimConfig
+from twin.core.loop import ClosedLoop
 from twin.core.twin import Twin
 from twin.core.wormgear import EnergyCreatingMeshWarning
 
@@ -232,12 +233,12 @@ class Replay:
 
     def theta(self, values, theta0, omega0) -> np.ndarray:
         """The twin's θ (rad) at every log row, each window from (theta0[w], omega0[w])."""
-        tw = Twin(self.sc, self.plant(values))
-        step, tau = tw.step, self.tau
+        loop = ClosedLoop(Twin(self.sc, self.plant(values)))
+        step, tau = loop.step, self.tau
         grid, out = self.grid, np.empty(self.log.n)
         dt, on_grid = grid.dt, grid.on_grid
         for w, win in enumerate(self.windows):
-            obs = tw.reset((theta0[w], omega0[w]))
+            obs = loop.reset((theta0[w], omega0[w]))
             TH, W = [obs.theta], [obs.theta_dot]
             push_th, push_w = TH.append, W.append
             try:

@@ -27,7 +27,6 @@ def run_one(raw: dict) -> dict:
     """Validate, prepare, run and measure one scenario (on a worker); never raises: whatever
     goes wrong with this run's values is this run's status and message."""
     from twin.core import metrics
-    from twin.errors import SimulationDiverged
     from twin.core.runner import prepare, run
     from twin.core.scenario import from_dict
     try:
@@ -38,8 +37,6 @@ def run_one(raw: dict) -> dict:
         return met
     except ScenarioError as e:
         return {"status": "error", "error": f"{e.where}: {e.why}"}
-    except SimulationDiverged as e:
-        return {"status": "diverged", "error": str(e) or "diverged"}
     except Exception as e:  # a bug or a numerical failure in one run must not stop the sweep
         return error_metrics(e)
 

@@ -27,7 +27,7 @@ from pathlib import Path
 from twin.errors import ScenarioError
 from twin.outputs.files import write_atomic
 from twin.core.metrics import METRIC_NAMES
-from twin.core.runner import CONTROLLER_FAILED
+from twin.core.loop import CONTROLLER_FAILED
 from twin.studies.sweep_file import Sweep
 
 STATUSES = ("ok", "diverged", CONTROLLER_FAILED, "error")   # a run's, then a failed run's

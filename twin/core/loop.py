@@ -1,0 +1,358 @@
+"""The closed loop: what one control period does, in one place.
+
+A period starts at a control instant: the encoder samples θ and estimates θ̇, the task gives
+the reference (or a setpoint written from outside replaces it), the controller is called (a
+controller that raises, or returns something that is not a torque, ends the run as
+``controller_failed``; a torque that is not finite ends it as ``diverged``), the torque is
+saturated by the torque limit and held over the period's physics steps (zero-order hold) on
+the plant (:class:`twin.core.twin.Twin`), and the period's rows are kept: the command, the
+encoder value it was based on, the controller's signals.
+
+Every face drives this object: the batch runner (``run``), live and real-time runs (its
+observer), the OPC UA server (``step`` with the controller or a torque from a client), the FMU
+(``advance``: any whole number of physics steps), the Gymnasium environment and the benchmark.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from twin.core.result import Result
+from twin.core.sensors import Encoder
+from twin.core.twin import Twin, per_row
+from twin.errors import ScenarioError
+
+CONTROLLER_FAILED = "controller_failed"   # Result.status when the controller broke
+
+
+class Observation(NamedTuple):
+    """What a control instant shows: the controller's view and the true state."""
+
+    t: float                  # s, the control instant
+    measurement: object       # controllers.Measurement: encoder θ, velocity estimate, x_d, ẋ_d, ẍ_d
+    theta: float              # rad, true A-axis angle
+    theta_dot: float          # rad/s, true
+    mode: int                 # mesh mode of the last physics step (twin.core.wormgear.MODE_NAMES)
+
+
+class ControllerFailed(Exception):
+    """The controller raised, or returned something that is not a torque (at time ``t``)."""
+
+    def __init__(self, controller, t: float, why: str):
+        self.t = t
+        super().__init__(f"controller {type(controller).__name__} failed at t = {t:.4f} s: "
+                         f"{why}")
+
+
+def _why(e: BaseException) -> str:
+    return " ".join(f"{type(e).__name__}: {e}".split())
+
+
+def as_torque(u) -> float:
+    """A controller's output as a torque (Nm): a real number, nothing else."""
+    if isinstance(u, bool) or not isinstance(u, numbers.Real):
+        text = repr(u)
+        raise TypeError(f"returned {type(u).__name__} {text[:40]}"
+                        f"{'...' if len(text) > 40 else ''}, not a torque (a real number, Nm)")
+    return float(u)
+
+
+class ClosedLoop:
+    """A prepared scenario's controller closing the loop over its twin, a period at a time.
+
+    ``ClosedLoop.of(prep)`` closes the loop of a :class:`twin.core.runner.Prepared`
+    (scenario, plant, controller); ``ClosedLoop(twin)`` without a controller takes its
+    torques from outside (``step(tau)``). ``reset()`` starts a run; ``step()`` runs one control period
+    with the controller, ``step(tau)`` with a torque from outside (Nm, saturated as the
+    controller's); ``advance(n)`` runs n physics steps (the controller called at each control
+    instant reached); ``run()`` is the whole batch run; ``result()`` the Result so far.
+    ``setpoint`` (rad), when not None, replaces the task's reference for the controller (its
+    derivatives 0). ``done``, ``status`` ("ok", "diverged", "controller_failed"), ``message``.
+    """
+
+    def __init__(self, twin: Twin, controller=None, controller_params: dict | None = None):
+        from controllers import Measurement
+        self._M = Measurement
+        self.twin = tw = twin
+        self.controller = ctrl = controller if controller is not None else _NoController()
+        self.controller_params = dict(controller_params or {})
+        self.signal_names = names = tuple(getattr(ctrl, "signals", ()) or ())
+        self._internals = getattr(ctrl, "internals", None) if names else None
+        self._nan_row = (math.nan,) * len(names)
+        lim = tw.plant.derived.torque_limit
+        self.torque_limit = math.inf if lim is None else lim     # Nm
+        s = tw.scenario.sensors
+        self.encoder = Encoder(s.encoder_step_deg, s.velocity, tw.dt_control)
+        self._window = tw.window_periods
+        self.setpoint: float | None = None
+        self.failed: ControllerFailed | None = None
+        self.obs: Observation | None = None
+        self.command = 0.0           # Nm, the last command as given (before saturation)
+
+    @classmethod
+    def of(cls, prep) -> "ClosedLoop":
+        """The loop of a prepared scenario (its plant compiled once, its controller)."""
+        return cls(Twin(prep.scenario, prep.plant), prep.controller, prep.controller_params)
+
+    # -- a run ---------------------------------------------------------------------------------
+    def reset(self, x0=None) -> Observation:
+        """Start again at t = 0 (``x0`` = (θ, θ̇), default the scenario's); the controller is
+        reset too (a controller whose reset raises fails the run at once)."""
+        self.twin.reset(x0)
+        self.encoder.reset()
+        self._k = 0                    # control periods done (in this window)
+        self._THM: list[float] = []    # per period: the encoder value its command was based on
+        self._TCMD: list[float] = []   # per period: the command as given
+        self._SIG: list = []           # per period: the controller's signals
+        self.failed = None
+        self.command = 0.0
+        self.obs = self._observe()
+        try:
+            self.controller.reset()
+        except (Exception, SystemExit) as e:
+            self.failed = ControllerFailed(self.controller, 0.0, "reset(): " + _why(e))
+        return self.obs
+
+    @property
+    def done(self) -> bool:
+        return self.failed is not None or self.twin.done
+
+    @property
+    def status(self) -> str:
+        return CONTROLLER_FAILED if self.failed is not None else self.twin.status
+
+    @property
+    def message(self) -> str:
+        return str(self.failed) if self.failed is not None else self.twin.message
+
+    @property
+    def applied_torque(self) -> float:
+        """The torque held on the plant now (Nm, saturated)."""
+        return self.twin.applied_torque
+
+    def step(self, command: float | None = None, tau_cut: float | None = None) -> Observation:
+        """One control period: the controller's torque (or ``command``, Nm) held over it."""
+        if self.done:
+            raise RuntimeError(f"the run is over ({self.status}): call reset()")
+        if self._k >= self._window and self.twin.unbounded:
+            self.flush()      # a full window nobody took (a run driven by hand): drop it
+        if self._decide(command):
+            self.twin.step(self._tau, tau_cut)
+            self._k += 1
+            self.obs = self._observe()
+        return self.obs
+
+    def advance(self, n: int, command: float | None = None, tau_cut: float | None = None
+                ) -> Observation:
+        """``n`` physics steps (fewer once the run is done). At each control instant reached
+        a new period starts (the controller's command, or ``command``); ``command`` given is
+        held from now on (an input from outside, changed between calls). The observation is
+        that of the last control instant, with the true state now."""
+        tw, nsub = self.twin, self.twin.n_sub
+        left = int(n)
+        while left > 0 and not self.done:
+            into = tw.steps_done % nsub
+            if into == 0:
+                if not self._decide(command):
+                    break
+            elif command is not None:
+                self._tau = self._saturate(float(command))
+            chunk = min(nsub - into, left)
+            tw.step(self._tau, tau_cut, chunk)
+            left -= chunk
+            if tw.steps_done % nsub == 0 or tw.done:
+                self._k += 1
+                self.obs = self._observe()
+        st = tw.observe()
+        return self.obs._replace(theta=st.theta, theta_dot=st.theta_dot, mode=st.mode)
+
+    @property
+    def measured_angle(self) -> float:
+        """The encoder's angle of the state now (rad)."""
+        return self.encoder.quantize(self.twin.state[0])
+
+    # -- one period's parts --------------------------------------------------------------------
+    def _decide(self, command) -> bool:
+        """The torque of the period starting now (``self._tau``); False if the run ended."""
+        obs = self.obs
+        m = obs.measurement
+        if command is None:
+            ctrl = self.controller
+            sp = self.setpoint
+            if sp is not None:
+                m = self._M(m.theta, m.theta_dot, sp, 0.0, 0.0)
+            try:   # zero-cost unless it raises (CPython 3.11)
+                u = ctrl(obs.t, m)
+                tau = u if type(u) is float else as_torque(u)
+                if self._internals is not None:
+                    row = self._internals()
+                    if len(row) != len(self.signal_names):
+                        raise ValueError(f"internals() returned {len(row)} values for the "
+                                         f"{len(self.signal_names)} signals "
+                                         f"{', '.join(self.signal_names)}")
+                    self._SIG.append(row)
+            except (Exception, SystemExit) as e:
+                self.failed = ControllerFailed(ctrl, obs.t, _why(e))
+                return False
+        else:
+            tau = float(command)
+            if self._internals is not None:
+                self._SIG.append(self._nan_row)
+        self.command = tau
+        self._TCMD.append(tau)
+        if not math.isfinite(tau):
+            self.twin.end("diverged", f"controller returned {tau} at t = {obs.t:.4f} s")
+            return False
+        self._THM.append(m.theta)
+        self._tau = self._saturate(tau)
+        return True
+
+    def _saturate(self, tau: float) -> float:
+        lim = self.torque_limit
+        return lim if tau > lim else (-lim if tau < -lim else tau)
+
+    def _observe(self) -> Observation:
+        """The observation at the control instant now (the encoder samples once per instant);
+        at the end of a run whose duration ends inside a period, at the end time."""
+        tw = self.twin
+        st = tw.observe()
+        if tw.status != "ok" and self.obs is not None:
+            return self.obs._replace(t=st.t, theta=st.theta, theta_dot=st.theta_dot)
+        thm, wm = self.encoder(st.theta, st.theta_dot)
+        i, nsub = tw.steps_done, tw.n_sub
+        if i % nsub == 0:          # a control instant
+            k = i // nsub
+            t = k * tw.dt_control
+            xd, xdd, xddd = tw.reference(k)
+        else:                      # the run ended inside a period: at the end time
+            t = st.t
+            xd, xdd, xddd = (float(a[0]) for a in tw.task.setpoint(np.array([t])))
+        return Observation(t, self._M(thm, wm, xd, xdd, xddd), st.theta, st.theta_dot, st.mode)
+
+    # -- the batch run -------------------------------------------------------------------------
+    def run(self, progress=None, observer=None, sink=None) -> Result:
+        """The whole run from reset; its Result.
+
+        ``progress(fraction)`` is called now and then with the simulated fraction done.
+        ``observer(twin, obs, tau, signals)``, if given, is called after every control period
+        (``obs`` what the controller saw, ``tau`` its command, ``signals`` its internal
+        signals or None); a true return ends the run there, with status "interrupted".
+        An unbounded scenario (``sim.duration = inf``) runs until the observer stops it (or it
+        diverges); every full window of rows (``Twin.window_periods``) is handed to
+        ``sink(partial Result)`` and dropped, so memory stays bounded; the Result returned
+        holds the last window.
+        """
+        tw = self.twin
+        if tw.unbounded and observer is None:
+            raise ScenarioError("sim.duration", "inf runs until stopped: only a live run can "
+                                "(a-axis run --realtime, or an observer that stops it)",
+                                tw.scenario.source)
+        K = tw.n_control
+        if K is None:                   # unbounded: no fraction to report
+            progress = None
+        every = max((K or 1) // 20, 1)
+        window = tw.window_periods if tw.unbounded else 0
+        step, SIG = self.step, None
+        t_wall = time.perf_counter()
+        self.reset()
+        stopped = False
+        k = 0
+        while not self.done:
+            seen = self.obs
+            step()
+            if self.failed is not None:
+                break
+            k += 1
+            if progress is not None and (k - 1) % every == 0:
+                progress((k - 1) / K)
+            if observer is not None:
+                SIG = self._SIG
+                if observer(tw, seen, self.command, SIG[-1] if self._internals and SIG
+                            else None):
+                    stopped = True
+                    break
+            if window and k % window == 0 and not tw.done:   # a full window of a live twin
+                if sink is not None:
+                    sink(self.result(time.perf_counter() - t_wall))
+                self.flush()
+        result = self.result(time.perf_counter() - t_wall)
+        if progress is not None:
+            progress(1.0)
+        if stopped and result.status == "ok":
+            result.status = "interrupted"
+            result.message = f"stopped at t = {result.duration:.4f} s"
+        return result
+
+    def _measured_rows(self, theta: np.ndarray) -> np.ndarray:
+        """Per physics row, the encoder value the period's command was based on; the final
+        row the encoder's reading of the state at the end."""
+        n, nsub = len(theta), self.twin.n_sub
+        if self._THM:
+            THM = per_row(self._THM, range(0, nsub * len(self._THM), nsub), n, math.nan)
+        else:
+            THM = theta.copy()
+        th = theta[-1]
+        THM[-1] = self.encoder.quantize(th) if math.isfinite(th) else th
+        return THM
+
+    def flush(self) -> None:
+        """Drop the rows held so far (an unbounded run's full window; see Twin.flush)."""
+        self.twin.flush()
+        self._k = 0
+        self._THM.clear()
+        self._TCMD.clear()
+        self._SIG.clear()
+
+    def result(self, wall: float = 0.0) -> Result:
+        """The Result of the run so far (of the current window when unbounded)."""
+        tw = self.twin
+        status, message = self.status, self.message
+        h = tw.history()
+        names, rows = self.signal_names, self._SIG
+        try:
+            SIG = np.asarray(rows, dtype=float).reshape(len(rows), len(names))
+        except (TypeError, ValueError) as e:   # a signal that is not a number: keep what is
+            j = _first_bad_row(rows)
+            failed = self.failed or ControllerFailed(
+                self.controller, float(tw.t_control[j]),
+                f"internals() returned a non-number: {_why(e)}")
+            status, message = CONTROLLER_FAILED, str(failed)
+            rows = rows[:j]
+            SIG = np.asarray(rows, dtype=float).reshape(len(rows), len(names))
+        THM = self._measured_rows(h["theta"])
+        units = tuple(getattr(self.controller, "units", ()) or ())
+        k_done = len(self._THM)
+        return Result(
+            scenario=tw.scenario, t=h["t"], theta=h["theta"], theta_dot=h["theta_dot"],
+            theta_ref=h["theta_ref"], theta_ref_dot=h["theta_ref_dot"], theta_meas=THM,
+            tau_m=h["tau_m"], mode=h["mode"], tau_load=h["tau_load"], p_loss=h["p_loss"],
+            t_control=tw.t_control[:len(rows) if names else k_done],
+            signals={name: SIG[:, j] for j, name in enumerate(names)},
+            signal_units=dict(zip(names, units)), tau_cmd=np.asarray(self._TCMD),
+            status=status, message=message, wall_time_s=wall,
+            derived=tw.plant.derived.as_dict(), plant=tw.plant,
+            controller_params=self.controller_params)
+
+
+class _NoController:
+    """The controller of a loop driven from outside: every command is given to ``step``."""
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, t, m):
+        raise RuntimeError("this loop has no controller: give step() the torque")
+
+
+def _first_bad_row(rows: list) -> int:
+    for j, row in enumerate(rows):
+        try:
+            [float(x) for x in row]
+        except (TypeError, ValueError):
+            return j
+    return len(rows)
