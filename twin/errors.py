@@ -51,7 +51,3 @@ class PlantError(TwinError, ValueError):
 
     def __reduce__(self):
         return type(self), (self.key, self.why)
-
-
-class SimulationDiverged(TwinError, ArithmeticError):
-    """The simulated state became non-finite or left any physical bound."""

@@ -43,6 +43,7 @@ import numpy as np
 
 from twin.errors import ScenarioError
 from twin.core.params import PlantParams
+from twin.core.loop import ClosedLoop
 from twin.core.sampler import parse_dist, parse_seed
 from twin.core.scenario import as_scenario, from_dict, read_toml
 from twin.core.twin import OMEGA_MAX, THETA_MAX, Twin
@@ -100,7 +101,8 @@ class AAxisEnv(gym.Env):
         self.twin = self._base
         self.metadata = {**self.metadata, "render_fps": 1.0 / self._base.dt_control}
 
-        lim = self._base.torque_limit
+        self.loop = ClosedLoop(self._base)
+        lim = self.loop.torque_limit
         if torque_bound is None:
             torque_bound = lim if math.isfinite(lim) else UNLIMITED_TORQUE_BOUND
         if not (isinstance(torque_bound, (int, float)) and not isinstance(torque_bound, bool)
@@ -147,7 +149,8 @@ class AAxisEnv(gym.Env):
         if overrides is None and self._sampler is not None:
             overrides = self._sampler(self.np_random)["plant"]
         self.twin = self._twin_for(overrides or {})
-        obs = self.twin.reset()
+        self.loop = ClosedLoop(self.twin)
+        obs = self.loop.reset()
         self._obs, self._tau_prev, self._tau = obs, None, 0.0
         self._periods_left = self.twin.n_control
         info = self._info(obs)
@@ -156,12 +159,13 @@ class AAxisEnv(gym.Env):
 
     def step(self, action):
         tau = self._action(action) * self.torque_scale
-        tw = self.twin
-        obs = tw.step(tau)
+        loop = self.loop
+        obs = loop.step(tau)
         self._obs = obs
         m = obs.measurement
-        lim = tw.torque_limit
-        tau = lim if tau > lim else (-lim if tau < -lim else tau)    # as applied
+        if math.isfinite(tau):
+            tau = loop.applied_torque      # as applied (saturated)
+        tw = loop.twin
         lo, hi = self.range
         left = tw.status == "ok" and not lo < obs.theta < hi
         terminated = left or tw.status == "diverged"
