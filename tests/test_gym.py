@@ -372,6 +372,14 @@ def test_import_twin_does_not_import_gymnasium():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+def test_the_env_and_its_sampler_import_no_study():
+    code = ("import sys, twin.faces.gym as g; g.plant_sampler(%r); "
+            "print(sorted(m for m in sys.modules if m.startswith('twin.studies')))" % ROBUSTNESS)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
 def test_default_scenario_names_the_papers_sine_file():
     p = tg.default_scenario()
     assert p.is_file() and load_scenario(p).name == "sine_tsmc_sat"
