@@ -7,8 +7,8 @@ an output. Outputs ``theta``, ``theta_dot`` (true, rad and rad/s), ``theta_meas`
 rad) and ``mode`` (0 stuck, 1 fwd, 2 back). The scenario's ``[plant]`` and ``[sensors]`` values
 are parameters, fixed after initialization. ``doStep`` takes any whole number of physics steps.
 
-It runs on :class:`twin.core.twin.Twin` stepped one physics step at a time, so the twin's package
-must be importable: the copy packaged beside this file is used unless the process has already
+It drives :class:`twin.core.loop.ClosedLoop` (``advance``: any whole number of physics steps,
+the embedded controller at its control instants), so the twin's package must be importable: the copy packaged beside this file is used unless the process has already
 imported one. At import it needs only the standard library and pythonfmu (packaged too); the
 twin (numpy, mujoco) is imported when the experiment is set up.
 

@@ -1,8 +1,8 @@
 """The twin as a Gymnasium environment: ``import twin.faces.gym`` registers ``AAxis-v0``.
 
-A thin layer on :class:`twin.core.twin.Twin`: an action is the motor torque held for one control
-period (``Twin.step``), the observation is what the drive's controller sees at the next
-control instant. Details, bounds and domain randomisation: ``docs/gym.md``.
+A thin driver of :class:`twin.core.loop.ClosedLoop` (the agent in the controller's place): an
+action is the motor torque held for one control period (``ClosedLoop.step``), the observation
+is what the drive's controller sees at the next control instant. Details, bounds and domain randomisation: ``docs/gym.md``.
 
 - Action: ``Box([-1], [1], float32)``, the motor torque as a fraction of L (Nm): the scenario
   plant's torque limit (50 Nm by default), or ``torque_bound`` (default 500 Nm when the plant
