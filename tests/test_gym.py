@@ -210,6 +210,10 @@ def test_leaving_the_joint_range_terminates_the_episode_at_the_bounds_cost(push,
     # staying the whole episode at the bound costs as much: leaving never pays
     assert sum(ep["reward"]) <= -env.error_bound * (500 - k + 1)
     assert k < 500
+    with pytest.raises(RuntimeError, match="call reset"):         # the episode is over
+        env.step(np.zeros(1, dtype=np.float32))
+    env.reset()
+    assert env.step(np.zeros(1, dtype=np.float32))[4]["status"] == "ok"
 
 
 def test_an_end_stop_at_the_range_also_ends_the_episode():

@@ -117,6 +117,7 @@ class AAxisEnv(gym.Env):
         self._obs = None
         self._tau_prev = None
         self._tau = 0.0
+        self._left = False
 
     def _error_bound(self) -> float:
         """The largest |θ − x_d| (rad) the axis can have inside its range over the episode:
@@ -153,12 +154,15 @@ class AAxisEnv(gym.Env):
         obs = self.loop.reset()
         self._obs, self._tau_prev, self._tau = obs, None, 0.0
         self._periods_left = self.twin.n_control
+        self._left = False
         info = self._info(obs)
         info["plant"] = dict(overrides or {})
         return np.array(obs.measurement, dtype=np.float32), info
 
     def step(self, action):
         tau = self._action(action) * self.torque_scale
+        if self._left:
+            raise RuntimeError("the episode is over (θ left the range): call reset()")
         loop = self.loop
         obs = loop.step(tau)
         self._obs = obs
@@ -180,6 +184,7 @@ class AAxisEnv(gym.Env):
         truncated = tw.done and not terminated
         info = self._info(obs)
         if left:
+            self._left = True
             info["status"] = LEFT_RANGE
             info["message"] = (f"θ = {obs.theta:.6g} rad left the range [{lo:.6g}, {hi:.6g}] "
                                f"rad at t = {obs.t:.4f} s")
