@@ -52,12 +52,13 @@ class NominalPlant:
     load_mass: float     # kg, m
     load_arm: float      # m, d
     gravity: float       # m/s², g
-    torque_limit: float | None  # Nm, motor torque limit (None: unlimited)
+    torque_limit: float = math.inf  # Nm, motor torque limit (math.inf: unlimited)
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "torque_limit" and v is None:
+            if f.name == "torque_limit" and (v is None or v == math.inf):
+                object.__setattr__(self, f.name, math.inf)   # None: the older spelling
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ControllerConfigError(f.name, f"must be a number, got {type(v).__name__}")
@@ -66,8 +67,9 @@ class NominalPlant:
         for name in ("A", "J_g", "g1", "g2", "i_b"):
             if getattr(self, name) <= 0:
                 raise ControllerConfigError(name, f"must be > 0, got {getattr(self, name)!r}")
-        if self.torque_limit is not None and self.torque_limit <= 0:
-            raise ControllerConfigError("torque_limit", f"must be > 0 or None, got {self.torque_limit!r}")
+        if self.torque_limit <= 0:
+            raise ControllerConfigError("torque_limit", f"must be > 0 (math.inf: unlimited), "
+                                        f"got {self.torque_limit!r}")
 
     @property
     def mgd(self) -> float:
@@ -80,7 +82,7 @@ class NominalPlant:
 
     @classmethod
     def from_derived(cls, derived: Mapping[str, float] | Any, *, load_mass: float, load_arm: float,
-                     gravity: float, torque_limit: float | None) -> "NominalPlant":
+                     gravity: float, torque_limit: float = math.inf) -> "NominalPlant":
         """Build from the derived values (a mapping or an object with attributes A, J_g, C1, C2,
         g1, g2, i_b, such as `Result.derived`); other keys are ignored."""
         def get(name: str) -> float:
@@ -95,7 +97,7 @@ class NominalPlant:
         return cls(A=get("A"), J_g=get("J_g"), C1=get("C1"), C2=get("C2"), g1=get("g1"),
                    g2=get("g2"), i_b=get("i_b"), load_mass=float(load_mass),
                    load_arm=float(load_arm), gravity=float(gravity),
-                   torque_limit=None if torque_limit is None else float(torque_limit))
+                   torque_limit=math.inf if torque_limit is None else float(torque_limit))
 
 
 @runtime_checkable

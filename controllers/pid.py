@@ -57,7 +57,7 @@ class PID:
         tau = p + i + d
         lim = self.limit
         # freeze the integral while saturated and the error pushes further into the limit
-        if lim is None or not ((tau >= lim and e > 0.0) or (tau <= -lim and e < 0.0)):
+        if not ((tau >= lim and e > 0.0) or (tau <= -lim and e < 0.0)):
             self.integral += e * self.dt
         return tau
 

@@ -84,8 +84,7 @@ class ClosedLoop:
         self.signal_names = names = tuple(getattr(ctrl, "signals", ()) or ())
         self._internals = getattr(ctrl, "internals", None) if names else None
         self._nan_row = (math.nan,) * len(names)
-        lim = tw.plant.derived.torque_limit
-        self.torque_limit = math.inf if lim is None else lim     # Nm
+        self.torque_limit = tw.plant.derived.torque_limit     # Nm (math.inf: unlimited)
         s = tw.scenario.sensors
         self.encoder = Encoder(s.encoder_step_deg, s.velocity, tw.dt_control)
         self._window = tw.window_periods

@@ -92,7 +92,7 @@ class Derived:
     load_mass: float  # kg
     load_arm: float   # m
     gravity: float    # m/s²
-    torque_limit: float | None  # Nm, None = unlimited
+    torque_limit: float         # Nm, math.inf = unlimited (0 in a scenario file)
     viscous: float    # Nm·s/rad on the gear
     mesh: str
 

@@ -156,7 +156,7 @@ class Plant:
         self.derived = Derived(J_w=J_w, J_g=J_g, A=A, C1=c1, C2=c2, C0=c0, g1=self.gear.g1,
                                g2=self.gear.g2, i_b=p["i_b"], i_wg=p["i_wg"], mu=p["mu"],
                                load_mass=p["load_mass"], load_arm=p["load_arm"],
-                               gravity=p["gravity"], torque_limit=tl if tl > 0 else None,
+                               gravity=p["gravity"], torque_limit=tl if tl > 0 else math.inf,
                                viscous=self.params.viscous, mesh=self.params.mesh)
         m.dof_armature[self.dof] = A / c0
         # Skip what contributes nothing here: no geom collides, the runner reads qpos/qvel
