@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from twin.outputs.files import timeseries_csv
+from twin.core import metrics
 from twin.core.metrics import METRIC_NAMES, check_expect, compute
 from twin.core.result import Result
 from twin.core.runner import simulate
@@ -171,3 +172,30 @@ def test_expect_reports_one_line_per_failed_check():
 
 def test_expect_on_a_missing_metric_fails():
     assert len(check_expect(MET, {"settling_time": {"lt": 1.0}})) == 1
+
+
+@pytest.mark.parametrize("name", ["sine_tsmc_sat", "step_pid", "step_tsmc_sign", "sine_fsmc"])
+def test_metrics_streamed_window_by_window_are_those_of_the_whole_run(monkeypatch, name):
+    import twin.core.twin
+    from twin.core.loop import joined
+    from twin.core.runner import prepare, run
+    from twin.core.scenario import load_scenario
+    from twin.resources import scenario_dir
+    sc = load_scenario(scenario_dir("paper") / f"{name}.toml")
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", 37)
+    parts = []
+    last = run(prepare(sc), sink=parts.append)
+    assert len(parts) >= 20
+    stream = metrics.Stream(sc)
+    for p in parts:
+        stream.add(p)
+    got = stream.finish(last)
+    want = metrics.compute(joined(parts + [last]))
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        if k in ("wall_time_s", "real_time_factor"):
+            continue
+        if isinstance(v, float):
+            assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-15), k
+        else:
+            assert got[k] == v, k

@@ -145,3 +145,41 @@ def test_a_run_that_nothing_can_stop_is_refused():
     from twin.core.runner import simulate
     with pytest.raises(ScenarioError, match="inf runs until stopped"):
         simulate(unbounded())
+
+
+@pytest.mark.parametrize("name", ["sine_tsmc_sat", "step_pid", "sine_fsmc", "cut_partial"])
+def test_a_long_bounded_run_held_window_by_window_is_the_run_held_whole(monkeypatch, name):
+    # the twin holds at most WINDOW_PERIODS periods of rows; a Result without a sink joins
+    # the windows: the same arrays as one window holding the whole run
+    from twin.core.scenario import load_scenario
+    from twin.resources import scenario_dir
+    if name == "cut_partial":    # a cutting torque, and a last period cut short
+        sc = {**BASE, "sim": {**BASE["sim"], "duration": 4.005, "dt_physics": 0.001}}
+    else:
+        sc = load_scenario(scenario_dir("paper") / f"{name}.toml")
+    whole = run(prepare(sc))
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    prep = prepare(sc)
+    windowed = Twin(prep.scenario, prep.plant)
+    assert windowed.windowed and windowed.window_periods == WINDOW
+    got = run(prep)
+    for f in ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas", "tau_m",
+              "mode", "tau_load", "p_loss", "t_control", "tau_cmd"):
+        assert np.array_equal(getattr(got, f), getattr(whole, f)), f
+    assert got.signals.keys() == whole.signals.keys()
+    for k in whole.signals:
+        assert np.array_equal(got.signals[k], whole.signals[k]), k
+    assert (got.status, got.message) == (whole.status, whole.message)
+
+
+def test_a_twin_driven_by_hand_holds_one_window_of_a_long_run(monkeypatch):
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    loop = ClosedLoop(Twin({**BASE, "sim": {**BASE["sim"], "duration": 5 * WINDOW * 0.01}}))
+    loop.reset()
+    k = 0
+    while not loop.done:
+        loop.step(1.0)
+        k += 1
+        assert len(loop.twin.history()["t"]) <= WINDOW * loop.twin.n_sub + 1
+        assert len(loop.result().tau_cmd) <= WINDOW
+    assert k == 5 * WINDOW and loop.twin.time == pytest.approx(5 * WINDOW * 0.01)

@@ -15,6 +15,7 @@ observer), the OPC UA server (``step`` with the controller or a torque from a cl
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 import time
@@ -138,7 +139,7 @@ class ClosedLoop:
         """One control period: the controller's torque (or ``command``, Nm) held over it."""
         if self.done:
             raise RuntimeError(f"the run is over ({self.status}): call reset()")
-        if self._k >= self._window and self.twin.unbounded:
+        if self._k >= self._window and self.twin.windowed:
             self.flush()      # a full window nobody took (a run driven by hand): drop it
         if self._decide(command):
             self.twin.step(self._tau, tau_cut)
@@ -241,10 +242,11 @@ class ClosedLoop:
         ``observer(twin, obs, tau, signals)``, if given, is called after every control period
         (``obs`` what the controller saw, ``tau`` its command, ``signals`` its internal
         signals or None); a true return ends the run there, with status "interrupted".
-        An unbounded scenario (``sim.duration = inf``) runs until the observer stops it (or it
-        diverges); every full window of rows (``Twin.window_periods``) is handed to
-        ``sink(partial Result)`` and dropped, so memory stays bounded; the Result returned
-        holds the last window.
+        Every full window of rows (``Twin.window_periods``) is handed to ``sink(partial
+        Result)`` and dropped, so memory stays bounded however long the run; the Result
+        returned then holds the last window. Without a sink a bounded run's windows are
+        joined into one Result. An unbounded scenario (``sim.duration = inf``) runs until the
+        observer stops it (or it diverges).
         """
         tw = self.twin
         if tw.unbounded and observer is None:
@@ -255,7 +257,8 @@ class ClosedLoop:
         if K is None:                   # unbounded: no fraction to report
             progress = None
         every = max((K or 1) // 20, 1)
-        window = tw.window_periods if tw.unbounded else 0
+        window = tw.window_periods if tw.windowed else 0
+        parts = []                      # a bounded run's full windows, when nobody takes them
         step, SIG = self.step, None
         t_wall = time.perf_counter()
         self.reset()
@@ -275,11 +278,16 @@ class ClosedLoop:
                             else None):
                     stopped = True
                     break
-            if window and k % window == 0 and not tw.done:   # a full window of a live twin
+            if window and k % window == 0 and not tw.done:   # a full window
+                part = self.result(time.perf_counter() - t_wall)
                 if sink is not None:
-                    sink(self.result(time.perf_counter() - t_wall))
+                    sink(part)
+                elif not tw.unbounded:
+                    parts.append(part)
                 self.flush()
         result = self.result(time.perf_counter() - t_wall)
+        if parts:
+            result = joined(parts + [result])
         if progress is not None:
             progress(1.0)
         if stopped and result.status == "ok":
@@ -336,6 +344,22 @@ class ClosedLoop:
             status=status, message=message, wall_time_s=wall,
             derived=tw.plant.derived.as_dict(), plant=tw.plant,
             controller_params=self.controller_params)
+
+
+ROW_FIELDS = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas", "tau_m",
+              "mode", "tau_load", "p_loss")
+
+
+def joined(parts: list) -> Result:
+    """One Result of consecutive windows of a run (each window's final row is the next one's
+    first: it is kept once); the last window's status, message and wall time."""
+    last = parts[-1]
+    rows = {f: np.concatenate([getattr(p, f)[:-1] for p in parts[:-1]] + [getattr(last, f)])
+            for f in ROW_FIELDS}
+    return dataclasses.replace(
+        last, **rows, t_control=np.concatenate([p.t_control for p in parts]),
+        tau_cmd=np.concatenate([p.tau_cmd for p in parts]),
+        signals={k: np.concatenate([p.signals[k] for p in parts]) for k in last.signals})
 
 
 class _NoController:

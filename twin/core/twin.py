@@ -28,7 +28,7 @@ from twin.core.task import Task
 from twin.core.wormgear import STUCK
 from twin.errors import PlantError, ScenarioError
 
-WINDOW_PERIODS = 2000   # control periods an unbounded twin holds before flushing (20 s at 0.01 s)
+WINDOW_PERIODS = 2000   # control periods a twin holds at most before flushing (20 s at 0.01 s)
 THETA_MAX = 1e3     # rad: beyond this (or non-finite) the run has diverged
 OMEGA_MAX = 1e3     # rad/s
 
@@ -81,21 +81,25 @@ class Twin:
         self.task = Task.of(sc)
         sim = sc.sim
         self.dt_physics, self.dt_control, self.n_sub = sim.dt_physics, sim.dt_control, sim.n_sub
-        # sim.duration = inf: a twin that runs until stopped, holding one window of rows at a
-        # time (flush() hands it on); else the whole run is one window
+        # The twin holds one window of rows at a time, at most WINDOW_PERIODS control periods
+        # (flush() hands a full one on): a long run's memory does not grow with its length.
+        # sim.duration = inf: a twin that runs until stopped.
         self.unbounded = math.isinf(sim.duration)
         if self.unbounded:
             self.n_steps = self.n_control = None
             K = WINDOW_PERIODS
             N = K * self.n_sub
         else:
-            self.n_steps = N = sim.n_steps
-            self.n_control = K = -(-N // self.n_sub)
+            self.n_steps = sim.n_steps
+            self.n_control = -(-self.n_steps // self.n_sub)
+            K = min(self.n_control, WINDOW_PERIODS)
+            N = min(self.n_steps, K * self.n_sub)
+        self.windowed = self.unbounded or N < self.n_steps   # more than one window
         self._N, self._K = N, K          # rows and control periods of one window
         self._i0 = self._k0 = 0          # physics steps and periods before the window
         self._xd, self._xdd, self._xddd, self._cutl = [], [], [], []
         self._window(0, 0)
-        self._has_cut = (sc.disturbance.kind != "none") if self.unbounded else \
+        self._has_cut = (sc.disturbance.kind != "none") if self.windowed else \
             bool(np.any(self.cut))
         # the A-axis range as a rigid end stop (plant.joint_limit), else unbounded
         self.range = self.plant.joint_range if sc.plant.joint_limit else (-math.inf, math.inf)
@@ -107,6 +111,8 @@ class Twin:
         """The profiles of the window that starts after i0 physics steps (k0 periods)."""
         N, K = self._N, self._K
         self._i0, self._k0 = i0, k0
+        # the rows of this window the run reaches (fewer than N in a bounded run's last one)
+        self._end = N if self.unbounded else min(N, self.n_steps - i0)
         self.t_rows = (i0 + np.arange(N + 1)) * self.dt_physics
         self.t_control = (k0 + np.arange(K)) * self.dt_control
         # Python floats for the controller: arithmetic on numpy scalars is several times slower
@@ -162,7 +168,7 @@ class Twin:
             self.flush()
         i = self._i
         n = self.n_sub if n is None else int(n)
-        n = min(n, self._N - i)
+        n = min(n, self._end - i)
         self._TAU.append(tau)
         self._HOLD.append(i)
         if tau_cut is not None:
@@ -180,7 +186,7 @@ class Twin:
                       f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
             self.done = True
         elif not self.unbounded:
-            self.done = i >= self._N
+            self.done = self._i0 + i >= self.n_steps
         return self.observe()
 
     def _stepper(self):
@@ -249,8 +255,9 @@ class Twin:
         """Drop the rows held so far (an unbounded run: whoever keeps them takes
         ``history()`` first, as runner.run's ``sink`` does); the current state becomes the
         first row of the next window. Memory stays bounded however long the run goes."""
-        if not self.unbounded:
-            raise RuntimeError("only an unbounded twin (sim.duration = inf) flushes its rows")
+        if not self.windowed:
+            raise RuntimeError("only a twin of more than one window (a run longer than "
+                               f"{WINDOW_PERIODS} control periods, or unbounded) flushes its rows")
         i = self._i0 + self._i
         self._window(i, i // self.n_sub)
         self._i = 0
@@ -319,7 +326,7 @@ class Twin:
     def _hold_cut(self, i: int, n: int, c: float) -> None:
         """The cutting torque c (Nm) on the n physics steps from row i (the last hold of the
         window also on its final row, for history)."""
-        N = self._N                  # rows of the window (the whole run when bounded)
+        N = self._end                # rows of the window
         j = i + n if i + n < N else N + 1
         self._cutl[i:j] = [c] * (j - i)      # the same list object the step loop reads
         self.cut[i:j] = c
