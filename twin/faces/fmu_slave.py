@@ -7,8 +7,8 @@ an output. Outputs ``theta``, ``theta_dot`` (true, rad and rad/s), ``theta_meas`
 rad) and ``mode`` (0 stuck, 1 fwd, 2 back). The scenario's ``[plant]`` and ``[sensors]`` values
 are parameters, fixed after initialization. ``doStep`` takes any whole number of physics steps.
 
-It runs on :class:`twin.core.twin.Twin` stepped one physics step at a time, so the twin's package
-must be importable: the copy packaged beside this file is used unless the process has already
+It drives :class:`twin.core.loop.ClosedLoop` (``advance``: any whole number of physics steps,
+the embedded controller at each control instant), so the twin's package must be importable: the copy packaged beside this file is used unless the process has already
 imported one.
 """
 
@@ -170,7 +170,7 @@ class AAxis(Fmi2Slave):
         d["metrics"] = {**d.get("metrics", {}), "settle_time": 0.0}
         d["sim"] = {**d["sim"], "duration": n * self.dt}
         self._loop = loop = ClosedLoop.of(prepare(as_scenario(d)))
-        self._twin = tw = loop.twin
+        self._twin = loop.twin
         obs = loop.reset()
         if self.with_controller:
             loop.setpoint = float(self.x_d)

@@ -22,7 +22,6 @@ import time
 from dataclasses import dataclass
 from urllib.parse import urlparse
 
-import numpy as np
 from asyncua import Server, ua
 from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
 from asyncua.server.user_managers import UserManager
