@@ -94,7 +94,7 @@ class WormGear:
 
     def mesh_torque(self, C, tau_b, tau_lt):
         """T_g = J_g θ̈ − τ_lt, the torque the mesh puts on the gear (Nm)."""
-        return (self.J_g * tau_b - self.A * tau_lt) / (self.A + C * self.J_g)
+        return self.power_flow(tau_b, tau_lt) / (self.A + C * self.J_g)
 
     def power_flow(self, tau_b, tau_lt):
         """φ = J_g τ_b − A τ_lt (Nm·kg m²): its sign is the sign of the mesh torque T_g."""
@@ -110,7 +110,7 @@ class WormGear:
         """
         if theta_dot == 0.0:
             return self.start_mode(tau_b, tau_lt)
-        return ((FWD if (self.J_g * tau_b - self.A * tau_lt) * theta_dot > 0.0 else BACK),
+        return ((FWD if self.power_flow(tau_b, tau_lt) * theta_dot > 0.0 else BACK),
                 (1 if theta_dot > 0.0 else -1))
 
     def start_mode(self, tau_b: float, tau_lt: float) -> tuple[int, int]:
@@ -120,7 +120,7 @@ class WormGear:
         starts in σ if eq. 1 in that mode accelerates it in σ. At most one σ qualifies
         (C2 <= C1); none means τ_b lies in the stuck band [−C1 τ_l, −C2 τ_l] (inclusive).
         """
-        phi = self.J_g * tau_b - self.A * tau_lt
+        phi = self.power_flow(tau_b, tau_lt)
         for sigma in (1, -1):
             worm_drives = sigma * phi > 0.0
             c = self.C1 if worm_drives else self.C2
