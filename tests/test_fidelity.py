@@ -26,7 +26,13 @@ except ImportError:                    # pragma: no cover
 
 MODE_NAMES = ("stuck", "fwd", "back")
 DT = 0.005                              # the twin's default dt_physics (docs/model.md)
-TOL = 1e-6                              # rad, the open-loop fidelity bound
+# rad: the open-loop fidelity bound. The twin reaches at most 2.4e-11 rad on the cases below
+# (and 1.3e-10 rad per rad of travel on 300 random schedules): 1e-9 keeps a margin of 40 (8)
+# and fails a 100-fold regression.
+TOL = 1e-9
+# Halving dt_physics divides the error by 16 (the integration's 4th order, measured 16.0 to
+# 16.6 on every case): it must divide it by at least 8.
+HALVING_GAIN = 8.0
 OD = oracle.derived()
 C1, C2, I_B = OD["C1"], OD["C2"], OD["i_b"]
 
@@ -102,17 +108,17 @@ def test_default_dt_physics_is_0005():
 
 
 @pytest.mark.parametrize("name", CASES)
-def test_open_loop_theta_within_1e6_of_exact_at_default_dt(name):
+def test_open_loop_theta_within_1e9_of_exact_at_default_dt(name):
     _, r, _, err, _ = case_result(name)
     assert r.t[-1] == pytest.approx(5.0) and r.t[1] - r.t[0] == pytest.approx(DT)
     assert err <= TOL, f"{name}: max |θ_twin − θ_exact| = {err:.3e} rad"
 
 
 @pytest.mark.parametrize("name", CASES)
-def test_halving_dt_physics_does_not_increase_error(name):
+def test_halving_dt_physics_divides_the_error_as_its_order_says(name):
     _, _, r2, err, err2 = case_result(name)
     assert r2.t[1] - r2.t[0] == pytest.approx(DT / 2)
-    assert err2 <= err + 1e-12, f"{name}: error {err2:.3e} at dt/2 > {err:.3e} at dt"
+    assert err2 <= err / HALVING_GAIN, f"{name}: error {err2:.3e} at dt/2, {err:.3e} at dt"
 
 
 @pytest.mark.parametrize("name", CASES)
@@ -141,7 +147,7 @@ def test_fwd_back_switch_while_moving_matches_exact():
     assert np.max(np.abs(r.theta - th)) <= TOL
     r2 = run(LARGE_TORQUES, plant, dt=DT / 2)
     th2, _, _ = sol(r2.t)
-    assert np.max(np.abs(r2.theta - th2)) <= np.max(np.abs(r.theta - th)) + 1e-12
+    assert np.max(np.abs(r2.theta - th2)) <= np.max(np.abs(r.theta - th)) / HALVING_GAIN
 
 
 @pytest.mark.parametrize("x0,schedule", [
