@@ -3,18 +3,23 @@ timeseries.csv; --realtime paces a run to the wall clock and reports its latenes
 a run cleanly (outputs complete up to the last control period, status "interrupted", exit 5).
 
 These start processes (rerun's server, ``python -m twin.cli``) on the loopback interface
-only. The pacing test checks a behaviour (a 2 s real-time run takes about 2 s of wall time),
-with a wide margin; speed itself is measured by ``a-axis bench``."""
+only. The pacing tests check a behaviour (a 2 s real-time run takes 2 s of wall time and never
+less, late by no more than the lateness it reports); speed itself is measured by
+``a-axis bench``. Every wait is on a condition (a port, a line, a file), with a deadline."""
 
 from __future__ import annotations
 
 import json
 import os
+import pty
+import re
+import select
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -115,13 +120,14 @@ def _same_series(a: Recording, b: Recording) -> None:
 
 
 def test_a_streamed_run_reaches_rerun_with_the_numbers_of_its_file_and_csv(
-        rerun_server, tmp_path):
+        rerun_server, tmp_path, monkeypatch):
+    from twin import cli
     url, saved, server = rerun_server
     out, rrd = tmp_path / "out", tmp_path / "file.rrd"
-    proc = subprocess.run(_cli("run", SINE_FSMC, "--set", "sim.duration=3", "--out", out,
-                               "--connect", url, "--rrd", rrd),
-                          capture_output=True, text=True, timeout=300, env=ENV, cwd=tmp_path)
-    assert proc.returncode in (0, 4), proc.stderr      # [expect] is for the full 10 s
+    monkeypatch.chdir(tmp_path)
+    # exit 0: the 3 s run meets the scenario's [expect] (its max error is the first seconds')
+    assert cli.main(["run", str(SINE_FSMC), "--set", "sim.duration=3", "--out", str(out),
+                     "--connect", url, "--rrd", str(rrd)]) == 0
     _stop(server)
     live, file = Recording(saved), Recording(rrd)
     _same_series(live, file)
@@ -187,53 +193,118 @@ def _scenario(duration):
                                      "metrics.settle_time": duration / 4})
 
 
-def test_a_real_time_run_takes_its_simulated_time_and_reports_lateness(tmp_path):
+# s: the loop's own start and end (the first period, the Result), outside the paced periods
+UNPACED_S = 0.3
+
+
+def _paced_run(tmp_path, duration: float, factor: float) -> tuple[dict, float]:
+    """``a-axis run --realtime factor`` in process: (metrics.json, wall time of the call)."""
+    from twin import cli
     out = tmp_path / "out"
     t0 = time.perf_counter()
-    proc = subprocess.run(_cli("run", SINE_FSMC, "--set", "sim.duration=2", *SETTLE,
-                               "--out", out, "--realtime", "1"),
-                          capture_output=True, text=True, timeout=300, env=ENV)
+    code = cli.main(["run", str(SINE_FSMC), "--set", f"sim.duration={duration}", *SETTLE,
+                     "--out", str(out), "--realtime", str(factor)])
     wall = time.perf_counter() - t0
-    assert proc.returncode in (0, 4), proc.stderr
-    met = json.loads((out / "metrics.json").read_text())
-    # the run itself (the loop) took 2 s of wall time, within 15 %; the process longer
-    assert 1.7 <= met["wall_time_s"] <= 2.3, met["wall_time_s"]
-    assert wall >= 2.0
-    assert met["realtime_factor_target"] == 1.0
-    assert 0.95 <= met["realtime_factor_achieved"] <= 1.05
-    assert met["paced_periods"] == 2.0 / _scenario(2.0).sim.dt_control
-    assert 0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
+    assert code == 0
+    return json.loads((out / "metrics.json").read_text()), wall
+
+
+def _assert_paced(met: dict, wall: float, duration: float, factor: float) -> None:
+    """Never ahead of the wall clock; behind it by no more than the lateness it reports."""
+    dt_control = _scenario(duration).sim.dt_control
+    paced = duration / factor                       # s of wall time the run must take
+    assert met["realtime_factor_target"] == factor
+    assert met["paced_periods"] == round(duration / dt_control)
+    late = met["lateness_max_s"]
+    assert 0 <= met["lateness_p99_s"] <= late
     assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= met["paced_periods"]
+    # achieved = simulated / paced wall time, the latter = paced + the last period's lateness
+    assert duration / (paced + late) <= met["realtime_factor_achieved"] <= factor * (1 + 1e-12)
+    # the loop: from its first period's deadline on, paced (the first period is not waited)
+    assert paced - dt_control / factor <= met["wall_time_s"] <= paced + late + UNPACED_S, met
+    assert wall >= paced
+
+
+def test_a_real_time_run_takes_its_simulated_time_and_reports_lateness(tmp_path):
+    met, wall = _paced_run(tmp_path, 2.0, 1.0)
+    _assert_paced(met, wall, 2.0, 1.0)
 
 
 def test_half_speed_takes_twice_as_long(tmp_path):
-    out = tmp_path / "out"
-    proc = subprocess.run(_cli("run", SINE_FSMC, "--set", "sim.duration=0.5", *SETTLE,
-                               "--out", out, "--realtime", "0.5"),
-                          capture_output=True, text=True, timeout=300, env=ENV)
-    assert proc.returncode in (0, 4), proc.stderr
-    met = json.loads((out / "metrics.json").read_text())
-    assert 0.85 <= met["wall_time_s"] <= 1.15, met["wall_time_s"]
-    assert 0.45 <= met["realtime_factor_achieved"] <= 0.55
+    met, wall = _paced_run(tmp_path, 0.5, 0.5)
+    _assert_paced(met, wall, 0.5, 0.5)
+
+
+class _Terminal:
+    """A process's stderr on a pseudo-terminal (so that ``a-axis run`` shows its progress
+    line), drained by a thread; ``wait_until(seen)`` until ``seen(text so far)``."""
+
+    def __init__(self):
+        self.master, self.slave = pty.openpty()
+        self.text, self.closed = "", False
+        self.changed = threading.Condition()
+        self.thread = threading.Thread(target=self._drain, daemon=True)
+
+    def start(self):
+        os.close(self.slave)                       # the process holds it now
+        self.thread.start()
+
+    def _drain(self):
+        while True:
+            select.select([self.master], [], [], 1.0)
+            try:
+                chunk = os.read(self.master, 4096)
+            except OSError:                        # EIO: the process closed its end
+                chunk = b""
+            with self.changed:
+                self.text += chunk.decode(errors="replace")
+                self.closed = not chunk
+                self.changed.notify_all()
+            if not chunk:
+                os.close(self.master)
+                return
+
+    def wait_until(self, seen, what: str, timeout: float = 60.0) -> None:
+        with self.changed:
+            self.changed.wait_for(lambda: seen(self.text) or self.closed, timeout)
+            assert seen(self.text), f"{what} not seen within {timeout} s: {self.text[-500:]!r}"
+
+    def rest(self, timeout: float = 60.0) -> str:
+        self.thread.join(timeout)
+        assert not self.thread.is_alive()
+        return self.text
+
+
+def _simulated(text: str) -> float:
+    """The last simulated time (s) the progress line shows (0 before it shows)."""
+    return max(map(float, re.findall(r"([\d.]+) / \S+ s simulated", text)), default=0.0)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_sigint_ends_a_run_cleanly_with_complete_outputs(tmp_path, sig):
     out, rrd = tmp_path / "out", tmp_path / "run.rrd"
+    term = _Terminal()
     proc = subprocess.Popen(_cli("run", SINE_FSMC, "--out", out, "--realtime", "1", "--rrd",
-                                 rrd), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 rrd), stdout=subprocess.PIPE, stderr=term.slave,
                             text=True, env=ENV)
-    line = proc.stderr.readline()             # the run has started (handlers installed)
-    assert "Ctrl-C stops it" in line, line
-    time.sleep(1.0)
-    proc.send_signal(sig)
-    stdout, stderr = proc.communicate(timeout=120)
+    term.start()
+    try:
+        term.wait_until(lambda text: "Ctrl-C stops it" in text, "the start line")
+        # the run is going, inside its loop (the progress line, from 0.5 s of wall time on)
+        term.wait_until(lambda text: _simulated(text) >= 0.5, "0.5 s simulated")
+        proc.send_signal(sig)
+        proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    stderr = term.rest()
     assert proc.returncode == 5, stderr
     assert "interrupted" in stderr
     met = json.loads((out / "metrics.json").read_text())
     assert met["status"] == "interrupted"
     t = _csv_column(out / "timeseries.csv", "t")
-    assert 0.5 <= t[-1] <= 5.0           # stopped about 1 s in, long before the 10 s end
+    assert 0.5 <= t[-1] <= 5.0           # stopped after the 0.5 s seen, long before the end
     dt = _scenario(1.0).sim
     n_sub = dt.n_sub
     assert (len(t) - 1) % n_sub == 0     # whole control periods
@@ -280,7 +351,7 @@ def test_a_plain_run_has_no_logging_observer(monkeypatch, tmp_path):
                         lambda self, *a, **k: built.append(1) or None)
     code = cli.main(["run", str(SINE_FSMC), "--set", "sim.duration=0.5", *SETTLE, "--out",
                      str(tmp_path / "o")])
-    assert code in (0, 4) and not built
+    assert code == 0 and not built
 
 
 def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
@@ -308,7 +379,7 @@ def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
         t_end = time.monotonic() + 60
         want = 2 / _scenario(2.0).sim.dt_physics + 1
         while time.monotonic() < t_end:          # until the late viewer has every row
-            time.sleep(0.5)
+            time.sleep(0.1)                      # polling another process's file
             try:
                 got = Recording(tmp_path / "late.rrd")
                 if len(got.temporal("signals/position", "Scalars:scalars")[0]) == want:
@@ -320,7 +391,7 @@ def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
         if run.poll() is None:
             run.send_signal(signal.SIGINT)
         _, err = run.communicate(timeout=60)
-    assert run.returncode in (0, 4), err
+    assert run.returncode == 0, err
     late = Recording(tmp_path / "late.rrd")
     _same_series(late, Recording(rrd))
     t = _csv_column(out / "timeseries.csv", "theta")

@@ -766,7 +766,7 @@ def test_cli_run_writes_the_recording(tmp_path):
     rrd = tmp_path / "rec" / "run.rrd"
     code = cli.main(["run", str(SINE_FSMC), "--set", "sim.duration=3", "--out",
                      str(tmp_path / "out"), "--rrd", str(rrd)])
-    assert code in (0, 4)        # [expect] bounds are for the full run
+    assert code == 0             # the 3 s run meets the scenario's [expect] too
     rec = Recording(rrd)
     t, v = rec.temporal("signals/position", "Scalars:scalars")
     assert v.shape == (601, 3) and math.isclose(t[-1], 3e9)
