@@ -100,3 +100,22 @@ def test_find_cycle_finds_one():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
     assert find_cycle({"a": {"a"}}) == ["a", "a"]
+
+
+LAYERS = ("twin.core", "twin.outputs", "twin.faces", "twin.studies")   # lowest first
+
+
+def test_each_folder_imports_only_the_folders_below_it():
+    # core <- outputs <- faces <- studies <- cli: a face never imports a study, the core
+    # nothing of what runs it (imports inside functions count)
+    g = graph()
+    wrong = []
+    for m, targets in g.items():
+        layer = next((i for i, p in enumerate(LAYERS) if m.startswith(p + ".")), None)
+        if layer is None:
+            continue
+        for t in targets:
+            up = next((i for i, p in enumerate(LAYERS) if t.startswith(p + ".")), None)
+            if up is not None and up > layer or t == "twin.cli":
+                wrong.append(f"{m} -> {t}")
+    assert not wrong, "imports against the layers: " + ", ".join(sorted(wrong))
