@@ -163,7 +163,7 @@ def test_a_streamed_run_without_a_file_and_the_python_api(rerun_server, monkeypa
     monkeypatch.setattr(recording.Recorder, "plant",
                         lambda self, rows: batches.append(len(rows["t"])) or plant(self, rows))
     result, lateness = live_run(_scenario(1.0), connect=url, realtime=4.0)
-    assert result.status == "ok" and lateness["realtime_factor_target"] == 4.0
+    assert result.status == "ok" and lateness["real_time_factor_target"] == 4.0
     assert len(batches) >= 4 and sum(batches) == len(result.t)   # the last row: alone
     _stop(server)
     live = Recording(saved)
@@ -199,8 +199,8 @@ def test_a_real_time_run_takes_its_simulated_time_and_reports_lateness(tmp_path)
     # the run itself (the loop) took 2 s of wall time, within 15 %; the process longer
     assert 1.7 <= met["wall_time_s"] <= 2.3, met["wall_time_s"]
     assert wall >= 2.0
-    assert met["realtime_factor_target"] == 1.0
-    assert 0.95 <= met["realtime_factor_achieved"] <= 1.05
+    assert met["real_time_factor_target"] == 1.0
+    assert 0.95 <= met["real_time_factor"] <= 1.05
     assert met["paced_periods"] == 2.0 / _scenario(2.0).sim.dt_control
     assert 0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
     assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= met["paced_periods"]
@@ -214,7 +214,7 @@ def test_half_speed_takes_twice_as_long(tmp_path):
     assert proc.returncode in (0, 4), proc.stderr
     met = json.loads((out / "metrics.json").read_text())
     assert 0.85 <= met["wall_time_s"] <= 1.15, met["wall_time_s"]
-    assert 0.45 <= met["realtime_factor_achieved"] <= 0.55
+    assert 0.45 <= met["real_time_factor"] <= 0.55
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

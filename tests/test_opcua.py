@@ -377,7 +377,7 @@ def test_serve_realtime_paces_the_twin_and_reports_lateness(tmp_path):
     assert met["clock"] == "realtime" and met["paced_periods"] == 30
     assert 0.0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
     assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= 30
-    assert met["realtime_factor_target"] == 1.0
+    assert met["real_time_factor_target"] == 1.0
     # paced: the 30th period is not due before 0.29 s of wall time after the start
     assert met["wall_time_s"] >= 0.29
 

@@ -129,7 +129,7 @@ def test_a_live_twin_streams_its_rows_to_disk_and_stops_on_sigint(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     t_end = m["metrics_window_s"][1]
     assert m["status"] == "interrupted" and t_end > 20.0     # more than one window went by
-    assert m["realtime_factor_target"] == 40.0
+    assert m["real_time_factor_target"] == 40.0
     t = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1, usecols=0)
     assert t[0] == 0.0 and t[-1] == pytest.approx(t_end)
     np.testing.assert_allclose(np.diff(t), 0.005, rtol=1e-6)   # every row once, in order

@@ -10,7 +10,6 @@ machine and its load.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 import timeit
@@ -20,6 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import controllers  # noqa: E402
+from twin.cli import Parser  # noqa: E402
 from twin.core.runner import prepare, simulate  # noqa: E402
 from twin.core.scenario import from_dict, read_toml  # noqa: E402
 
@@ -54,16 +54,8 @@ def calls_of(kind: str):
     return prep.controller, rec.calls
 
 
-class _Parser(argparse.ArgumentParser):
-    """Bad arguments: one line ``error: ...`` and exit status 2, as the a-axis command does."""
-
-    def error(self, message):  # noqa: D102
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def main() -> int:
-    ap = _Parser()
+    ap = Parser(prog="fsmc_percall.py")
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall time (perf_counter) or this process's CPU time (process_time: "

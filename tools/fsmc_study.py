@@ -18,7 +18,6 @@ sensors, no torque limit, as `a-axis reproduce` builds them).
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import sys
 from pathlib import Path
@@ -28,6 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from controllers.fsmc import FSMC, LITERAL, VARIANTS, WORM_LAYER, Reading  # noqa: E402
+from twin.cli import Parser  # noqa: E402
 from twin.outputs.files import write_atomic  # noqa: E402
 from twin.core.metrics import compute  # noqa: E402
 from twin.core.runner import nominal_plant, prepare, simulate  # noqa: E402
@@ -298,16 +298,8 @@ def sweep_table(root: Path) -> str:
     return "\n".join(out) + "\n"
 
 
-class _Parser(argparse.ArgumentParser):
-    """Bad arguments: one line ``error: ...`` and exit status 2, as the a-axis command does."""
-
-    def error(self, message):  # noqa: D102
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def main(argv=None) -> int:
-    ap = _Parser(description=__doc__.splitlines()[0])
+    ap = Parser(prog="fsmc_study.py", description=__doc__.splitlines()[0])
     ap.add_argument("what", choices=("readings", "starts", "far", "theta_p", "gap", "sweep-file",
                                      "sweep-table", "all"))
     ap.add_argument("dir", nargs="?", help="output directory of sweep-file; the folder of the "

@@ -4,6 +4,7 @@ commands handed to their modules. The exit statuses are twin.outputs.report' (re
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import math
 import os
@@ -12,11 +13,15 @@ import time
 import warnings
 from pathlib import Path
 
+from twin import checks
 from twin.errors import ScenarioError
-from twin.outputs.files import check_writable
+from twin.outputs.files import RUN_FILES
 from twin.outputs.report import (EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED,  # noqa: F401
                           EXIT_EXPECT, EXIT_INTERRUPTED, EXIT_OK, EXIT_WRITE, cannot_write,
                           fail, one_line, write_outputs)
+from twin.stop import stopping
+
+DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"   # rerun's local viewer / server
 
 def _warning_line(message, category, filename, lineno, line=None):
     return f"warning: {message}\n"
@@ -76,7 +81,6 @@ def cmd_run(args) -> int:
         from twin.faces import live
         return live.cli_run(sc, prep, out, rrd, writing_rrd, sinks, args.realtime, progress,
                             write_outputs)
-    from twin.faces.live import stopping
     with stopping() as stop:      # SIGINT/SIGTERM end the run after the current period
         result = run(prep, progress=progress, observer=stop)
     return write_outputs(sc, result, out, rrd, writing_rrd)
@@ -84,7 +88,8 @@ def cmd_run(args) -> int:
 
 def _run_unbounded(sc, prep, out, sinks, realtime, progress) -> int:
     """``sim.duration = inf`` (with --realtime): until Ctrl-C/SIGTERM; timeseries.csv grows a
-    window at a time (twin.outputs.files.RunWriter), memory holds one window."""
+    window at a time in the run's output set (twin.outputs.files.RunWriter), memory holds one
+    window."""
     import functools
 
     from twin.faces import live
@@ -144,19 +149,12 @@ def _check_run(args):
             cls = load_user_controller(args.controller, src)
             controller = _user_controller(cls, args.controller, sc)
         prep = prepare(sc, controller)
-        for flag, value in (("--out", args.out), ("--rrd", args.rrd)):
-            if value is not None and not value.strip():
-                raise ScenarioError(flag, "empty path", src)
-        out = Path(args.out) if args.out is not None else Path("runs") / sc.name
-        for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
-            check_writable(out / name, "--out", src)
-        rrd = Path(args.rrd) if args.rrd is not None else None
+        checks.nonempty(args.rrd, "--rrd", src)
+        out = checks.out_dir(args.out, Path("runs") / sc.name, RUN_FILES, "--out", src)
+        rrd = checks.out_file(args.rrd, "--rrd", src)
         writing_rrd = None
         sinks = _sinks(args, rrd, src)
         if rrd is not None:
-            check_writable(rrd, "--rrd", src)
-            if rrd.exists() and not rrd.is_file():   # a device or a pipe: never replaced
-                raise ScenarioError("--rrd", f"{rrd} exists and is not a regular file", src)
             try:  # before the run: a missing recorder must not cost the run
                 from twin.outputs.recording import writing_rrd
             except ImportError as e:
@@ -170,18 +168,11 @@ def _check_run(args):
 def _sinks(args, rrd, src):
     """The live options of ``a-axis run``, checked (twin.faces.live.Sinks); ScenarioError if bad."""
     from twin.faces.live import Sinks
-    rt = args.realtime
-    if rt is not None and not (math.isfinite(rt) and rt > 0):
-        raise ScenarioError("--realtime", f"must be a positive factor (simulated s per wall "
-                                          f"s), got {rt:g}", src)
-    url = args.connect
-    if url is not None and not (url.startswith(("rerun://", "rerun+http://", "rerun+https://"))
-                                and url.rstrip("/").endswith("/proxy")):
-        raise ScenarioError("--connect", f"expected rerun+http://HOST:PORT/proxy (or rerun://, "
-                                         f"rerun+https://), got {url!r}", src)
+    checks.factor(args.realtime, "--realtime", src)
+    url = checks.rerun_url(args.connect, "--connect", src,
+                           reachable=not (args.spawn and args.connect == DEFAULT_VIEWER))
     if args.serve is not None:
-        if not 0 < args.serve < 65536:
-            raise ScenarioError("--serve", f"port must be 1-65535, got {args.serve}", src)
+        checks.port(args.serve, "--serve", src)
         from twin.faces.live import port_in_use
         busy = port_in_use(args.serve)
         if busy:
@@ -189,29 +180,11 @@ def _sinks(args, rrd, src):
     return Sinks(spawn=bool(args.spawn), connect=url, serve=args.serve, rrd=rrd)
 
 
-def cmd_serve(args) -> int:
-    from twin.faces.serve import main as serve_main
-    return serve_main(args)
-
-
-def cmd_fmu(args) -> int:
-    from twin.faces.fmu import main as fmu_main
-    return fmu_main(args)
-
-
-def cmd_identify(args) -> int:
-    from twin.studies.identify_report import main as identify_main
-    return identify_main(args)
-
-
-def cmd_excite(args) -> int:
-    from twin.studies.excite import main as excite_main
-    return excite_main(args)
-
-
-def cmd_reproduce(args) -> int:
-    from twin.studies.reproduce import main as reproduce_main
-    return reproduce_main(args)
+def _command(module: str):
+    """The ``main(args)`` of a command's module, imported when the command runs."""
+    def call(args) -> int:
+        return importlib.import_module(module).main(args)
+    return call
 
 
 def cmd_scenarios(args) -> int:
@@ -222,40 +195,25 @@ def cmd_scenarios(args) -> int:
         return cannot_write(e, args.copy)
 
 
-def cmd_sweep(args) -> int:
-    from twin.studies.sweep import main as sweep_main
-    return sweep_main(args)
-
-
-def cmd_tune(args) -> int:
-    from twin.studies.tune import main as tune_main
-    return tune_main(args)
-
-
-def cmd_bench(args) -> int:
-    from twin.studies.bench import main as bench_main
-    return bench_main(args)
-
-
-class _Parser(argparse.ArgumentParser):
-    """Command-line mistakes are bad input too: one line, exit 2 (not argparse's usage block)."""
+class Parser(argparse.ArgumentParser):
+    """Command-line mistakes are bad input too: one line, exit 2 (not argparse's usage block).
+    The tools' command lines (tools/*.py) use it as well."""
 
     def error(self, message):
         self.exit(EXIT_BAD_INPUT, f"error: {self.prog}: command line: {one_line(message)} "
                                   f"(see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="a-axis", description="Digital twin of the A-axis of a "
-                                "five-axis CNC milling head (Zhao, Shi & Huang 2016).")
-    sub = p.add_subparsers(dest="command", required=True)
+def _sets(p, help="override a scenario value (repeatable)"):
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=help)
 
+
+def _add_run(sub) -> None:
     r = sub.add_parser("run", help="run one scenario")
     r.add_argument("scenario", help="scenario TOML file")
     r.add_argument("--out", help="output directory (default runs/<name>/)")
     r.add_argument("--rrd", help="also write a Rerun recording to this file")
-    r.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a scenario value (repeatable)")
+    _sets(r)
     r.add_argument("--duration", metavar="SECONDS",
                    help="simulated time (s), as --set sim.duration=...; inf: a twin that runs "
                         "until stopped (Ctrl-C), with --realtime")
@@ -265,9 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     lv = r.add_argument_group("live runs (Rerun) and real time")
     lv.add_argument("--spawn", action="store_true",
                     help="start a Rerun viewer and stream the run to it while it goes")
-    lv.add_argument("--connect", nargs="?", const="rerun+http://127.0.0.1:9876/proxy",
-                    metavar="URL", help="stream to a running Rerun viewer or server "
-                    "(default rerun+http://127.0.0.1:9876/proxy)")
+    lv.add_argument("--connect", nargs="?", const=DEFAULT_VIEWER, metavar="URL",
+                    help="stream to a running Rerun viewer or server (default "
+                         f"{DEFAULT_VIEWER})")
     lv.add_argument("--serve", nargs="?", const=9876, type=int, metavar="PORT",
                     help="host a Rerun gRPC server viewers connect to (default port 9876; "
                          "after the run it keeps serving until Ctrl-C)")
@@ -276,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "speed); metrics.json reports the lateness")
     r.set_defaults(func=cmd_run)
 
+
+def _add_serve(sub) -> None:
     sv = sub.add_parser("serve", help="serve one scenario's twin over OPC UA")
     sv.add_argument("scenario", help="scenario TOML file")
     sv.add_argument("--endpoint", default="opc.tcp://127.0.0.1:4840/a-axis/",
@@ -286,31 +246,30 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--out", help="output directory, written when the server stops "
                                   "(default runs/<name>/)")
     sv.add_argument("--rrd", help="also write a Rerun recording to this file")
-    sv.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="override a scenario value (repeatable)")
+    _sets(sv)
     sv.add_argument("--user", help="user name clients must log in with")
     sv.add_argument("--password-file", help="file holding the password (default: the "
                                             "A_AXIS_OPCUA_PASSWORD environment variable)")
     sv.add_argument("--require-auth", action="store_true",
                     help="require a login even on a loopback address (always required on "
                          "any other)")
-    sv.set_defaults(func=cmd_serve)
+    sv.set_defaults(func=_command("twin.faces.serve"))
 
+
+def _add_fmu_reproduce_scenarios(sub) -> None:
     fm = sub.add_parser("fmu", help="build an FMI 2.0 co-simulation FMU of a scenario's plant")
     fm.add_argument("scenario", help="scenario TOML file")
     fm.add_argument("-o", "--output", default="AAxis.fmu", help="FMU file (default %(default)s)")
     fm.add_argument("--with-controller", action="store_true",
                     help="embed the scenario's controller: input x_d instead of tau_m")
-    fm.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="override a scenario value (repeatable)")
-    fm.set_defaults(func=cmd_fmu)
+    _sets(fm)
+    fm.set_defaults(func=_command("twin.faces.fmu"))
 
     rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")
     rp.add_argument("--out", default="runs/reproduce", help="output directory")
     rp.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings")
-    rp.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="override a value in every run, e.g. sim.duration=3 for a quick look")
-    rp.set_defaults(func=cmd_reproduce)
+    _sets(rp, "override a value in every run, e.g. sim.duration=3 for a quick look")
+    rp.set_defaults(func=_command("twin.studies.reproduce"))
 
     sc = sub.add_parser("scenarios", help="list the shipped scenario files, or copy them out")
     sc.add_argument("--copy", metavar="DIR", help="copy them into DIR (paper/, examples/, "
@@ -318,14 +277,18 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--force", action="store_true", help="overwrite files already in DIR")
     sc.set_defaults(func=cmd_scenarios)
 
+
+def _add_sweep(sub) -> None:
     s = sub.add_parser("sweep", help="run many scenarios (Dask)")
     s.add_argument("sweep", help="sweep TOML file")
     s.add_argument("--scheduler", help="address of a running Dask scheduler")
     s.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
     s.add_argument("--out", help="output directory (default runs/sweeps/<name>/)")
     s.add_argument("--resume", action="store_true", help="run only the rows not yet in results.csv")
-    s.set_defaults(func=cmd_sweep)
+    s.set_defaults(func=_command("twin.studies.sweep"))
 
+
+def _add_tune(sub) -> None:
     t = sub.add_parser("tune", help="search controller parameters (optuna TPE on Dask)")
     t.add_argument("scenario", help="scenario TOML file")
     t.add_argument("--params", required=True, metavar="NAME[,NAME...]",
@@ -348,15 +311,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
     t.add_argument("--scheduler", help="address of a running Dask scheduler")
     t.add_argument("--out", help="output directory (default runs/tune/<name>/)")
-    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a scenario value (repeatable)")
+    _sets(t)
     t.add_argument("--resume", action="store_true", help="continue the study in --out")
-    t.set_defaults(func=cmd_tune)
+    t.set_defaults(func=_command("twin.studies.tune"))
 
+
+def _add_bench_identify_excite(sub) -> None:
     b = sub.add_parser("bench", help="print the performance figures")
     b.add_argument("--json", action="store_true", help="one JSON object on stdout")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
-    b.set_defaults(func=cmd_bench)
+    b.set_defaults(func=_command("twin.studies.bench"))
 
     i = sub.add_parser("identify", help="fit plant parameters to a machine's log")
     i.add_argument("log", help="CSV with a header: t (s), tau_m (Nm), theta (rad) [, theta_dot]")
@@ -367,27 +331,73 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--out", help="output directory (default runs/identify/<log name>/)")
     i.add_argument("--window", type=float, metavar="S",
                    help="multiple-shooting window length in s (default 1)")
-    i.set_defaults(func=cmd_identify)
+    i.set_defaults(func=_command("twin.studies.identify_report"))
 
     e = sub.add_parser("excite", help="write an identification experiment (open-loop torque)")
     e.add_argument("--duration", type=float, default=20.0, help="s (default 20)")
     e.add_argument("--out", required=True, metavar="FILE.toml", help="scenario file to write")
     e.add_argument("--base", metavar="SCENARIO.toml",
                    help="design with this scenario's [plant] (default: the model)")
-    e.set_defaults(func=cmd_excite)
+    e.set_defaults(func=_command("twin.studies.excite"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="a-axis", description="Digital twin of the A-axis of a "
+                                          "five-axis CNC milling head (Zhao, Shi & Huang 2016).")
+    sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_run, _add_serve, _add_fmu_reproduce_scenarios, _add_sweep, _add_tune,
+                _add_bench_identify_excite):
+        add(sub)
     return p
 
 
+def _stdout_failed(e: OSError) -> int:
+    """stdout could not be written (``> /dev/full``): one line on stderr; what is still
+    buffered goes nowhere (else the interpreter would report it again at exit)."""
+    print(f"error: <stdout>: cannot write ({one_line(e.strerror or e)})", file=sys.stderr)
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    return EXIT_WRITE
+
+
 def main(argv=None) -> int:
+    """``a-axis``: every command under the one stop policy (twin.stop): SIGINT and SIGTERM
+    alike; numpy's overflow warnings silenced (a run that overflows says so in one line,
+    ``diverged: ...``)."""
+    import numpy as np
+
+    from twin.stop import interrupting
     warnings.formatwarning = _warning_line
     args = build_parser().parse_args(argv)
+    with interrupting(), np.errstate(over="ignore", invalid="ignore"):
+        try:
+            code = args.func(args)
+        except ScenarioError as e:
+            code = fail(e)
+        except KeyboardInterrupt:
+            print("interrupted: stopped by SIGINT/SIGTERM before anything was written",
+                  file=sys.stderr)
+            code = EXIT_INTERRUPTED
+        except OSError as e:
+            if not _stdout_broken():
+                raise
+            return _stdout_failed(e)
+        try:
+            sys.stdout.flush()
+        except OSError as e:
+            failed = _stdout_failed(e)
+            return failed if code == EXIT_OK else code
+    return code
+
+
+def _stdout_broken() -> bool:
     try:
-        return args.func(args)
-    except ScenarioError as e:
-        return fail(e)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+        sys.stdout.flush()
+    except OSError:
+        return True
+    return False
 
 
 if __name__ == "__main__":

@@ -20,14 +20,14 @@ state at the end, the last input repeated) is sent from the Result when the run 
 from __future__ import annotations
 
 import contextlib
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from twin.stop import Stop, stopping  # noqa: F401  (Stop: the one stop policy, re-exported)
 
 BATCH_S = 0.04          # s of wall time between batches at least (one control period at least)
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"   # rerun's local viewer / server
@@ -149,7 +149,7 @@ class LiveRun:
             if time.perf_counter() - self.last_send >= self.batch_s:
                 self.flush()
         if self.pacer is not None:
-            self.pacer.wait(twin.time)
+            self.pacer.wait(twin.time, lambda: self.stop_requested)
         return self.stop_requested
 
     def flush(self) -> None:
@@ -196,55 +196,23 @@ class LiveRun:
             self.recorder.plant(last)
 
 
-# --------------------------------------------------------------------------- stopping
-
-class Stop:
-    """An observer that only asks the run to stop once ``request`` has been called (by the
-    SIGINT/SIGTERM handler): what a plain run gets."""
-
-    def __init__(self):
-        self.requested = False
-
-    def request(self, *_):
-        self.requested = True
-
-    def __call__(self, twin, obs, tau, sig) -> bool:
-        return self.requested
-
-
-@contextlib.contextmanager
-def stopping(request=None):
-    """SIGINT and SIGTERM ask the run to stop after its current control period (instead of
-    killing it) while the block runs: ``request`` is called (default: a new ``Stop``'s,
-    which is yielded). Outside the main thread signals cannot be caught: nothing changes."""
-    stop = Stop() if request is None else None
-    handler = stop.request if stop is not None else request
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, handler)
-    try:
-        yield stop
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
-
-
 # --------------------------------------------------------------------------- the command
 
 def _serve_until_stopped(uri: str) -> None:
     """Keep the run's own server up (viewers may still connect) until SIGINT or SIGTERM."""
     print(f"still serving the run at {uri}: Ctrl-C to stop", file=sys.stderr, flush=True)
-    done = threading.Event()
-    with stopping(lambda *_: done.set()):
-        while not done.wait(0.2):
+    with stopping() as stop:
+        while not stop.wait(3600.0):
             pass
 
 
 @contextlib.contextmanager
-def _closing(rrd, rec, before=None):
+def _closing(rrd, rec, before=None, path=None):
     """``writing_rrd``'s contract for a file filled while the run went: finished and renamed
-    on leaving the block (after ``before()``), removed if the block fails."""
+    to ``path`` (the output set's staged file; default its own) on leaving the block (after
+    ``before()``), removed if the block fails."""
+    if path is not None:
+        rrd.path = Path(path)
     try:
         yield rrd.path
         if before is not None:
@@ -299,7 +267,7 @@ def cli_run(sc, prep, out, rrd, writing_rrd, sinks: Sinks, realtime, progress,
         else None
     if rrd_file is not None:   # finished once the other outputs are written (and served)
         return write_outputs(sc, result, out, rrd,
-                             lambda r, p: _closing(rrd_file, rec, serve), extra)
+                             lambda r, p: _closing(rrd_file, rec, serve, p), extra)
     code = write_outputs(sc, result, out, rrd, writing_rrd, extra)
     if rec is not None:
         from twin.outputs.recording import FLUSH_TIMEOUT_S, _disconnect

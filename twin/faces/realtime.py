@@ -3,9 +3,11 @@ late the run was is measured (lateness, overruns, the factor achieved).
 
 ``Pacer(factor)``: simulated time runs at ``factor`` simulated s per wall s (1 real time, 0.5
 half speed, 2 twice as fast). The deadline of simulated instant t is ``start + t / factor``
-(``time.perf_counter``); ``wait(t)`` sleeps until it: a plain ``time.sleep`` while the
-deadline is more than ``SPIN_S`` away, then sleeps of at most ``SHORT_SLEEP_S`` (the OS
-wakes a sleeper up to ~0.1 ms late; a long sleep would overshoot by more).
+(``time.perf_counter``); ``wait(t, stopped)`` sleeps until it: sleeps of at most
+``twin.stop.POLL_S`` (each followed by a look at ``stopped()``: a deadline far away, at
+``--realtime 1e-9``, never holds up Ctrl-C) while the deadline is more than ``SPIN_S`` away,
+then sleeps of at most ``SHORT_SLEEP_S`` (the OS wakes a sleeper up to ~0.1 ms late; a long
+sleep would overshoot by more). A wait cut short by a stop counts as on time.
 
 Lateness of a period: the wall time between its deadline and the moment the loop goes on
 (the wake-up delay when the period finished early; the whole excess when it finished after
@@ -17,6 +19,8 @@ from __future__ import annotations
 
 import math
 import time
+
+from twin.stop import POLL_S
 
 SPIN_S = 2e-3          # s: below this, only short sleeps
 SHORT_SLEEP_S = 2e-4   # s
@@ -43,16 +47,19 @@ class Pacer:
         """Simulated time ``t_sim`` is now."""
         self.start_wall = time.perf_counter() - t_sim / self.factor
 
-    def wait(self, t_sim: float) -> float:
-        """Wait until the deadline of simulated time ``t_sim``; the lateness (s)."""
+    def wait(self, t_sim: float, stopped=None) -> float:
+        """Wait until the deadline of simulated time ``t_sim`` or until ``stopped()`` is
+        true (looked at every POLL_S at least); the lateness (s)."""
         deadline = self.start_wall + t_sim / self.factor
         now = time.perf_counter()
         if now > deadline:
             self.overruns += 1
         else:
-            remaining = deadline - now
-            if remaining > SPIN_S:
-                time.sleep(remaining - SPIN_S)
+            while deadline - time.perf_counter() > SPIN_S:
+                if stopped is not None and stopped():
+                    deadline = time.perf_counter()
+                    break
+                time.sleep(min(deadline - time.perf_counter() - SPIN_S, POLL_S))
             while True:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
@@ -82,8 +89,8 @@ class Pacer:
     def metrics(self) -> dict:
         """What metrics.json reports of a paced run (seconds, counts, factors)."""
         wall = self.t_wall
-        return {"realtime_factor_target": self.factor,
-                "realtime_factor_achieved": (self.t_sim / wall) if wall > 0 else None,
+        return {"real_time_factor_target": self.factor,
+                "real_time_factor": (self.t_sim / wall) if wall > 0 else None,
                 "lateness_max_s": self.max_late if self.n else None,
                 "lateness_p99_s": self.quantile(0.99) if self.n else None,
                 "overruns": self.overruns,

@@ -3,13 +3,13 @@ SIGINT/SIGTERM, and the run's outputs written as a run's."""
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 from pathlib import Path
 
+from twin import checks
 from twin.errors import ScenarioError
-from twin.outputs.files import check_writable
+from twin.outputs.files import RUN_FILES
 from twin.outputs.report import EXIT_BAD_INPUT, fail, one_line, write_outputs
 
 PASSWORD_ENV = "A_AXIS_OPCUA_PASSWORD"
@@ -17,8 +17,6 @@ PASSWORD_ENV = "A_AXIS_OPCUA_PASSWORD"
 
 def check(args):
     """The scenario, server and outputs of ``a-axis serve``, checked; a ScenarioError returned."""
-    from urllib.parse import urlparse
-
     from twin.core.runner import prepare
     from twin.core.scenario import load_scenario
     try:
@@ -29,26 +27,12 @@ def check(args):
         except ImportError as e:
             raise ScenarioError("serve", f"the OPC UA server needs asyncua ({e}): "
                                 "pip install 'a-axis-twin[opcua]'", src) from None
-        url = urlparse(args.endpoint)
-        try:
-            port = url.port
-        except ValueError:
-            port = None
-        if url.scheme != "opc.tcp" or not url.hostname or port is None:
-            raise ScenarioError("--endpoint", f"expected opc.tcp://HOST:PORT/PATH, got "
-                                f"{args.endpoint!r}", src)
-        rt = args.realtime
-        if rt is not None and not (math.isfinite(rt) and rt > 0):
-            raise ScenarioError("--realtime", f"must be a positive factor (simulated s per "
-                                f"wall s), got {rt:g}", src)
+        host, _ = checks.endpoint(args.endpoint, "--endpoint", src)
+        checks.factor(args.realtime, "--realtime", src)
         auth = None
         if args.user:
             if args.password_file:
-                try:
-                    password = Path(args.password_file).read_text().rstrip("\r\n")
-                except OSError as e:
-                    raise ScenarioError("--password-file", f"cannot read {args.password_file} "
-                                        f"({e.strerror})", src) from None
+                password = checks.password_file(args.password_file, "--password-file", src)
             else:
                 password = os.environ.get(PASSWORD_ENV, "")
             if not password:
@@ -59,20 +43,15 @@ def check(args):
             raise ScenarioError("--password-file", "needs --user", src)
         if auth is None and (args.require_auth or not opcua.is_loopback(args.endpoint)):
             why = "--require-auth" if args.require_auth else \
-                f"{url.hostname} is not a loopback address"
+                f"{host} is not a loopback address"
             raise ScenarioError("--user", f"authentication is required ({why}): give --user "
                                 f"and --password-file (or {PASSWORD_ENV})", src)
-        if math.isinf(sc.sim.duration):
-            raise ScenarioError("sim.duration", "a-axis serve needs a finite duration (s), "
-                                "not inf", src)
+        checks.duration(sc.sim.duration, "sim.duration", src)
         prep = prepare(sc)
-        out = Path(args.out) if args.out else Path("runs") / sc.name
-        for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
-            check_writable(out / name, "--out", src)
-        rrd = Path(args.rrd) if args.rrd else None
+        out = checks.out_dir(args.out, Path("runs") / sc.name, RUN_FILES, "--out", src)
+        rrd = checks.out_file(args.rrd, "--rrd", src)
         writing_rrd = None
         if rrd is not None:
-            check_writable(rrd, "--rrd", src)
             try:
                 from twin.outputs.recording import writing_rrd
             except ImportError as e:

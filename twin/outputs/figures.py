@@ -14,11 +14,16 @@ import numpy as np  # noqa: E402
 from twin.outputs.files import write_atomic  # noqa: E402
 
 
-def save(fig, path: str | Path, dpi: int = 110) -> Path:
+def png(fig, dpi: int = 110) -> bytes:
+    """The figure as PNG bytes (and closed): for an output set (twin.outputs.output_set)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    return write_atomic(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def save(fig, path: str | Path, dpi: int = 110) -> Path:
+    return write_atomic(path, png(fig, dpi))
 
 
 def run_figure(result, title: str | None = None):

@@ -1,6 +1,7 @@
-"""Run outputs, written atomically: each file goes to a temporary name beside it and is
-renamed into place, so a reader never sees half a file and an interrupted write loses
-nothing that was there before; and the check, before a run, that an output can be written."""
+"""Run outputs, written atomically: a run's set (timeseries.csv, metrics.json, scenario.toml)
+through twin.outputs.output_set.OutputSet, a single file through a temporary name beside it
+and a rename, so a reader never sees half a file and an interrupted write loses nothing that
+was there before; and the check, before a run, that an output can be written."""
 
 from __future__ import annotations
 
@@ -35,10 +36,11 @@ def atomic_path(path: str | Path):
     """Yield a temporary path beside ``path`` for a writer to fill (e.g. a library that wants
     a file name); on success it is fsynced, given FILE_MODE and renamed to ``path``; on any
     failure it is removed and the previous file is left as it was."""
+    from twin.outputs.output_set import clean_stale, temporary_name
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    clean_stale(path.parent, (path.name,))     # what a killed earlier write left
+    tmp = temporary_name(path)
     try:
         yield Path(tmp)
         with open(tmp, "rb+") as f:
@@ -86,39 +88,6 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
     return Path(path)
 
 
-def write_all_atomic(files: dict, written: dict | None = None) -> dict[str, Path]:
-    """Write several files as one: every one goes to a temporary name beside it and is
-    fsynced; only when all are written are they renamed into place. A failure while writing
-    (a full disk, say) leaves every previous file as it was and no temporary file.
-    ``written``: {path: temporary file} already written and fsynced, renamed with the rest."""
-    done: list[tuple[str, Path]] = [(str(tmp), Path(p)) for p, tmp in (written or {}).items()]
-    try:
-        for path, data in files.items():
-            path = Path(path)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-            done.append((tmp, path))
-            with os.fdopen(fd, "wb") as f:
-                f.write(data.encode("utf-8") if isinstance(data, str) else data)
-                f.flush()
-                os.fchmod(f.fileno(), FILE_MODE)
-                os.fsync(f.fileno())
-    except BaseException:
-        for tmp, _ in done:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-        raise
-    for j, (tmp, path) in enumerate(done):   # renames: metadata only, no space needed
-        try:
-            os.replace(tmp, path)
-        except BaseException:
-            for rest, _ in done[j:]:
-                with contextlib.suppress(FileNotFoundError):
-                    os.unlink(rest)
-            raise
-    return {path.name: path for _, path in done}
-
-
 def timeseries_csv(result) -> str:
     """timeseries.csv: the contract's columns, then tau_load, p_loss, then controller signals
     (at the last control instant, held, as the zero-order hold sees them)."""
@@ -163,17 +132,26 @@ def write_json(path, obj) -> Path:
     return write_atomic(path, json.dumps(_json_safe(obj), indent=2) + "\n")
 
 
+RUN_FILES = ("timeseries.csv", "metrics.json", "scenario.toml")
+
+
 class RunWriter:
     """The outputs of an unbounded run, written as it goes: timeseries.csv grows a window
-    of rows at a time under a temporary name (``add``, runner.run's ``sink``); ``finish``
-    adds the last window and renames it into place together with metrics.json and
-    scenario.toml; ``abort`` removes it. Memory holds one window, however long the run."""
+    of rows at a time in the run's output set's staging folder (``add``, runner.run's
+    ``sink``); ``finish`` adds the last window, writes metrics.json and scenario.toml beside
+    it and replaces the folder's set with the three; ``abort`` drops them. Memory holds one
+    window, however long the run; a killed run's staging folder is removed by the next run
+    into the folder."""
 
     def __init__(self, out_dir: str | Path):
+        from twin.outputs.output_set import OutputSet
         self.out = Path(out_dir)
-        self.out.mkdir(parents=True, exist_ok=True)
-        fd, self.tmp = tempfile.mkstemp(prefix=".timeseries.csv.", suffix=".tmp", dir=self.out)
-        self.f = os.fdopen(fd, "w", encoding="utf-8", newline="")
+        self.outputs = OutputSet(self.out, RUN_FILES).__enter__()
+        try:
+            self.f = self.outputs.open("timeseries.csv", "w", encoding="utf-8", newline="")
+        except BaseException:
+            self.outputs.discard()
+            raise
         self.header = None
         self.held = None      # the last row of the last window: the next window's first
 
@@ -192,24 +170,26 @@ class RunWriter:
         self.held = None if last else lines[-1]
 
     def finish(self, result, metrics: dict) -> dict[str, Path]:
-        self.add(result, last=True)
-        self.f.flush()
-        os.fchmod(self.f.fileno(), FILE_MODE)
-        os.fsync(self.f.fileno())
-        self.f.close()
-        files = _run_files(result, metrics, self.out)
-        del files[self.out / "timeseries.csv"]
-        return write_all_atomic(files, {self.out / "timeseries.csv": self.tmp})
+        try:
+            self.add(result, last=True)
+            self.f.close()
+            for name, text in run_files(result, metrics).items():
+                if name != "timeseries.csv":
+                    self.outputs.write(name, text)
+            written = self.outputs.commit()
+        except BaseException:
+            self.abort()
+            raise
+        return _run_paths(written)
 
     def abort(self) -> None:
         with contextlib.suppress(OSError):
             self.f.close()
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.tmp)
+        self.outputs.discard()
 
 
-def _run_files(result, metrics: dict, out: Path) -> dict:
-    """The three outputs of a run: {path: text}."""
+def run_files(result, metrics: dict) -> dict[str, str]:
+    """The three outputs of a run: {name: text}."""
     from twin.core.scenario import to_toml
     sc = result.scenario
     plant_values = dict(result.plant.values) if result.plant is not None else None
@@ -217,15 +197,26 @@ def _run_files(result, metrics: dict, out: Path) -> dict:
         plant_values.update({k: getattr(sc.plant, k) for k in
                              ("viscous", "mesh", "load_inertia", "joint_limit")})
     return {
-        out / "timeseries.csv": timeseries_csv(result),
-        out / "metrics.json": json.dumps(_json_safe(metrics), indent=2) + "\n",
-        out / "scenario.toml": to_toml(sc.to_dict(plant_values, result.controller_params)),
+        "timeseries.csv": timeseries_csv(result),
+        "metrics.json": json.dumps(_json_safe(metrics), indent=2) + "\n",
+        "scenario.toml": to_toml(sc.to_dict(plant_values, result.controller_params)),
     }
 
 
-def write_run(result, metrics: dict, out_dir: str | Path) -> dict[str, Path]:
-    """timeseries.csv, metrics.json, scenario.toml in out_dir, replaced as a set."""
-    # the three files are one run: replaced together or not at all
-    paths = write_all_atomic(_run_files(result, metrics, Path(out_dir)))
-    return {"timeseries": paths["timeseries.csv"], "metrics": paths["metrics.json"],
-            "scenario": paths["scenario.toml"]}
+def _run_paths(written: dict) -> dict[str, Path]:
+    return {"timeseries": written["timeseries.csv"], "metrics": written["metrics.json"],
+            "scenario": written["scenario.toml"]}
+
+
+def write_run(result, metrics: dict, out, prefix: str = "") -> dict[str, Path]:
+    """timeseries.csv, metrics.json, scenario.toml: in the folder ``out``, replacing its run
+    as a set; or, ``out`` an open OutputSet, staged in it (under ``prefix``, e.g.
+    ``runs/<name>/``) to be committed with the rest of that set."""
+    from twin.outputs.output_set import OutputSet
+    if isinstance(out, OutputSet):
+        return {name: out.write(prefix + name, text)
+                for name, text in run_files(result, metrics).items()}
+    with OutputSet(out, RUN_FILES) as outputs:
+        for name, text in run_files(result, metrics).items():
+            outputs.write(name, text)
+        return _run_paths(outputs.commit())

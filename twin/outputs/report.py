@@ -40,21 +40,28 @@ def cannot_write(e: OSError, where) -> int:
 
 
 def write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None, writer=None) -> int:
+    """A run's outputs as one set (twin.outputs.output_set): timeseries.csv, metrics.json,
+    scenario.toml in ``out`` and the recording at ``rrd`` (``writing_rrd``: its writer),
+    replaced together or not at all; then the summary and the run's exit status."""
     from twin.core import metrics as metrics_mod
-    from twin.outputs.files import write_run
+    from twin.outputs.files import RUN_FILES, write_run
+    from twin.outputs.output_set import OutputSet
 
     met = metrics_mod.compute(result)
     met.update(extra_metrics or {})
     if writer is not None:      # unbounded: the metrics are those of the last window held
         met["metrics_window_s"] = [float(result.t[0]), float(result.t[-1])]
     try:
-        # the recording first: rerun encodes it in its own thread while the other outputs
-        # are written (the block), then it is closed and renamed into place
-        with writing_rrd(result, rrd) if writing_rrd is not None else contextlib.nullcontext():
-            if writer is not None:
-                writer.finish(result, met)
-            else:
-                write_run(result, met, out)
+        if writer is not None:  # the unbounded run's set, streamed into its staging folder
+            writer.finish(result, met)
+        else:
+            with OutputSet(out, RUN_FILES) as outputs:
+                # the recording first: rerun encodes it in its own thread while the other
+                # outputs are written (the block); it is finished into the set's staging
+                with (writing_rrd(result, outputs.external(rrd)) if writing_rrd is not None
+                      else contextlib.nullcontext()):
+                    write_run(result, met, outputs)
+                outputs.commit()
     except OSError as e:
         if writer is not None:
             writer.abort()

@@ -282,7 +282,7 @@ def realtime(duration: float) -> dict:
     return {"realtime_duration_s": duration, "realtime_lateness_max_s": m["lateness_max_s"],
             "realtime_lateness_p99_s": m["lateness_p99_s"], "realtime_overruns": m["overruns"],
             "realtime_periods": m["paced_periods"],
-            "realtime_factor_achieved": m["realtime_factor_achieved"]}
+            "realtime_factor_achieved": m["real_time_factor"]}
 
 
 def sweep_throughput(workers_all: int) -> dict:
