@@ -220,21 +220,27 @@ def test_a_run_that_fails_while_writing_leaves_the_earlier_run_whole(
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before   # no mix, no temp file
 
 
-def test_write_all_atomic_writes_every_file_or_none(tmp_path, monkeypatch):
-    files = {tmp_path / f"f{j}.txt": f"new {j}" for j in range(4)}
-    for p in files:
-        p.write_text("old")
+def test_an_output_set_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    from twin.outputs.output_set import OutputSet
+    names = [f"f{j}.txt" for j in range(4)]
+    for n in names:
+        (tmp_path / n).write_text("old")
     real = os.fsync
     n = iter(range(100))
     monkeypatch.setattr(os, "fsync", lambda fd: (_ for _ in ()).throw(OSError(errno.EIO, "EIO"))
                         if next(n) == 3 else real(fd))
-    with pytest.raises(OSError):
-        twin.outputs.files.write_all_atomic(files)
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in files)
-    assert all(p.read_text() == "old" for p in files)
+    with pytest.raises(OSError), OutputSet(tmp_path, names) as s:
+        for j, name in enumerate(names):
+            s.write(name, f"new {j}")
+        s.commit()
+    assert sorted(p.name for p in tmp_path.iterdir()) == names      # no staging folder left
+    assert all((tmp_path / p).read_text() == "old" for p in names)
     monkeypatch.setattr(os, "fsync", real)
-    twin.outputs.files.write_all_atomic(files)
-    assert [p.read_text() for p in files] == [f"new {j}" for j in range(4)]
+    with OutputSet(tmp_path, names) as s:
+        for j, name in enumerate(names):
+            s.write(name, f"new {j}")
+        s.commit()
+    assert [(tmp_path / p).read_text() for p in names] == [f"new {j}" for j in range(4)]
 
 
 # -- 7. outputs go only to regular files or new names ----------------------------------------

@@ -116,7 +116,7 @@ def test_a_live_twin_streams_its_rows_to_disk_and_stops_on_sigint(tmp_path):
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:       # until a first window is on disk
-            tmp = [f for f in out.glob(".timeseries.csv.*.tmp")] if out.exists() else []
+            tmp = list(out.glob(".a-axis-staging.*/timeseries.csv")) if out.exists() else []
             if tmp and tmp[0].stat().st_size > 200_000:
                 break
             time.sleep(0.2)

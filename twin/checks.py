@@ -26,10 +26,10 @@ def max_workers() -> int:
     return 4 * (os.cpu_count() or 1)
 
 
-def nonempty(value: str | None, flag: str, src, hint: str = "") -> str | None:
-    """None (not given) passes; an empty or blank string is refused."""
+def nonempty(value: str | None, flag: str, src) -> str | None:
+    """None (not given) passes; an empty or blank path is refused."""
     if value is not None and not str(value).strip():
-        raise ScenarioError(flag, "empty" + (f": {hint}" if hint else " path"), src)
+        raise ScenarioError(flag, "empty path", src)
     return value
 
 
@@ -37,10 +37,10 @@ def out_dir(value: str | None, default: Path, names, flag: str, src) -> Path:
     """An output folder (``default`` when not given) in which the files ``names`` can be
     written: '' refused, a folder that is a file refused, unwritable refused."""
     from twin.outputs.files import check_writable
-    nonempty(value, flag, src, f"give a directory (default {default}/)")
+    nonempty(value, flag, src)
     out = Path(value) if value is not None else Path(default)
     if out.exists() and not out.is_dir():
-        raise ScenarioError(flag, f"{out} exists and is not a directory", src)
+        raise ScenarioError(flag, f"cannot write {out} (it exists and is not a directory)", src)
     for name in names:
         check_writable(out / name, flag, src)
     return out

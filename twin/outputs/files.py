@@ -128,8 +128,13 @@ def _json_safe(v):
     return v
 
 
+def json_text(obj) -> str:
+    """``obj`` as the outputs' JSON (non-finite numbers as null, numpy scalars as numbers)."""
+    return json.dumps(_json_safe(obj), indent=2) + "\n"
+
+
 def write_json(path, obj) -> Path:
-    return write_atomic(path, json.dumps(_json_safe(obj), indent=2) + "\n")
+    return write_atomic(path, json_text(obj))
 
 
 RUN_FILES = ("timeseries.csv", "metrics.json", "scenario.toml")
@@ -198,7 +203,7 @@ def run_files(result, metrics: dict) -> dict[str, str]:
                              ("viscous", "mesh", "load_inertia", "joint_limit")})
     return {
         "timeseries.csv": timeseries_csv(result),
-        "metrics.json": json.dumps(_json_safe(metrics), indent=2) + "\n",
+        "metrics.json": json_text(metrics),
         "scenario.toml": to_toml(sc.to_dict(plant_values, result.controller_params)),
     }
 

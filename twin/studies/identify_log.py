@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +23,14 @@ OPTIONAL = ("theta_dot",)
 UNIFORM_TOL = 1e-6      # relative spread of the sample periods below which a log is uniform
 MAX_SUBDIVIDE = 20      # a non-uniform log's grid: at most this many steps per median period
 JITTER_SUBDIVIDE = 10   # a jittered log's grid: at least this many steps per median period
+# what a log of this axis can hold: beyond the twin's own bounds (|θ| < 1e3 rad diverges) a
+# row is a unit mistake or garbage, and the fit would only overflow
+LIMITS = {"t": (math.inf, "s"), "tau_m": (1e6, "Nm"), "theta": (1e3, "rad"),
+          "theta_dot": (1e3, "rad/s")}
+MAX_SPAN_S = 1e6        # s: the longest log (t from its first row; 11.6 days)
+# a plain decimal number (Python's float() also takes "1_0" for 10, which no CSV means)
+NUMBER = re.compile(r"^\s*[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\s*$")
+NOT_FINITE = re.compile(r"^\s*[+-]?(?:inf|infinity|nan)\s*$", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
@@ -42,7 +51,9 @@ class Log:
 
 def read_log(path: str | Path) -> Log:
     """Read and check a log CSV; ScenarioError (bad input) names the problem."""
+    from twin import checks
     src = str(path)
+    checks.input_file(path, "file", src)    # a FIFO or a device would block or never end
     try:
         with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.reader(f))
@@ -67,23 +78,21 @@ def read_log(path: str | Path) -> Log:
     cols = {c: np.empty(len(rows) - 1) for c in want}
     for i, row in enumerate(rows[1:]):
         line = i + 2
+        if len(row) > len(header):
+            raise ScenarioError(f"line {line}", f"has {len(row)} fields, the header "
+                                f"{len(header)}", src)
         for c in want:
             j = idx[c]
             if j >= len(row):
                 raise ScenarioError(f"line {line}", f"has no value for {c}", src)
-            try:
-                v = float(row[j])
-            except ValueError:
-                raise ScenarioError(f"line {line}", f"{c} = {row[j].strip()!r} is not a number",
-                                    src) from None
-            if not math.isfinite(v):
-                raise ScenarioError(f"line {line}", f"{c} = {row[j].strip()} is not finite",
-                                    src)
-            cols[c][i] = v
+            cols[c][i] = _number(row[j], c, f"line {line}", src)
     t = cols["t"]
     if len(t) < 2:
         raise ScenarioError("rows", f"{len(t)} data row{'s' if len(t) != 1 else ''}: at least 2 "
                             "are needed", src)
+    if not t[-1] - t[0] <= MAX_SPAN_S:
+        raise ScenarioError("rows", f"the log spans {t[-1] - t[0]:.6g} s: more than "
+                            f"{MAX_SPAN_S:g} s (is t in s?)", src)
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0.0)
     if len(bad):
@@ -92,6 +101,19 @@ def read_log(path: str | Path) -> Log:
                             f"after {t[k]:.9g} s)", src)
     return Log(t - t[0], cols["tau_m"].copy(), cols["theta"].copy(),
                cols["theta_dot"].copy() if "theta_dot" in cols else None, float(t[0]), src)
+
+
+def _number(text: str, c: str, where: str, src: str) -> float:
+    if NOT_FINITE.match(text):
+        raise ScenarioError(where, f"{c} = {text.strip()} is not finite", src)
+    if not NUMBER.match(text):
+        raise ScenarioError(where, f"{c} = {text.strip()!r} is not a number", src)
+    v = float(text)
+    limit, unit = LIMITS[c]
+    if not abs(v) <= limit:
+        raise ScenarioError(where, f"{c} = {text.strip()} {unit} is beyond what a log of this "
+                            f"axis can hold (|{c}| <= {limit:g} {unit})", src)
+    return v
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ import math
 from pathlib import Path
 
 from twin.studies.identify import FITTABLE, IDENTIFIABLE_REL, Identification
-from twin.outputs.files import write_atomic, write_json
+from twin.outputs.files import json_text
+from twin.outputs.output_set import OutputSet
 from twin.core.scenario import to_toml
 
 OUTPUTS = ("identify.json", "plant.toml", "fit.png", "report.md")
@@ -93,14 +94,14 @@ def fit_figure(ident: Identification):
 
 
 def write_outputs(ident: Identification, out_dir: str | Path) -> dict[str, Path]:
-    from twin.outputs.figures import save
-    out = Path(out_dir)
-    return {
-        "identify.json": write_json(out / "identify.json", ident.as_json()),
-        "plant.toml": write_atomic(out / "plant.toml", plant_toml(ident)),
-        "fit.png": save(fit_figure(ident), out / "fit.png"),
-        "report.md": write_atomic(out / "report.md", report_md(ident)),
-    }
+    """The four outputs, replacing the folder's set whole (twin.outputs.output_set)."""
+    from twin.outputs.figures import png
+    with OutputSet(out_dir, OUTPUTS) as outputs:
+        outputs.write("identify.json", json_text(ident.as_json()))
+        outputs.write("plant.toml", plant_toml(ident))
+        outputs.write("fit.png", png(fit_figure(ident)))
+        outputs.write("report.md", report_md(ident))
+        return outputs.commit()
 
 
 def summary_lines(ident: Identification) -> list[str]:
@@ -143,11 +144,15 @@ def main(args) -> int:
     """The ``a-axis identify`` command (twin/cli.py parses the arguments)."""
     from pathlib import Path
 
+    import sys
+
+    import numpy as np
+
+    from twin import checks
     from twin.errors import ScenarioError
     from twin.studies.identify import WINDOW_S, identify, parse_fit
     from twin.studies.identify_log import read_log
-    from twin.outputs.files import check_writable
-    from twin.outputs.report import EXIT_OK, cannot_write
+    from twin.outputs.report import EXIT_INTERRUPTED, EXIT_OK, cannot_write
     from twin.core.scenario import Scenario, load_scenario
 
     log = read_log(args.log)
@@ -157,10 +162,21 @@ def main(args) -> int:
     if not (window > 0 and window < float("inf")):
         raise ScenarioError("--window", f"must be a positive number of seconds, got {window!r}",
                             log.source)
-    out = Path(args.out) if args.out else Path("runs") / "identify" / Path(args.log).stem
-    for name in OUTPUTS:
-        check_writable(out / name, "--out", log.source)
-    ident = identify(log, names, base, window)
+    out = checks.out_dir(args.out, Path("runs") / "identify" / Path(args.log).stem, OUTPUTS,
+                         "--out", log.source)
+    try:
+        ident = identify(log, names, base, window)
+    except ScenarioError:
+        raise
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+        # what the optimizer cannot digest (residuals that overflow, an SVD that does not
+        # converge) is the log's: one line, nothing written
+        raise ScenarioError("fit", f"this log cannot be fitted ({type(e).__name__}: {e})",
+                            log.source) from None
+    except KeyboardInterrupt:
+        print(f"interrupted: the fit of {log.source} was stopped; nothing written (the set in "
+              f"{out}/ is as it was)", file=sys.stderr)
+        return EXIT_INTERRUPTED
     try:
         write_outputs(ident, out)
     except OSError as e:
