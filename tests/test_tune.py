@@ -329,7 +329,7 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert done >= 4, f"the search ended before it could be interrupted: {err}"
-    assert proc.returncode == 130, err
+    assert proc.returncode == 5, err
     assert "tune interrupted" in err and "--resume" in err
     study = optuna.load_study(study_name="a-axis-tune", storage=f"sqlite:///{out / 'study.db'}")
     kept = len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
@@ -349,17 +349,18 @@ def test_outputs_that_cannot_be_written_exit_1_and_resume_writes_them(tmp_path, 
     sc = scenario_file(tmp_path)
     out = tmp_path / "full"
     argv = ("--params", "kp", "--trials", "3", "--workers", "1")
-    real = tune_report.write_atomic
+    from twin.outputs.output_set import OutputSet
+    real = OutputSet.write
 
-    def disk_full(path, data):
-        raise OSError(28, "No space left on device", str(path))
+    def disk_full(self, name, data):
+        raise OSError(28, "No space left on device", str(self.out / name))
 
-    monkeypatch.setattr(tune_report, "write_atomic", disk_full)
+    monkeypatch.setattr(OutputSet, "write", disk_full)
     rc, _, err = tune(capsys, sc, out, *argv)
     errors = [line for line in err.splitlines() if line.startswith("error: ")]
     assert rc == 1 and len(errors) == 1 and "No space left on device" in errors[0]
     assert not (out / "best.toml").exists() and (out / "study.db").exists()
-    monkeypatch.setattr(tune_report, "write_atomic", real)
+    monkeypatch.setattr(OutputSet, "write", real)
     rc, _, _ = tune(capsys, sc, out, *argv, "--resume")
     assert rc == 0 and len(rows(out / "trials.csv")) == 3 and (out / "best.toml").exists()
 

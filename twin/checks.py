@@ -80,7 +80,7 @@ def integer(value, flag: str, src, lo: int, hi: int | None = None, what: str = "
     ok = isinstance(value, int) and not isinstance(value, bool) and value >= lo and \
         (hi is None or value <= hi)
     if not ok:
-        bound = f"between {lo} and {hi}" if hi is not None else f">= {lo}"
+        bound = f">= {lo}" + (f" and <= {hi}" if hi is not None else "")
         raise ScenarioError(flag, f"must be an integer {bound}{what}, got {value!r}", src)
     return value
 

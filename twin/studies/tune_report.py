@@ -8,7 +8,6 @@ import io
 import math
 from pathlib import Path
 
-from twin.outputs.files import write_atomic
 from twin.core.scenario import to_toml
 
 OUTPUTS = ("best.toml", "trials.csv", "pareto.png", "report.md")
@@ -224,16 +223,17 @@ def report_md(su, study, best, baseline, best_eval, info) -> str:
     return "\n".join(L)
 
 
-def write_all(out: Path, su, study, best, baseline, best_eval, info) -> list[Path]:
-    from twin.outputs.figures import save
-    paths = []
-    if best is not None:
-        paths.append(write_atomic(out / "best.toml", best_toml(su, best)))
-    paths.append(write_atomic(out / "trials.csv", trials_csv(su, study)))
-    paths.append(save(pareto_figure(su, study, best, baseline), out / "pareto.png"))
-    paths.append(write_atomic(out / "report.md",
-                              report_md(su, study, best, baseline, best_eval, info)))
-    return paths
+def write_all(out: Path, su, study, best, baseline, best_eval, info) -> dict[str, Path]:
+    """The outputs as one set (twin.outputs.output_set): the folder's old set replaced whole."""
+    from twin.outputs.figures import png
+    from twin.outputs.output_set import OutputSet
+    with OutputSet(out, OUTPUTS) as outputs:
+        if best is not None:
+            outputs.write("best.toml", best_toml(su, best))
+        outputs.write("trials.csv", trials_csv(su, study))
+        outputs.write("pareto.png", png(pareto_figure(su, study, best, baseline)))
+        outputs.write("report.md", report_md(su, study, best, baseline, best_eval, info))
+        return outputs.commit()
 
 
 def summary_line(su, study, best, baseline, best_eval, out: Path) -> str:
