@@ -44,7 +44,7 @@ def error_lines(err: str) -> list[str]:
 
 
 def temporaries(d: Path) -> list[Path]:
-    return [p for p in d.rglob(".*.tmp")]
+    return [p for p in d.rglob(".*.tmp")] + [p for p in d.rglob(".a-axis-staging.*")]
 
 
 @pytest.fixture(scope="module")
@@ -96,23 +96,22 @@ def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
 
 def test_a_full_disk_when_the_summary_is_written_is_exit_1_and_resume_writes_it(
         tmp_path, capsys, monkeypatch, whole):
-    from twin.outputs import files as twin_io
-    from twin.studies import sweep_summary
+    from twin.outputs.output_set import OutputSet
     f = small(tmp_path)
     out = tmp_path / "out"
-    real = twin_io.write_atomic
+    real = OutputSet.write
 
-    def full(path, data):
+    def full(self, name, data):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(sweep_summary, "write_atomic", full)
+    monkeypatch.setattr(OutputSet, "write", full)
     assert sweep(f, out, "--workers", "1") == 1
     err = error_lines(capsys.readouterr().err)
     assert len(err) == 1 and "cannot write (No space left on device)" in err[0], err
     assert not (out / "summary.md").exists() and not temporaries(out)
     assert rows(out / "results.csv") == rows(whole[1] / "results.csv")   # every run has its row
 
-    monkeypatch.setattr(sweep_summary, "write_atomic", real)
+    monkeypatch.setattr(OutputSet, "write", real)
     assert sweep(f, out, "--resume") == 0                                # nothing left to run
     assert "## fsmc" in (out / "summary.md").read_text()
 

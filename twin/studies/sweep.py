@@ -2,11 +2,17 @@
 its summary, tying together the sweep file (twin.studies.sweep_file), the execution (twin.studies.sweep_dask),
 the results file and resume (twin.studies.sweep_results) and the summary (twin.studies.sweep_summary).
 
+The folder's outputs: sweep.json and results.csv are the sweep's journal, written as it goes
+(a row per finished run, appended, so that ``--resume`` runs only the rest: the documented
+exception to "a set is replaced whole"); summary.md and figures/ are one set made from
+results.csv when every row is in (twin.outputs.output_set). As soon as a sweep starts to
+append, the old summary and figures are removed: they would describe other rows.
+
 Exit status: 0 done (failed or diverged runs are rows, not a failure of the sweep); 2 bad input
 (the sweep file, the command line, a results.csv that ``--resume`` cannot trust), nothing run;
 1 the sweep stopped: its outputs could not be written (a full disk) or the cluster failed (a
-lost scheduler, cancelled runs). Then every row written is complete and ``--resume`` runs the
-rest.
+lost scheduler, cancelled runs); 5 stopped by SIGINT/SIGTERM. Then every row written is
+complete and ``--resume`` runs the rest.
 """
 
 from __future__ import annotations
@@ -16,12 +22,13 @@ import sys
 import time
 from pathlib import Path
 
-from twin.errors import ScenarioError
-from twin.outputs.files import check_writable
+from twin import checks
+from twin.outputs.output_set import OutputSet
+from twin.outputs.report import EXIT_INTERRUPTED
 from twin.studies.sweep_dask import ClusterFailure, Progress, dask_client, error_metrics, execute
 from twin.studies.sweep_file import Sweep, load_sweep
 from twin.studies.sweep_results import ResultsFile, check_same_sweep, make_row, write_meta
-from twin.studies.sweep_summary import write_summary
+from twin.studies.sweep_summary import SUMMARY, write_summary
 
 EXIT_STOPPED = 1
 
@@ -46,6 +53,7 @@ def run_sweep(sw: Sweep, out: Path, *, workers=None, scheduler=None, resume=Fals
     with contextlib.ExitStack() as stack:
         if n_pending and client is None:      # connect first: a bad --scheduler writes nothing
             client = stack.enter_context(dask_client(scheduler, workers, sw.source))
+        OutputSet(out, SUMMARY).retire(SUMMARY)     # it would describe other rows
         results.start(resume)
         write_meta(sw, meta_path)
         prog = Progress(sw.n_runs, len(results.done), progress_stream)
@@ -98,22 +106,18 @@ def _one_line(text) -> str:
 
 def main(args) -> int:
     sw = load_sweep(args.sweep)
-    if args.out == "":
-        raise ScenarioError("--out", "empty: give a directory (default runs/sweeps/<name>/)",
-                            sw.source)
-    if args.scheduler == "":
-        raise ScenarioError("--scheduler", "empty: give an address such as tcp://host:8786",
-                            sw.source)
-    out = Path(args.out) if args.out else Path("runs") / "sweeps" / sw.name
-    check_writable(out / "results.csv", "--out", sw.source)
-    if args.workers is not None and args.workers < 1:
-        raise ScenarioError("--workers", f"must be >= 1, got {args.workers}", sw.source)
+    out = checks.out_dir(args.out, Path("runs") / "sweeps" / sw.name,
+                         ("results.csv", "sweep.json", "summary.md"), "--out", sw.source)
+    checks.nonempty(args.scheduler, "--scheduler", sw.source)
+    checks.workers(args.workers, "--workers", sw.source)
     csv_path = out / "results.csv"
     if not args.resume and csv_path.exists():
         print(f"note: replacing {csv_path} (use --resume to keep its rows)", file=sys.stderr)
     try:
         res = run_sweep(sw, out, workers=args.workers, scheduler=args.scheduler,
                         resume=args.resume)
+    except KeyboardInterrupt:     # run_sweep said what is kept
+        return EXIT_INTERRUPTED
     except ClusterFailure as e:
         print(f"error: {sw.source}: sweep stopped, the cluster failed ({_one_line(e)}); the "
               f"finished rows are in {csv_path}: rerun with --resume to run the rest",

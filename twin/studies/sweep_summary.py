@@ -12,11 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.outputs.files import write_atomic
+from twin.outputs.output_set import OutputSet
 from twin.core.metrics import UNITS
 from twin.studies.sweep_file import Sweep
 from twin.studies.sweep_results import iter_rows
 
+SUMMARY = ("summary.md", "figures")   # the sweep's summary: one set, from results.csv
 MAIN_METRICS = ("max_abs_error", "rms_error", "max_abs_speed_error", "chattering")
 TABLE_METRICS = MAIN_METRICS + ("max_abs_torque",)
 MAX_MESSAGES = 100   # distinct failure messages remembered per controller
@@ -103,15 +104,22 @@ def _g(v: float) -> str:
 
 def write_summary(sw: Sweep, csv_path: Path, out: Path, wall_time_s: float | None = None,
                   ran: int | None = None) -> dict[str, Group]:
-    """summary.md and figures/*.png from results.csv (read once, row by row); returns the
-    rows gathered per controller."""
+    """summary.md and figures/*.png from results.csv (read once, row by row), replacing the
+    folder's old summary and figures as one set; returns the rows gathered per controller."""
+    with OutputSet(out, SUMMARY) as outputs:
+        groups = _summary(sw, csv_path, outputs, wall_time_s, ran)
+        outputs.commit()
+    return groups
+
+
+def _summary(sw: Sweep, csv_path: Path, outputs, wall_time_s, ran) -> dict[str, Group]:
     from twin.outputs.figures import sweep_figures
     from twin.studies.reproduce import robustness_claim
     groups = collect(sw, iter_rows(csv_path))
     n_rows = sum(g.runs for g in groups.values())
     units = {**UNITS, **{k: key_unit(k) for k in sw.keys}}
     figs = sweep_figures(sw.name, {k: {c: g.column(c) for c in g.ok} for k, g in groups.items()},
-                         MAIN_METRICS, numeric_keys(sw), units, out / "figures")
+                         MAIN_METRICS, numeric_keys(sw), units, outputs.path("figures"))
     L = [f"# Sweep {sw.name}", ""]
     if sw.description:
         L += [sw.description, ""]
@@ -146,7 +154,7 @@ def write_summary(sw: Sweep, csv_path: Path, out: Path, wall_time_s: float | Non
     L += ["## Figures", ""]
     for title, rel in figs:
         L += [f"### {title}", "", f"![{title}]({rel})", ""]
-    write_atomic(out / "summary.md", "\n".join(L).rstrip() + "\n")
+    outputs.write("summary.md", "\n".join(L).rstrip() + "\n")
     return groups
 
 
