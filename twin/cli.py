@@ -380,10 +380,10 @@ def main(argv=None) -> int:
             print("interrupted: stopped by SIGINT/SIGTERM before anything was written",
                   file=sys.stderr)
             code = EXIT_INTERRUPTED
-        except OSError as e:
-            if not _stdout_broken():
-                raise
-            return _stdout_failed(e)
+        except OSError as e:      # one a command did not expect: still one line
+            if _stdout_broken():
+                return _stdout_failed(e)
+            code = cannot_write(e, args.command)
         try:
             sys.stdout.flush()
         except OSError as e:

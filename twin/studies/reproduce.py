@@ -29,7 +29,7 @@ from pathlib import Path
 from twin.core import metrics as metrics_mod
 from twin import resources
 from twin.errors import ScenarioError
-from twin.outputs.files import write_atomic, write_run
+from twin.outputs.files import write_run
 from twin.core.runner import prepare, run
 from twin.core.scenario import SensorConfig, load_scenario
 
@@ -58,11 +58,19 @@ def _progress(i, n, label, extra=""):
     print(f"[{i:2d}/{n}] {label:32s} {extra}", file=sys.stderr, flush=True)
 
 
+OUTPUTS = ("runs", "figures", "rrd", "table5.md", "table5.csv")   # one set (docs/formats.md)
+
+
 def main(args) -> int:
-    out = Path(args.out)
+    from twin import checks
+    from twin.outputs.output_set import OutputSet
+    from twin.outputs.report import EXIT_INTERRUPTED
+    from twin.stop import stopping
     files = sorted(PAPER_DIR.glob("*.toml"))
     if not files:
         raise ScenarioError("scenarios/paper", "no scenario files found", str(PAPER_DIR))
+    out = checks.out_dir(args.out, Path("runs") / "reproduce", ("table5.md", "table5.csv"),
+                         "--out", str(PAPER_DIR))
     overrides = list(getattr(args, "set", None) or [])   # e.g. a shorter sim.duration
     scenarios = [load_scenario(f, overrides) for f in files]   # all validated before any run
     if overrides:
@@ -80,39 +88,61 @@ def main(args) -> int:
             from twin.outputs.recording import writing_rrd
         except ImportError:  # recording module not available
             writing_rrd = None
-    from twin.outputs.figures import comparison_figure, run_figure, save
-
     t0 = time.perf_counter()
-    results = {}
-    failed_expect = []
-    for i, (cond, prep) in enumerate(preps, 1):
-        sc = prep.scenario
-        r = run(prep)
-        met = metrics_mod.compute(r)
-        # the recording is encoded in rerun's own thread while the other outputs are written
-        with (writing_rrd(r, out / "rrd" / f"{sc.name}.rrd") if writing_rrd is not None
-              else contextlib.nullcontext()):
-            write_run(r, met, out / "runs" / sc.name)
-            save(run_figure(r, f"{sc.name}: {sc.description[:90]}"),
-                 out / "figures" / f"{sc.name}.png")
-        results[sc.name] = (cond, sc, r, met)
-        if cond == "machine":
-            failed_expect += [f"{sc.name}: {x}" for x in metrics_mod.check_expect(met, sc.expect)]
-        _progress(i, len(preps), sc.name,
-                  f"{r.status}, max|e| {_e(met.get('max_abs_error'))} rad, "
-                  f"chattering {_e(met.get('chattering'))} Nm/s")
-
-    rows = table_rows(results)
-    save(comparison_figure([r for r in rows if r["kind"] == "sine"]), out / "figures" / "comparison.png")
-    md = table_markdown(rows, results)
-    write_atomic(out / "table5.md", md)
-    write_atomic(out / "table5.csv", table_csv(rows))
+    with OutputSet(out, OUTPUTS) as outputs:
+        with stopping() as stop:   # SIGINT/SIGTERM: the run going on stops, no other starts
+            results, failed_expect = _run_all(preps, outputs, writing_rrd, stop)
+        if stop.requested:
+            outputs.commit()
+            print(f"interrupted: {len(results)} of {len(preps)} runs written in {out}/runs/ "
+                  "(the last one up to the stop), no table", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        md = _tables(results, outputs)
+        outputs.commit()
     print(md)
     print(f"\n{len(preps)} runs in {time.perf_counter() - t0:.1f} s; outputs in {out}/",
           file=sys.stderr)
     for line in failed_expect:
         print(f"expect failed: {line}", file=sys.stderr)
     return 4 if failed_expect else 0
+
+
+def _run_all(preps, outputs, writing_rrd, stop):
+    """Every run, its files staged in ``outputs``; until ``stop`` is requested."""
+    from twin.outputs.figures import png, run_figure
+    results = {}
+    failed_expect = []
+    for i, (cond, prep) in enumerate(preps, 1):
+        if stop.requested:
+            break
+        sc = prep.scenario
+        r = run(prep, observer=stop)
+        met = metrics_mod.compute(r)
+        # the recording is encoded in rerun's own thread while the other outputs are written
+        with (writing_rrd(r, outputs.path(f"rrd/{sc.name}.rrd")) if writing_rrd is not None
+              else contextlib.nullcontext()):
+            write_run(r, met, outputs, prefix=f"runs/{sc.name}/")
+            outputs.write(f"figures/{sc.name}.png",
+                          png(run_figure(r, f"{sc.name}: {sc.description[:90]}")))
+        results[sc.name] = (cond, sc, r, met)
+        if cond == "machine":
+            failed_expect += [f"{sc.name}: {x}" for x in metrics_mod.check_expect(met, sc.expect)]
+        _progress(i, len(preps), sc.name,
+                  f"{r.status}, max|e| {_e(met.get('max_abs_error'))} rad, "
+                  f"chattering {_e(met.get('chattering'))} Nm/s")
+    return results, failed_expect
+
+
+def _tables(results, outputs) -> str:
+    """table5.md, table5.csv and the comparison figure, staged in ``outputs``; the markdown."""
+    from twin.outputs.figures import comparison_figure, png
+    rows = table_rows(results)
+    outputs.write("figures/comparison.png",
+                  png(comparison_figure([r for r in rows if r["kind"] == "sine"])))
+    md = table_markdown(rows, results)
+    outputs.write("table5.md", md)
+    outputs.write("table5.csv", table_csv(rows))
+    return md
 
 
 def _e(v):
