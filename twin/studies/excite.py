@@ -58,6 +58,11 @@ def _band(plant: Plant, theta: float) -> tuple[float, float]:
     return lo / d.i_b, hi / d.i_b
 
 
+class CannotMove(ArithmeticError):
+    """This plant cannot be driven through the experiment's moves (a load the motor cannot
+    move, a friction it cannot overcome)."""
+
+
 class _Designer:
     def __init__(self, plant: Plant):
         self.plant = plant
@@ -73,6 +78,8 @@ class _Designer:
         obs = tw.reset((th0, 0.0))
         for tau, n in phases:
             for _ in range(n):
+                if tw.done:          # the phases alone take longer than a design run
+                    return None
                 obs = tw.step(tau)
         if obs.theta_dot == 0.0:
             return obs.theta, 0
@@ -99,7 +106,12 @@ class _Designer:
             else:
                 b = m
         n = max(a, 1)
-        return n, reach(n)
+        r = reach(n)
+        if r is None:
+            raise CannotMove(f"no torque schedule of at most {FAST_NM:g} Nm brings the axis "
+                             f"to {math.degrees(target):.1f} deg and to rest within "
+                             f"{self.sc['sim']['duration']:g} s")
+        return n, r
 
     def aim(self, th0: float, target: float, speed: str, turn: float | None = None):
         """The phases [(torque Nm, periods), ...] of a move from rest at th0 to rest near
@@ -203,21 +215,26 @@ def main(args) -> int:
     """The ``a-axis excite`` command (twin/cli.py parses the arguments)."""
     from pathlib import Path
 
+    from twin import checks
     from twin.errors import ScenarioError
-    from twin.outputs.files import check_writable, write_atomic
+    from twin.outputs.files import write_atomic
     from twin.outputs.report import EXIT_OK, cannot_write
     from twin.core.scenario import Scenario, from_dict, load_scenario, to_toml
     from twin.core.twin import build_plant
 
     src = args.out
+    checks.nonempty(args.out, "--out", src)
     if not (MIN_DURATION_S <= args.duration <= 3600.0):
         raise ScenarioError("--duration", f"must be between {MIN_DURATION_S:g} and 3600 s, got "
                             f"{args.duration:g}", src)
     base = load_scenario(args.base) if args.base else Scenario("excite")
-    out = Path(args.out)
-    check_writable(out, "--out", src)
+    out = checks.out_file(args.out, "--out", src)
     plant = build_plant(base)
-    sc = design(args.duration, plant=plant)
+    try:
+        sc = design(args.duration, plant=plant)
+    except CannotMove as e:
+        raise ScenarioError("--base", f"the experiment cannot be designed for this plant: {e}",
+                            args.base or src) from None
     if base.plant.overrides():
         sc["plant"] = dict(base.plant.overrides())
     from_dict(sc, src)      # the scenario it writes loads cleanly
