@@ -92,7 +92,7 @@ def test_the_graph_sees_the_imports_that_matter():
     assert "twin.outputs.files" in g["twin.cli"]                    # module level
     assert "twin.studies.sweep" in g["twin.cli"]                 # inside cmd_sweep
     assert "controllers.base" in g["controllers.fsmc"]   # relative: from .base import ...
-    assert "twin.outputs.files" in g["twin.studies.sweep"]
+    assert "twin.outputs.output_set" in g["twin.studies.sweep"]
     assert not {"twin.cli", "twin.studies.bench"} & g["twin.studies.sweep"]
 
 

@@ -180,11 +180,44 @@ def _sinks(args, rrd, src):
     return Sinks(spawn=bool(args.spawn), connect=url, serve=args.serve, rrd=rrd)
 
 
-def _command(module: str):
-    """The ``main(args)`` of a command's module, imported when the command runs."""
-    def call(args) -> int:
-        return importlib.import_module(module).main(args)
-    return call
+def cmd_serve(args) -> int:
+    from twin.faces.serve import main as serve_main
+    return serve_main(args)
+
+
+def cmd_fmu(args) -> int:
+    from twin.faces.fmu import main as fmu_main
+    return fmu_main(args)
+
+
+def cmd_identify(args) -> int:
+    from twin.studies.identify_report import main as identify_main
+    return identify_main(args)
+
+
+def cmd_excite(args) -> int:
+    from twin.studies.excite import main as excite_main
+    return excite_main(args)
+
+
+def cmd_reproduce(args) -> int:
+    from twin.studies.reproduce import main as reproduce_main
+    return reproduce_main(args)
+
+
+def cmd_sweep(args) -> int:
+    from twin.studies.sweep import main as sweep_main
+    return sweep_main(args)
+
+
+def cmd_tune(args) -> int:
+    from twin.studies.tune import main as tune_main
+    return tune_main(args)
+
+
+def cmd_bench(args) -> int:
+    from twin.studies.bench import main as bench_main
+    return bench_main(args)
 
 
 def cmd_scenarios(args) -> int:
@@ -253,7 +286,7 @@ def _add_serve(sub) -> None:
     sv.add_argument("--require-auth", action="store_true",
                     help="require a login even on a loopback address (always required on "
                          "any other)")
-    sv.set_defaults(func=_command("twin.faces.serve"))
+    sv.set_defaults(func=cmd_serve)
 
 
 def _add_fmu_reproduce_scenarios(sub) -> None:
@@ -263,13 +296,13 @@ def _add_fmu_reproduce_scenarios(sub) -> None:
     fm.add_argument("--with-controller", action="store_true",
                     help="embed the scenario's controller: input x_d instead of tau_m")
     _sets(fm)
-    fm.set_defaults(func=_command("twin.faces.fmu"))
+    fm.set_defaults(func=cmd_fmu)
 
     rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")
     rp.add_argument("--out", default="runs/reproduce", help="output directory")
     rp.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings")
     _sets(rp, "override a value in every run, e.g. sim.duration=3 for a quick look")
-    rp.set_defaults(func=_command("twin.studies.reproduce"))
+    rp.set_defaults(func=cmd_reproduce)
 
     sc = sub.add_parser("scenarios", help="list the shipped scenario files, or copy them out")
     sc.add_argument("--copy", metavar="DIR", help="copy them into DIR (paper/, examples/, "
@@ -285,7 +318,7 @@ def _add_sweep(sub) -> None:
     s.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
     s.add_argument("--out", help="output directory (default runs/sweeps/<name>/)")
     s.add_argument("--resume", action="store_true", help="run only the rows not yet in results.csv")
-    s.set_defaults(func=_command("twin.studies.sweep"))
+    s.set_defaults(func=cmd_sweep)
 
 
 def _add_tune(sub) -> None:
@@ -313,14 +346,14 @@ def _add_tune(sub) -> None:
     t.add_argument("--out", help="output directory (default runs/tune/<name>/)")
     _sets(t)
     t.add_argument("--resume", action="store_true", help="continue the study in --out")
-    t.set_defaults(func=_command("twin.studies.tune"))
+    t.set_defaults(func=cmd_tune)
 
 
 def _add_bench_identify_excite(sub) -> None:
     b = sub.add_parser("bench", help="print the performance figures")
     b.add_argument("--json", action="store_true", help="one JSON object on stdout")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
-    b.set_defaults(func=_command("twin.studies.bench"))
+    b.set_defaults(func=cmd_bench)
 
     i = sub.add_parser("identify", help="fit plant parameters to a machine's log")
     i.add_argument("log", help="CSV with a header: t (s), tau_m (Nm), theta (rad) [, theta_dot]")
@@ -331,14 +364,14 @@ def _add_bench_identify_excite(sub) -> None:
     i.add_argument("--out", help="output directory (default runs/identify/<log name>/)")
     i.add_argument("--window", type=float, metavar="S",
                    help="multiple-shooting window length in s (default 1)")
-    i.set_defaults(func=_command("twin.studies.identify_report"))
+    i.set_defaults(func=cmd_identify)
 
     e = sub.add_parser("excite", help="write an identification experiment (open-loop torque)")
     e.add_argument("--duration", type=float, default=20.0, help="s (default 20)")
     e.add_argument("--out", required=True, metavar="FILE.toml", help="scenario file to write")
     e.add_argument("--base", metavar="SCENARIO.toml",
                    help="design with this scenario's [plant] (default: the model)")
-    e.set_defaults(func=_command("twin.studies.excite"))
+    e.set_defaults(func=cmd_excite)
 
 
 def build_parser() -> argparse.ArgumentParser:

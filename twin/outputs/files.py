@@ -16,19 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from twin.errors import ScenarioError
+from twin.outputs.output_set import FILE_MODE, OutputSet, clean_stale, temporary_name  # noqa: F401
 from twin.core.result import COLUMNS, EXTRA_COLUMNS
 from twin.core.wormgear import MODE_NAMES
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)   # the only way to read it is to set it
-    os.umask(mask)
-    return mask
-
-
-# mkstemp creates its file 0600; the outputs get the mode an ordinary open() would give them
-# (a rename keeps the temporary file's mode), so others may still read a run.
-FILE_MODE = 0o666 & ~_umask()
 
 
 @contextlib.contextmanager
@@ -36,7 +26,6 @@ def atomic_path(path: str | Path):
     """Yield a temporary path beside ``path`` for a writer to fill (e.g. a library that wants
     a file name); on success it is fsynced, given FILE_MODE and renamed to ``path``; on any
     failure it is removed and the previous file is left as it was."""
-    from twin.outputs.output_set import clean_stale, temporary_name
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(path.parent, (path.name,))     # what a killed earlier write left
@@ -149,7 +138,6 @@ class RunWriter:
     into the folder."""
 
     def __init__(self, out_dir: str | Path):
-        from twin.outputs.output_set import OutputSet
         self.out = Path(out_dir)
         self.outputs = OutputSet(self.out, RUN_FILES).__enter__()
         try:
@@ -217,7 +205,6 @@ def write_run(result, metrics: dict, out, prefix: str = "") -> dict[str, Path]:
     """timeseries.csv, metrics.json, scenario.toml: in the folder ``out``, replacing its run
     as a set; or, ``out`` an open OutputSet, staged in it (under ``prefix``, e.g.
     ``runs/<name>/``) to be committed with the rest of that set."""
-    from twin.outputs.output_set import OutputSet
     if isinstance(out, OutputSet):
         return {name: out.write(prefix + name, text)
                 for name, text in run_files(result, metrics).items()}

@@ -26,6 +26,15 @@ import shutil
 import tempfile
 from pathlib import Path
 
+def _umask() -> int:
+    mask = os.umask(0o022)   # the only way to read it is to set it
+    os.umask(mask)
+    return mask
+
+
+# mkstemp creates its file 0600; the outputs get the mode an ordinary open() would give them
+# (a rename keeps the temporary file's mode), so others may still read a run.
+FILE_MODE = 0o666 & ~_umask()
 STAGING_PREFIX = ".a-axis-staging."
 _STAGING = re.compile(r"^\.a-axis-staging\.(\d+)\.")
 # a temporary file of one output: ".<name>.<pid>.<random>.tmp" (and, from versions before the
@@ -150,7 +159,6 @@ class OutputSet:
     def commit(self) -> dict[str, Path]:
         """Rename the staged members into place (a member not staged: the old one removed);
         {name: path} of the members written."""
-        from twin.outputs.files import FILE_MODE
         from twin.stop import deferred
         _fsync_tree(self.staging, FILE_MODE)
         for tmp in self.externals.values():
