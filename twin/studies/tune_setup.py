@@ -108,10 +108,46 @@ def _declarations(raw: dict, source: str):
     return prep.scenario, {p.name: p for p in decl}, prep.controller_params
 
 
+def _ranges(names, decl, ranges, src) -> list[Range]:
+    """The search range of each tuned parameter: --range, else its declaration's."""
+    from controllers.base import search_range
+
+    def bad(where, why):
+        return ScenarioError(where, why, src)
+
+    given = {}
+    for text in ranges:
+        n, lo, hi, log = parse_range(text, src)
+        if n not in names:
+            raise bad("--range", f"{n!r} is not among --params ({', '.join(names)})")
+        if n in given:
+            raise bad("--range", f"{n!r} is given twice")
+        given[n] = (lo, hi, log)
+    out = []
+    for n in names:
+        p = decl[n]
+        if n in given:
+            lo, hi, log = given[n]
+            how = "--range"
+        else:
+            r = search_range(p)
+            if r is None:
+                raise bad("--params", f"{n!r} has no default search range (its declaration "
+                          f"allows any sign or defaults to 0): give --range {n}=lo:hi")
+            lo, hi, log = r
+            how = "declared" if p.search is not None else "derived"
+        for v in (lo, hi):
+            why = p.check(v) if p.check is not None else None
+            if why:
+                raise bad("--range" if how == "--range" else "--params",
+                          f"{n}: the bound {v:g} is not allowed ({why})")
+        out.append(Range(n, lo, hi, log, how))
+    return out
+
+
 def setup(path: str, params: str, *, sets=(), ranges=(), robust=None, draws=None,
           objective="pareto", weight=0.1, seed=0, trials=60, max_chattering=None) -> Setup:
     """Check a tune command's input; ScenarioError (one line, exit 2) on anything wrong."""
-    from controllers.base import search_range
     src = str(path)
     raw = read_toml(path)
     for item in sets:
@@ -152,34 +188,7 @@ def setup(path: str, params: str, *, sets=(), ranges=(), robust=None, draws=None
                       f"{sc.controller.kind!r} (known: {known})")
         if decl[n].kind != "float":
             raise bad("--params", f"{n!r} is a {decl[n].kind} parameter; only numbers are tuned")
-    given = {}
-    for text in ranges:
-        n, lo, hi, log = parse_range(text, src)
-        if n not in names:
-            raise bad("--range", f"{n!r} is not among --params ({', '.join(names)})")
-        if n in given:
-            raise bad("--range", f"{n!r} is given twice")
-        given[n] = (lo, hi, log)
-    out = []
-    for n in names:
-        p = decl[n]
-        if n in given:
-            lo, hi, log = given[n]
-            how = "--range"
-        else:
-            r = search_range(p)
-            if r is None:
-                raise bad("--params", f"{n!r} has no default search range (its declaration "
-                          f"allows any sign or defaults to 0): give --range {n}=lo:hi")
-            lo, hi, log = r
-            how = "declared" if p.search is not None else "derived"
-        for v in (lo, hi):
-            why = p.check(v) if p.check is not None else None
-            if why:
-                raise bad("--range" if how == "--range" else "--params",
-                          f"{n}: the bound {v:g} is not allowed ({why})")
-        out.append(Range(n, lo, hi, log, how))
-
+    out = _ranges(names, decl, ranges, src)
     su = Setup(src, raw, sc.name, sc.controller.kind, tuple(out),
                {n: float(built[n]) for n in names}, {n: decl[n].doc for n in names},
                objective, float(weight), seed, trials, max_chattering=max_chattering)
