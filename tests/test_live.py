@@ -169,7 +169,7 @@ def test_a_streamed_run_without_a_file_and_the_python_api(rerun_server, monkeypa
     monkeypatch.setattr(recording.Recorder, "plant",
                         lambda self, rows: batches.append(len(rows["t"])) or plant(self, rows))
     result, lateness = live_run(_scenario(1.0), connect=url, realtime=4.0)
-    assert result.status == "ok" and lateness["realtime_factor_target"] == 4.0
+    assert result.status == "ok" and lateness["real_time_factor_target"] == 4.0
     assert len(batches) >= 4 and sum(batches) == len(result.t)   # the last row: alone
     _stop(server)
     live = Recording(saved)
@@ -213,13 +213,13 @@ def _assert_paced(met: dict, wall: float, duration: float, factor: float) -> Non
     """Never ahead of the wall clock; behind it by no more than the lateness it reports."""
     dt_control = _scenario(duration).sim.dt_control
     paced = duration / factor                       # s of wall time the run must take
-    assert met["realtime_factor_target"] == factor
+    assert met["real_time_factor_target"] == factor
     assert met["paced_periods"] == round(duration / dt_control)
     late = met["lateness_max_s"]
     assert 0 <= met["lateness_p99_s"] <= late
     assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= met["paced_periods"]
     # achieved = simulated / paced wall time, the latter = paced + the last period's lateness
-    assert duration / (paced + late) <= met["realtime_factor_achieved"] <= factor * (1 + 1e-12)
+    assert duration / (paced + late) <= met["real_time_factor"] <= factor * (1 + 1e-12)
     # the loop: from its first period's deadline on, paced (the first period is not waited)
     assert paced - dt_control / factor <= met["wall_time_s"] <= paced + late + UNPACED_S, met
     assert wall >= paced
