@@ -17,8 +17,11 @@ the worm-gear friction. In ``stuck`` every gain is 0 and θ̇ = 0, so θ̈ = 0 e
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
+import threading
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import mujoco
@@ -77,57 +80,230 @@ def _check_finite(**values: float) -> None:
             raise ValueError(f"{name} = {v}")
 
 
-class Plant:
-    """The compiled model for one set of parameters, with cached indices and mode gains."""
+def _resolved(params: PlantParams, base: dict) -> dict:
+    """Every parameter's value (SI): the override, else the MJCF's."""
+    return {k: (getattr(params, k) if getattr(params, k) is not None else base[k])
+            for k in base if k != "joint_range"}
 
-    def __init__(self, params: PlantParams | None = None, path: str | Path = MODEL_XML):
-        self.params = params or PlantParams()
-        self.path = str(path)
-        base = model_defaults(self.path)
-        p = {k: (getattr(self.params, k) if getattr(self.params, k) is not None else base[k])
-             for k in base if k != "joint_range"}
-        self.values = p  # resolved parameter values (SI)
 
-        spec = mujoco.MjSpec.from_file(self.path)
-        for name, body in INERTIA_BODIES.items():
-            if getattr(self.params, name) is not None:
-                b = spec.body(body)
-                b.inertia = np.asarray(b.inertia) * (p[name] / base[name])
-        blk = spec.body(BLOCK)
-        keep = self.params.load_inertia and p["load_mass"] > 0
-        scale_m = p["load_mass"] / base["load_mass"] if base["load_mass"] > 0 else 0.0
-        blk.mass = p["load_mass"] if keep else 0.0
-        blk.inertia = np.asarray(blk.inertia) * (scale_m if keep else 0.0)
-        if self.params.load_arm is not None and p["load_arm"] != base["load_arm"]:
-            blk.pos = np.asarray(blk.pos) + self._arm_shift(base["load_arm"], p["load_arm"])
-        spec.option.gravity = [0.0, 0.0, -p["gravity"]]
+GEAR_SIDE = frozenset(body for name, body in INERTIA_BODIES.items() if name not in MOTOR_SIDE)
+
+
+@dataclass(frozen=True)
+class _Template:
+    """One MJCF parsed and compiled once (the joint's soft limit off, see _edits): the spec's
+    inertias and block as written, and the block's lever geometry at qpos0."""
+    spec: mujoco.MjSpec
+    full: mujoco.MjModel
+    inertia0: dict            # body -> its diaginertia as written (kg m²)
+    block_inertia0: np.ndarray
+    block_pos0: np.ndarray
+    arm_R: np.ndarray         # the block's parent frame at qpos0
+    arm_r_perp: np.ndarray    # the load site's offset from the axis, normal to it (m)
+
+
+@functools.lru_cache(maxsize=8)
+def _template(path: str) -> _Template:
+    if not Path(path).is_file():
+        raise ModelError(f"model file not found: {path}")
+    try:
+        spec = mujoco.MjSpec.from_file(path)
         # The A-axis range is enforced by the runner as a rigid end stop (an event like a
         # stop of the mesh), not by MuJoCo's soft limit: that would act on the mode-scaled
         # joint inertia and let the axis overshoot. The range stays in the model as data.
         spec.joint(JOINT).limited = mujoco.mjtLimited.mjLIMITED_FALSE
-        act = spec.actuator(MOTOR)
-        tl = p["torque_limit"]
-        if tl > 0:
-            act.ctrlrange = [-tl, tl]
-            act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        else:
-            act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
-        try:
-            # The model as written: every part its own body. The twin reads the inertias from
-            # it, and recordings draw it.
-            self.full_model = spec.compile()
-            # The model that is stepped: the same MJCF with MuJoCo's fusestatic, which merges
-            # every body without a joint into its parent (the motor side and the frame into the
-            # world, the A-axis parts into the gear; their inertias combine exactly). 3 bodies
-            # instead of 17: a third less per RK4 step, the same dynamics (tested).
-            spec.compiler.fusestatic = True
-            self.model = spec.compile()
-        except ValueError as e:  # mujoco reports compile errors as ValueError
-            raise ModelError(f"{self.path}: {e}") from e
-        m = self.model
-        self.data = mujoco.MjData(m)
+        full = spec.copy().compile()
+    except ValueError as e:  # mujoco reports parse and compile errors as ValueError
+        raise ModelError(f"{path}: {e}") from e
+    d = mujoco.MjData(full)
+    mujoco.mj_kinematics(full, d)
+    j = _id(full, mujoco.mjtObj.mjOBJ_JOINT, JOINT)
+    r = d.site_xpos[_id(full, mujoco.mjtObj.mjOBJ_SITE, "load_site")] - d.xanchor[j]
+    ax = d.xaxis[j]
+    parent = full.body_parentid[_id(full, mujoco.mjtObj.mjOBJ_BODY, BLOCK)]
+    blk = spec.body(BLOCK)
+    return _Template(spec=spec, full=full,
+                     inertia0={b: np.array(spec.body(b).inertia)
+                               for b in INERTIA_BODIES.values()},
+                     block_inertia0=np.array(blk.inertia), block_pos0=np.array(blk.pos),
+                     arm_R=d.xmat[parent].reshape(3, 3).copy(),
+                     arm_r_perp=r - (r @ ax) * ax)
 
-        # Indices, looked up once (never by name in the loop).
+
+@dataclass(frozen=True)
+class _Edits:
+    """What a plant's parameters change in the MJCF: the fields MuJoCo holds (hashable)."""
+    inertias: tuple           # (body, diaginertia) of the overridden parts (kg m²)
+    block_mass: float         # kg (0 unless the block's own inertia is kept)
+    block_inertia: tuple      # kg m²
+    block_pos: tuple          # m, in the gear's frame
+    gravity: float            # m/s²
+    torque_limit: float       # Nm (0: unlimited)
+    keep: bool                # the block's own inertia is part of J_g
+
+    @property
+    def gear_side(self) -> tuple:
+        """The overrides MuJoCo fuses into the A-axis body (they need a compile)."""
+        return tuple(e for e in self.inertias if e[0] in GEAR_SIDE)
+
+
+def _edits(params: PlantParams, p: dict, base: dict, t: _Template) -> _Edits:
+    inertias = tuple((body, tuple(t.inertia0[body] * (p[name] / base[name])))
+                     for name, body in INERTIA_BODIES.items()
+                     if getattr(params, name) is not None)
+    keep = bool(params.load_inertia and p["load_mass"] > 0)
+    scale_m = p["load_mass"] / base["load_mass"] if base["load_mass"] > 0 else 0.0
+    pos = t.block_pos0
+    if params.load_arm is not None and p["load_arm"] != base["load_arm"]:
+        pos = pos + t.arm_R.T @ (t.arm_r_perp * (p["load_arm"] / base["load_arm"] - 1.0))
+    return _Edits(inertias=inertias, block_mass=p["load_mass"] if keep else 0.0,
+                  block_inertia=tuple(t.block_inertia0 * (scale_m if keep else 0.0)),
+                  block_pos=tuple(pos), gravity=p["gravity"], torque_limit=p["torque_limit"],
+                  keep=keep)
+
+
+def _compile_fresh(path: str, e: _Edits, fused_only: bool = False):
+    """The MJCF compiled with the edits: (model as written, stepped model). The stepped one
+    has MuJoCo's fusestatic, which merges every body without a joint into its parent (the
+    motor side and the frame into the world, the A-axis parts into the gear; their inertias
+    combine exactly): 3 bodies instead of 17, a third less per RK4 step, the same dynamics
+    (tested). ``fused_only``: only the stepped model."""
+    spec = _template(path).spec.copy()
+    for body, inertia in e.inertias:
+        spec.body(body).inertia = np.array(inertia)
+    blk = spec.body(BLOCK)
+    blk.mass, blk.inertia, blk.pos = e.block_mass, np.array(e.block_inertia), \
+        np.array(e.block_pos)
+    spec.option.gravity = [0.0, 0.0, -e.gravity]
+    act = spec.actuator(MOTOR)
+    if e.torque_limit > 0:
+        act.ctrlrange = [-e.torque_limit, e.torque_limit]
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    else:
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+    try:
+        full = None if fused_only else spec.compile()
+        spec.compiler.fusestatic = True
+        return full, spec.compile()
+    except ValueError as err:  # mujoco reports compile errors as ValueError
+        raise ModelError(f"{path}: {err}") from err
+
+
+def _structure(e: _Edits) -> tuple:
+    """What of the edits changes what fusestatic builds (they need a compile): the gear-side
+    inertias, and the block's place while it is massless (then it is fused into the gear;
+    a block with mass stays a body of its own, its fields set like any other's)."""
+    return e.gear_side, (None if e.block_mass > 0 else e.block_pos)
+
+
+@functools.lru_cache(maxsize=16)
+def _fused_base(path: str, structure: tuple) -> mujoco.MjModel:
+    """The stepped model compiled once per structure (never modified)."""
+    gear_side, fused_block_at = structure
+    t = _template(path)
+    block = (1.0, tuple(t.block_inertia0), tuple(t.block_pos0)) if fused_block_at is None \
+        else (0.0, (0.0, 0.0, 0.0), fused_block_at)
+    return _compile_fresh(path, _Edits(gear_side, *block, 0.0, 0.0, False), fused_only=True)[1]
+
+
+@functools.lru_cache(maxsize=16)
+def _scratch(path: str, structure: tuple | None):
+    """An MjData for mj_setConst on copies of one base model (an MjData costs as much as the
+    copy), with the lock that keeps two threads from sharing it at once."""
+    base = _fused_base(path, structure) if structure is not None else _template(path).full
+    return mujoco.MjData(base), threading.Lock()
+
+
+def _reparameterised(path: str, e: _Edits, fused: bool) -> mujoco.MjModel:
+    """A copy of the once-compiled model with the edits set on it, then MuJoCo's constants
+    recomputed (mj_setConst, and the two statistics the compiler adds): the model a fresh
+    compile gives, field for field."""
+    m = copy.copy(_fused_base(path, _structure(e)) if fused else _template(path).full)
+    body = functools.partial(_id, m, mujoco.mjtObj.mjOBJ_BODY)
+    if not fused:                       # fused, these parts are in the world or compiled in
+        for name, inertia in e.inertias:
+            m.body_inertia[body(name)] = inertia
+    if not fused or e.block_mass > 0:   # a massless block is fused into the gear
+        b = body(BLOCK)
+        m.body_mass[b], m.body_inertia[b], m.body_pos[b] = e.block_mass, e.block_inertia, \
+            e.block_pos
+    m.opt.gravity[:] = (0.0, 0.0, -e.gravity)
+    i = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
+    m.actuator_ctrllimited[i] = e.torque_limit > 0
+    if e.torque_limit > 0:
+        m.actuator_ctrlrange[i] = (-e.torque_limit, e.torque_limit)
+    scratch, lock = _scratch(path, _structure(e) if fused else None)
+    with lock:
+        mujoco.mj_setConst(m, scratch)
+    m.stat.meanmass = sum(float(x) for x in m.body_mass[1:]) / (m.nbody - 1)
+    m.stat.meaninertia = sum(float(x) for x in m.dof_M0) / m.nv
+    return m
+
+
+def _inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, float]:
+    """(J_w, J_g) in kg m², read from the model as written."""
+    return inertia.worm_side_inertia(full, i_b), \
+        (_joint_inertia(full) if keep else inertia.gear_side_inertia(full))
+
+
+@functools.lru_cache(maxsize=64)
+def _inertias(path: str, e: _Edits, i_b: float) -> tuple[float, float]:
+    """(J_w, J_g) of a re-parameterised plant, once per set of inertias."""
+    return _inertias_of(_reparameterised(path, e, fused=False), i_b, e.keep)
+
+
+def _joint_inertia(m: mujoco.MjModel) -> float:
+    """Joint-space inertia of the A-axis, block included (MuJoCo's mass matrix of the
+    model as written, which has no armature)."""
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    full = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, full)
+    return float(full[0, 0])
+
+
+class Plant:
+    """The compiled model for one set of parameters, with cached indices and mode gains.
+
+    The MJCF is compiled once per path and per set of gear-side inertias (the parts MuJoCo
+    fuses into the A-axis body); every other parameter is set on a copy of that compiled
+    model (:func:`_reparameterised`), which gives the very model a fresh compile does (tested
+    field by field and run by run). ``fresh=True`` compiles this plant's own MJCF instead.
+    """
+
+    def __init__(self, params: PlantParams | None = None, path: str | Path = MODEL_XML,
+                 fresh: bool = False):
+        self.params = params or PlantParams()
+        self.path = str(path)
+        base = model_defaults(self.path)
+        self.values = p = _resolved(self.params, base)   # resolved parameter values (SI)
+        edits = _edits(self.params, p, base, _template(self.path))
+        if fresh:
+            self._full, self.model = _compile_fresh(self.path, edits)
+        else:
+            self._full, self.model = None, _reparameterised(self.path, edits, fused=True)
+        self._edits = edits
+        self.data = mujoco.MjData(self.model)
+        self._index()
+        J_w, J_g = (_inertias_of(self.full_model, p["i_b"], edits.keep) if fresh else
+                    _inertias(self.path, replace(edits, gravity=0.0, torque_limit=0.0),
+                              p["i_b"]))
+        self._derive(J_w, J_g)
+        self.M = self.gear.J_g + self.gear.A / self.derived.C0
+        self._configure()
+        self.mode = -1
+        self.set_mode(STUCK)
+
+    @functools.cached_property
+    def full_model(self) -> mujoco.MjModel:
+        """The model as written: every part its own body (the twin reads the inertias from it,
+        recordings draw it); built on first use."""
+        return self._full if self._full is not None else \
+            _reparameterised(self.path, self._edits, fused=False)
+
+    def _index(self) -> None:
+        """Indices, looked up once (never by name in the loop)."""
+        m = self.model
         self.dof = m.jnt_dofadr[_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]
         self.qadr = m.jnt_qposadr[_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]
         self.i_motor = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
@@ -136,9 +312,10 @@ class Plant:
         if m.nv != 1:
             raise ModelError(f"the A-axis model must have exactly one DOF, it has {m.nv}")
 
+    def _derive(self, J_w: float, J_g: float) -> None:
+        """The worm gear and the derived values of docs/model.md (PlantError if unusable)."""
+        p = self.values
         try:
-            J_w = inertia.worm_side_inertia(self.full_model, p["i_b"])
-            J_g = self._joint_inertia() if keep else inertia.gear_side_inertia(self.full_model)
             c1, c2, c0 = mesh_coefficients(p["alpha_deg"], p["lambda_deg"], p["r_w"], p["r_g"],
                                            p["mu"], self.params.mesh, p["i_wg"])
             A = J_w * p["i_wg"]
@@ -153,12 +330,18 @@ class Plant:
             raise PlantError(self._culprits(), f"the plant's derived values are not usable: "
                              f"{why}") from None
         self.gear.warn_if_energy_creating(self.params.mesh, p["mu"])
+        tl = p["torque_limit"]
         self.derived = Derived(J_w=J_w, J_g=J_g, A=A, C1=c1, C2=c2, C0=c0, g1=self.gear.g1,
                                g2=self.gear.g2, i_b=p["i_b"], i_wg=p["i_wg"], mu=p["mu"],
                                load_mass=p["load_mass"], load_arm=p["load_arm"],
                                gravity=p["gravity"], torque_limit=tl if tl > 0 else None,
                                viscous=self.params.viscous, mesh=self.params.mesh)
-        m.dof_armature[self.dof] = A / c0
+
+    def _configure(self) -> None:
+        """Armature, what the stepping may skip, and the per-mode gains (PlantError if not
+        finite)."""
+        m = self.model
+        m.dof_armature[self.dof] = self.gear.A / self.derived.C0
         # Skip what contributes nothing here: no geom collides, the runner reads qpos/qvel
         # itself, and gravity on the A-axis parts is zero (their COMs lie on the axis, a model
         # test checks it; the block's weight goes through the mesh via the `load` actuator).
@@ -166,7 +349,6 @@ class Plant:
         off = mujoco.mjtDisableBit
         m.opt.disableflags |= int(off.mjDSBL_CONTACT) | int(off.mjDSBL_SENSOR) | \
             int(off.mjDSBL_GRAVITY) | int(off.mjDSBL_CONSTRAINT)
-        self.M = J_g + A / c0
         self._gains = self._mode_gains()
         try:
             _check_finite(**{f"{('stuck', 'fwd', 'back')[mode]} gain {j}": g
@@ -174,38 +356,12 @@ class Plant:
         except ValueError as e:
             raise PlantError(self._culprits(), f"the mesh's transmission gains are not "
                              f"usable: {e}") from None
-        self.mode = -1
-        self.set_mode(STUCK)
 
     # -- construction helpers ----------------------------------------------------------------
     def _culprits(self) -> str:
         """The parameters this plant sets (those to blame when the model breaks)."""
         names = sorted(k for k, v in self.params.overrides().items() if isinstance(v, float))
         return ", ".join(f"plant.{k}" for k in names) or "plant"
-
-    def _arm_shift(self, d_old: float, d_new: float) -> np.ndarray:
-        """Offset of the block body (in its parent's frame) that moves it to arm d_new."""
-        m = mujoco.MjModel.from_xml_path(self.path)
-        d = mujoco.MjData(m)
-        mujoco.mj_kinematics(m, d)
-        s = _id(m, mujoco.mjtObj.mjOBJ_SITE, "load_site")
-        j = _id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)
-        r = d.site_xpos[s] - d.xanchor[j]
-        ax = d.xaxis[j]
-        r_perp = r - (r @ ax) * ax
-        parent = m.body_parentid[_id(m, mujoco.mjtObj.mjOBJ_BODY, BLOCK)]
-        R = d.xmat[parent].reshape(3, 3)
-        return R.T @ (r_perp * (d_new / d_old - 1.0))
-
-    def _joint_inertia(self) -> float:
-        """Joint-space inertia of the A-axis, block included (MuJoCo's mass matrix of the
-        model as written, which has no armature)."""
-        m = self.full_model
-        d = mujoco.MjData(m)
-        mujoco.mj_forward(m, d)
-        full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, d, full)
-        return float(full[0, 0])
 
     def _mode_gains(self) -> dict[int, tuple[float, float, float, float]]:
         g, v = self.gear, self.values

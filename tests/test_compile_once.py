@@ -1,0 +1,95 @@
+"""Compile once (twin/core/plant.py): a plant whose parameters are set on the once-compiled
+model is the plant a fresh compile of its MJCF gives, field for field, and a run on it is the
+same run, bit for bit, over plants perturbed in every kind of parameter (friction, ratios,
+motor-side and gear-side inertias, the block's mass, arm and own inertia, gravity, the torque
+limit), built in an order that would expose a cached model being modified."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+
+from twin.core.params import PlantParams
+from twin.core.plant import Plant
+from twin.core.runner import Prepared, prepare, run
+from twin.core.scenario import from_dict, read_toml
+from twin.resources import scenario_dir
+
+PLANTS = [
+    {},
+    {"mu": 0.12, "load_mass": 27.0, "J_s": 6.1},
+    {"J_m": 0.02, "J_w0": 0.011, "i_b": 2.3, "viscous": 0.4},
+    {"load_inertia": True, "load_mass": 14.0, "load_arm": 0.42, "J_f": 0.2},
+    {"gravity": 9.7, "torque_limit": 0.0, "J_g0": 0.09, "J_c": 0.6},
+    {"torque_limit": 12.0, "load_arm": 0.61, "mesh": "consistent", "mu": 0.18},
+    {"mu": 0.12, "load_mass": 27.0, "J_s": 6.1},          # again, after the others
+]
+
+
+def _arrays(obj) -> dict:
+    out = {}
+    for name in dir(obj):
+        if name.startswith("_"):
+            continue
+        try:
+            v = getattr(obj, name)
+        except Exception:            # pragma: no cover - attributes the bindings refuse
+            continue
+        if isinstance(v, (np.ndarray, float, int)) and not isinstance(v, bool):
+            out[name] = np.asarray(v)
+    return out
+
+
+def assert_same_model(a: mujoco.MjModel, b: mujoco.MjModel) -> None:
+    for part in (None, "opt", "stat"):
+        x, y = (_arrays(a), _arrays(b)) if part is None else \
+            (_arrays(getattr(a, part)), _arrays(getattr(b, part)))
+        assert x.keys() == y.keys()
+        bad = [k for k in x if x[k].shape != y[k].shape
+               or not np.array_equal(x[k], y[k], equal_nan=True)]
+        assert not bad, f"{part or 'model'} fields differ: {bad}"
+
+
+@pytest.mark.parametrize("overrides", PLANTS, ids=range(len(PLANTS)))
+def test_a_reparameterised_plant_is_a_fresh_compile(overrides):
+    params = PlantParams(**overrides)
+    new, fresh = Plant(params), Plant(params, fresh=True)
+    assert_same_model(new.model, fresh.model)
+    assert_same_model(new.full_model, fresh.full_model)
+    assert new.derived == fresh.derived
+    assert new.M == fresh.M and new._gains == fresh._gains
+
+
+def _raw(plant: dict, kind: str) -> dict:
+    raw = read_toml(scenario_dir("paper") / "sine_tsmc_sat.toml")
+    raw.pop("expect", None)
+    raw["sim"]["duration"] = 1.5
+    raw["metrics"] = {"settle_time": 0.5}
+    raw["controller"] = {"kind": kind}
+    raw["plant"] = dict(plant)
+    return raw
+
+
+@pytest.mark.parametrize("kind", ["tsmc_sat", "fsmc"])
+def test_runs_on_a_reparameterised_plant_equal_runs_on_a_fresh_compile(kind):
+    results = []
+    for overrides in PLANTS:
+        sc = from_dict(_raw(overrides, kind))
+        new = prepare(sc)
+        again = prepare(sc)            # a controller of its own, on a freshly compiled plant
+        fresh = Prepared(sc, Plant(sc.plant, fresh=True), again.controller,
+                         again.controller_params)
+        results.append((run(new), run(fresh)))
+    for a, b in results:
+        assert a.status == b.status
+        for f in dataclasses.fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            if isinstance(x, np.ndarray):
+                assert np.array_equal(x, y), f.name
+        assert a.signals.keys() == b.signals.keys()
+        for name in a.signals:
+            assert np.array_equal(a.signals[name], b.signals[name]), name
+        assert a.derived == b.derived
