@@ -206,23 +206,24 @@ def _fused_base(path: str, structure: tuple) -> mujoco.MjModel:
     return _compile_fresh(path, _Edits(gear_side, *block, 0.0, 0.0, False), fused_only=True)[1]
 
 
-@functools.lru_cache(maxsize=16)
-def _scratch(path: str, structure: tuple | None):
-    """An MjData for mj_setConst on copies of one base model (an MjData costs as much as the
+@functools.lru_cache(maxsize=8)
+def _scratch(path: str, fused: bool, block_apart: bool):
+    """An MjData for mj_setConst on models of one shape (an MjData costs as much as a model's
     copy), with the lock that keeps two threads from sharing it at once."""
-    base = _fused_base(path, structure) if structure is not None else _template(path).full
+    t = _template(path)
+    base = _fused_base(path, ((), None if block_apart else tuple(t.block_pos0))) if fused \
+        else t.full
     return mujoco.MjData(base), threading.Lock()
 
 
-def _reparameterised(path: str, e: _Edits, fused: bool) -> mujoco.MjModel:
-    """A copy of the once-compiled model with the edits set on it, then MuJoCo's constants
-    recomputed (mj_setConst, and the two statistics the compiler adds): the model a fresh
-    compile gives, field for field."""
-    m = copy.copy(_fused_base(path, _structure(e)) if fused else _template(path).full)
+def _set_edits(m: mujoco.MjModel, e: _Edits, fused: bool, path: str) -> None:
+    """The edits set on a compiled model, then MuJoCo's constants recomputed (mj_setConst,
+    and the two statistics the compiler adds): the fields a fresh compile gives."""
     body = functools.partial(_id, m, mujoco.mjtObj.mjOBJ_BODY)
-    if not fused:                       # fused, these parts are in the world or compiled in
-        for name, inertia in e.inertias:
-            m.body_inertia[body(name)] = inertia
+    if not fused:          # fused, the parts are in the world or compiled into the A-axis body
+        given = dict(e.inertias)
+        for name, inertia0 in _template(path).inertia0.items():
+            m.body_inertia[body(name)] = given.get(name, inertia0)
     if not fused or e.block_mass > 0:   # a massless block is fused into the gear
         b = body(BLOCK)
         m.body_mass[b], m.body_inertia[b], m.body_pos[b] = e.block_mass, e.block_inertia, \
@@ -232,11 +233,18 @@ def _reparameterised(path: str, e: _Edits, fused: bool) -> mujoco.MjModel:
     m.actuator_ctrllimited[i] = e.torque_limit > 0
     if e.torque_limit > 0:
         m.actuator_ctrlrange[i] = (-e.torque_limit, e.torque_limit)
-    scratch, lock = _scratch(path, _structure(e) if fused else None)
+    scratch, lock = _scratch(path, fused, fused and e.block_mass > 0)
     with lock:
         mujoco.mj_setConst(m, scratch)
     m.stat.meanmass = sum(float(x) for x in m.body_mass[1:]) / (m.nbody - 1)
     m.stat.meaninertia = sum(float(x) for x in m.dof_M0) / m.nv
+
+
+def _reparameterised(path: str, e: _Edits, fused: bool) -> mujoco.MjModel:
+    """A copy of the once-compiled model with the edits set on it: the model a fresh compile
+    gives, field for field."""
+    m = copy.copy(_fused_base(path, _structure(e)) if fused else _template(path).full)
+    _set_edits(m, e, fused, path)
     return m
 
 
@@ -246,10 +254,38 @@ def _inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, f
         (_joint_inertia(full) if keep else inertia.gear_side_inertia(full))
 
 
+@functools.lru_cache(maxsize=4)
+def _scratch_full(path: str):
+    """A model as written to set edits on and read inertias from, with its lock."""
+    return copy.copy(_template(path).full), threading.Lock()
+
+
 @functools.lru_cache(maxsize=64)
+def _worm_side(path: str, e: _Edits, i_b: float) -> float:
+    m, lock = _scratch_full(path)
+    with lock:
+        _set_edits(m, e, False, path)
+        return inertia.worm_side_inertia(m, i_b)
+
+
+@functools.lru_cache(maxsize=64)
+def _gear_side(path: str, e: _Edits) -> float:
+    m, lock = _scratch_full(path)
+    with lock:
+        _set_edits(m, e, False, path)
+        return _joint_inertia(m) if e.keep else inertia.gear_side_inertia(m)
+
+
 def _inertias(path: str, e: _Edits, i_b: float) -> tuple[float, float]:
-    """(J_w, J_g) of a re-parameterised plant, once per set of inertias."""
-    return _inertias_of(_reparameterised(path, e, fused=False), i_b, e.keep)
+    """(J_w, J_g) of a re-parameterised plant, each once per set of the inertias it is made
+    of (the motor side; the gear side, and the block while its inertia is kept)."""
+    neutral = replace(e, gravity=0.0, torque_limit=0.0)
+    if not e.keep:                      # the block is not part of J_g: nothing of it matters
+        neutral = replace(neutral, block_mass=0.0, block_inertia=(0.0, 0.0, 0.0),
+                          block_pos=tuple(_template(path).block_pos0))
+    motor = tuple(x for x in e.inertias if x[0] not in GEAR_SIDE)
+    return (_worm_side(path, replace(neutral, inertias=motor), i_b),
+            _gear_side(path, replace(neutral, inertias=e.gear_side)))
 
 
 def _joint_inertia(m: mujoco.MjModel) -> float:
@@ -286,8 +322,7 @@ class Plant:
         self.data = mujoco.MjData(self.model)
         self._index()
         J_w, J_g = (_inertias_of(self.full_model, p["i_b"], edits.keep) if fresh else
-                    _inertias(self.path, replace(edits, gravity=0.0, torque_limit=0.0),
-                              p["i_b"]))
+                    _inertias(self.path, edits, p["i_b"]))
         self._derive(J_w, J_g)
         self.M = self.gear.J_g + self.gear.A / self.derived.C0
         self._configure()

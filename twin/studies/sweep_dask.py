@@ -14,8 +14,10 @@ from collections.abc import Callable, Iterable, Mapping
 
 from twin.errors import ScenarioError, TwinError
 
-IN_FLIGHT_PER_THREAD = 4   # runs queued per worker thread: keeps workers busy, memory bounded
+IN_FLIGHT_PER_THREAD = 4   # tasks queued per worker thread: keeps workers busy, memory bounded
 MIN_IN_FLIGHT = 16
+TASK_TARGET_S = 0.25       # s of running a task aims at: Dask's ~ms per task a small part of it
+MAX_BATCH = 256            # runs per task at most
 
 
 class ClusterFailure(TwinError, RuntimeError):
@@ -42,6 +44,13 @@ def run_one(raw: dict) -> dict:
         return {"status": "diverged", "error": str(e) or "diverged"}
     except Exception as e:  # a bug or a numerical failure in one run must not stop the sweep
         return error_metrics(e)
+
+
+def run_batch(raws: list) -> tuple[list[dict], float]:
+    """``run_one`` of each scenario in turn (on a worker), and the wall time (s) they took."""
+    t = time.perf_counter()
+    mets = [run_one(raw) for raw in raws]
+    return mets, time.perf_counter() - t
 
 
 def error_metrics(e: BaseException) -> dict:
@@ -141,54 +150,82 @@ def execute(client, tasks: Mapping[int, dict] | Iterable[tuple[int, dict]],
             on_result: Callable[[int, dict], None], on_start: Callable[[], None] | None = None,
             in_flight: int | None = None) -> None:
     """Run ``tasks`` ((run, scenario dict) pairs, or a mapping run -> scenario dict) on
-    ``client``, calling ``on_result(run, metrics)`` in the order they finish. At most
-    ``in_flight`` runs are submitted at a time (default: a few per worker thread), and the
-    tasks are taken from the iterable only as they are submitted, so a lazy iterable is never
-    held whole. A run that cannot be had from the cluster raises ClusterFailure, after
-    cancelling the runs still in flight."""
+    ``client``, calling ``on_result(run, metrics)`` as they finish (a task's runs in their
+    order). The runs go in batches, one Dask task each (:func:`run_batch`), sized from the
+    time the finished ones took so that a task runs ~TASK_TARGET_S (short runs many to a
+    task, long ones one each): the per-task cost of Dask is then a small part of the work.
+    At most ``in_flight`` runs are submitted at a time (default: a few tasks per worker
+    thread), and the tasks are taken from the iterable only as they are submitted, so a lazy
+    iterable is never held whole. A run that cannot be had from the cluster raises
+    ClusterFailure, after cancelling the runs still in flight."""
     from distributed import as_completed
     pairs = iter(tasks.items() if isinstance(tasks, Mapping) else tasks)
-    if in_flight is None:
-        threads = sum(client.nthreads().values())
-        in_flight = max(IN_FLIGHT_PER_THREAD * threads, MIN_IN_FLIGHT)
+    threads = sum(client.nthreads().values())
+    n_tasks = max(IN_FLIGHT_PER_THREAD * threads, MIN_IN_FLIGHT)
+    max_runs = in_flight if in_flight is not None else n_tasks * MAX_BATCH
     token = os.urandom(4).hex()   # keys unique to this call: a rerun never reuses old results
-    running: dict = {}
+    running: dict = {}            # future -> its runs
+    size = Batching()
 
     def submit_next():
-        for r, raw in pairs:
-            fut = client.submit(run_one, raw, key=f"a-axis-run-{r}-{token}")
-            running[fut] = r
-            return fut
-        return None
+        room = min(size.batch, max_runs - sum(len(v) for v in running.values()))
+        batch = [pair for _, pair in zip(range(max(room, 0)), pairs)]
+        if not batch:
+            return None
+        runs = [r for r, _ in batch]
+        fut = client.submit(run_batch, [raw for _, raw in batch],
+                            key=f"a-axis-runs-{runs[0]}-{len(runs)}-{token}")
+        running[fut] = runs
+        return fut
 
     if on_start is not None:
         on_start()
     done = as_completed()
     try:
-        for _ in range(in_flight):
+        for _ in range(min(n_tasks, max_runs)):
             fut = submit_next()
             if fut is None:
                 break
             done.add(fut)
         for fut in done:
-            r = running.pop(fut)
+            runs = running.pop(fut)
             try:
-                met = fut.result()
-            except BaseException as e:   # cancelled, lost, killed worker: not this run's result
+                mets, wall = fut.result()
+            except BaseException as e:   # cancelled, lost, killed worker: not these runs' results
                 if isinstance(e, (KeyboardInterrupt, SystemExit)):
                     raise
                 reason = getattr(e, "reason", None)   # distributed's FutureCancelledError
-                raise ClusterFailure(f"run {r} cancelled: {reason}" if reason else
-                                     f"run {r}: {type(e).__name__}: {e}") from None
+                which = f"run {runs[0]}" if len(runs) == 1 else \
+                    f"runs {', '.join(map(str, runs[:3]))}{', ...' if len(runs) > 3 else ''}"
+                raise ClusterFailure(f"{which} cancelled: {reason}" if reason else
+                                     f"{which}: {type(e).__name__}: {e}") from None
             fut.release()
-            on_result(r, met)
-            nxt = submit_next()
-            if nxt is not None:
-                done.add(nxt)
+            size.finished(len(runs), wall)
+            for r, met in zip(runs, mets):
+                on_result(r, met)
+            for _ in range(2 if len(running) < n_tasks else 1):
+                nxt = submit_next()
+                if nxt is not None:
+                    done.add(nxt)
     finally:
         if running:
             with contextlib.suppress(Exception):
                 client.cancel(list(running))
+
+
+class Batching:
+    """Runs per task: one at first, then as many as ~TASK_TARGET_S of running takes at the
+    mean time a run has taken so far (at most MAX_BATCH)."""
+
+    def __init__(self):
+        self.batch, self.runs, self.wall = 1, 0, 0.0
+
+    def finished(self, runs: int, wall: float) -> None:
+        self.runs += runs
+        self.wall += wall
+        per_run = self.wall / self.runs
+        self.batch = max(1, min(MAX_BATCH, int(TASK_TARGET_S / per_run) if per_run > 0
+                                else MAX_BATCH))
 
 
 class Progress:
