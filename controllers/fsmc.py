@@ -189,8 +189,20 @@ class FSMC:
     signals = ("s", "f_hat", "g_hat", "theta_p1", "theta_p2", "u")
     units = ("rad/s", "rad/s²", "1/(kg m²)", "1/s", "1/s²", "Nm")
 
+    def __new__(cls, *args, compiled: bool | None = None, **kwargs):
+        """The compiled law (controllers.fsmc_fast, numba) when ``compiled`` is True, or None
+        and numba is installed; else this class, numpy."""
+        if cls is FSMC and compiled is not False:
+            from . import fsmc_fast
+            if fsmc_fast.available():
+                cls = CompiledFSMC
+            elif compiled:
+                raise ControllerConfigError("compiled", "needs numba (the 'fast' extra)")
+        return super().__new__(cls)
+
     def __init__(self, params: Mapping[str, Any] | None = None, *, nominal: NominalPlant,
-                 dt: float, basis: FuzzyBasis | None = None, reading: Reading = LITERAL):
+                 dt: float, basis: FuzzyBasis | None = None, reading: Reading = LITERAL,
+                 compiled: bool | None = None):
         if not isinstance(reading, Reading):
             raise TypeError(f"reading must be a Reading, got {type(reading).__name__}")
         p = parse_params(params, self.PARAMS, kind=self.kind)
@@ -260,7 +272,8 @@ class FSMC:
 
     @classmethod
     def variant(cls, name: str, params: Mapping[str, Any] | None = None, *,
-                nominal: NominalPlant, dt: float, basis: FuzzyBasis | None = None) -> "FSMC":
+                nominal: NominalPlant, dt: float, basis: FuzzyBasis | None = None,
+                compiled: bool | None = None) -> "FSMC":
         """The named variant `name` of VARIANTS; `params` override its presets."""
         if name not in VARIANTS:
             raise ControllerConfigError("kind", f"unknown FSMC variant {name!r} "
@@ -269,7 +282,8 @@ class FSMC:
         given = dict(params or {})
         if given.get("kind") == name:
             given.pop("kind")
-        ctl = cls({**v.params, **given}, nominal=nominal, dt=dt, basis=basis, reading=v.reading)
+        ctl = cls({**v.params, **given}, nominal=nominal, dt=dt, basis=basis, reading=v.reading,
+                  compiled=compiled)
         ctl.kind = name
         return ctl
 
@@ -384,3 +398,52 @@ class FSMC:
     def internals(self) -> tuple[float, ...]:
         """(s, f̂, ĝ, θ_p1, θ_p2, u) of the last call: the values the law used at that step."""
         return self._last
+
+
+def _state(i: int):
+    """A scalar of the law's state, kept in the compiled law's array."""
+    return property(lambda self: float(self._S[i]),
+                    lambda self, v: self._S.__setitem__(i, v))
+
+
+class CompiledFSMC(FSMC):
+    """FSMC with each call one compiled function (controllers.fsmc_fast, numba): the same
+    law, state and attributes; results equal to the numpy path's to 1e-12 (not bit for bit:
+    the 49-term sums are added in another order)."""
+
+    def __init__(self, *args, **kwargs):
+        from . import fsmc_fast as fast
+        self._fast = fast
+        self._S = np.zeros(fast.N_S)
+        super().__init__(*args, **kwargs)
+        (c, delta, dk, dt_, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
+         compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
+        self._K = np.array([c, delta, dk, dt_, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f,
+                            a_over_jg, inv_ib, self.M_f, self.M_g, self.eps,
+                            self.basis.inv_sigma, compensate, feed_forward, fuzzy_always,
+                            pi_always, integral_always], dtype=float)
+        cs1, cs2 = self.basis.scaled_centres
+        self._args = (self._K, self._S, self._theta, self._xi_raw, np.array(cs1),
+                      np.array(cs2))
+
+    theta_p1 = _state(0)
+    theta_p2 = _state(1)
+    integral_s = _state(2)
+    _nf_ub = _state(3)
+    _ng_ub = _state(4)
+    _g_lb = _state(5)
+    _xi_scale = _state(6)
+
+    @property
+    def _last(self) -> tuple[float, ...]:
+        f = self._fast
+        return tuple(self._S[f.L_S:f.L_U + 1].tolist())
+
+    @_last.setter
+    def _last(self, values) -> None:
+        f = self._fast
+        self._S[f.L_S:f.L_U + 1] = values
+
+    def __call__(self, t: float, m: Measurement) -> float:
+        theta, theta_dot, x_d, xd_dot, xd_ddot = m
+        return self._fast.law(theta, theta_dot, x_d, xd_dot, xd_ddot, *self._args)

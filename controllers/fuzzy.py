@@ -56,6 +56,16 @@ class FuzzyBasis:
         if self.shape == (7, 7):   # the paper's grid: the same arithmetic, unrolled
             self.memberships = _unrolled_7x7(self._inv_sigma, self._cs1, self._cs2)
 
+    @property
+    def scaled_centres(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Each input's centres in units of σ (c/σ), and ``inv_sigma`` = 1/σ: the exponent of
+        set i is −(x·inv_sigma − c_i/σ)² (what a compiled law needs)."""
+        return self._cs1, self._cs2
+
+    @property
+    def inv_sigma(self) -> float:
+        return self._inv_sigma
+
     @classmethod
     def paper(cls) -> "FuzzyBasis":
         """The paper's 7 × 7 sets: centres ±π/4, ±π/6, ±π/12, 0 and σ = π/24 for both inputs."""

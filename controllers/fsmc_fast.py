@@ -1,0 +1,211 @@
+"""The FSMC law compiled (numba, the optional ``fast`` extra): one call of the law in one
+machine-code function, for the paper's literal law and every reading.
+
+The same operations in the same order as :meth:`controllers.fsmc.FSMC.__call__` (the numpy
+path, always kept and used without numba), except the three 49-term sums (θ_fᵀξ, θ_gᵀξ and
+the squared norms), which numpy adds in its own (BLAS) order and this code left to right: the
+results agree to ~1e-15 relative per call and to 1e-12 over the paper's 10 s runs (tested
+when numba is installed, tests/test_fsmc_fast.py), not bit for bit.
+
+``A_AXIS_NUMBA=0`` in the environment keeps the numpy path even with numba installed.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+try:
+    if os.environ.get("A_AXIS_NUMBA", "1") == "0":
+        raise ImportError("A_AXIS_NUMBA=0")
+    import numba
+except ImportError:
+    numba = None
+
+# K: the constants of a controller (one array, one argument)
+(C, DELTA, DK, DT, DT_R1, DT_R2, DT_R3, M_P, MGD, KNOWN_F, A_OVER_JG, INV_IB, M_F, M_G, EPS,
+ INV_SIGMA, COMPENSATE, FEED_FORWARD, FUZZY_ALWAYS, PI_ALWAYS, INTEGRAL_ALWAYS, N_K) = range(22)
+# S: the scalar state, then what the last call used (internals())
+TH1, TH2, INTEG, NF_UB, NG_UB, G_LB, SCALE, L_S, L_F, L_G, L_TH1, L_TH2, L_U, N_S = range(14)
+ROUNDING = 1.0 + 1e-13    # as controllers.fsmc._ROUNDING
+
+
+def available() -> bool:
+    return numba is not None
+
+
+def _project_ball_floor(v, radius, floor):
+    """controllers.fsmc.project_ball_floor, in place."""
+    n = v.size
+    z = np.maximum(v, floor)
+    r2 = radius * radius
+    if _dot(z, z) <= r2:
+        v[:] = z
+        return
+    y = np.empty(n + 1)
+    y[:n] = np.sort(v)[::-1]
+    y[n] = -math.inf
+    head = 0.0
+    alpha = 1.0
+    f2 = floor * floor
+    for k in range(1, n + 1):
+        yk = y[k - 1]
+        if yk <= 0.0:
+            break
+        head += yk * yk
+        alpha = math.sqrt(max(r2 - (n - k) * f2, 0.0) / head)
+        if alpha * yk > floor and alpha * y[k] <= floor:
+            break
+    z = np.maximum(alpha * v, floor)
+    for _ in range(4):
+        if _dot(z, z) <= r2:
+            break
+        alpha *= 1.0 - 4e-16 * n
+        z = np.maximum(alpha * v, floor)
+    if _dot(z, z) > r2:
+        lo, hi = 0.0, alpha
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            z = np.maximum(mid * v, floor)
+            if _dot(z, z) <= r2:
+                lo = mid
+            else:
+                hi = mid
+        z = np.maximum(lo * v, floor)
+    v[:] = z
+
+
+def _dot(a, b):
+    total = 0.0
+    for i in range(a.size):
+        total += a[i] * b[i]
+    return total
+
+
+def _bound_weights(K, S, W, step_f, a_g):
+    """controllers.fsmc.FSMC._bound_weights on the state arrays."""
+    M_f, M_g, eps = K[M_F], K[M_G], K[EPS]
+    nf = S[NF_UB] + step_f
+    if nf > M_f:
+        tf = W[0]
+        nf = math.sqrt(_dot(tf, tf))
+        if nf > M_f:
+            q = M_f / nf
+            for i in range(tf.size):
+                tf[i] *= q
+            nf = M_f * ROUNDING
+    S[NF_UB] = nf * (1.0 + 1e-15)
+    ng = S[NG_UB] + abs(a_g)
+    lb = S[G_LB] + (a_g if a_g < 0.0 else 0.0)
+    if ng > M_g or lb < eps:
+        tg = W[1]
+        for i in range(tg.size):
+            if tg[i] < eps:
+                tg[i] = eps
+        ng2 = _dot(tg, tg)
+        if ng2 > M_g * M_g:
+            _project_ball_floor(tg, M_g, eps)
+            ng2 = _dot(tg, tg)
+        ng = math.sqrt(ng2)
+        lb = eps
+    S[NG_UB] = ng * (1.0 + 1e-15)
+    S[G_LB] = lb
+
+
+def _law(theta, theta_dot, x_d, xd_dot, xd_ddot, K, S, W, X, cs1, cs2):
+    """One call of the law: returns τ_m (Nm); S, W (θ_f; θ_g) and X (ξ/scale) updated."""
+    c = K[C]
+    e_dot = theta_dot - xd_dot
+    s = c * (theta - x_d) + e_dot
+    # memberships (controllers.fuzzy, the same operations)
+    n1, n2 = cs1.size, cs2.size
+    inv_sigma = K[INV_SIGMA]
+    mu1 = np.empty(n1)
+    mu2 = np.empty(n2)
+    z = theta * inv_sigma
+    m = math.inf
+    for i in range(n1):
+        d = z - cs1[i]
+        d *= d
+        mu1[i] = d
+        if d < m:
+            m = d
+    s1 = 0.0
+    for i in range(n1):
+        mu1[i] = math.exp(m - mu1[i])
+        s1 += mu1[i]
+    z = theta_dot * inv_sigma
+    m = math.inf
+    for j in range(n2):
+        d = z - cs2[j]
+        d *= d
+        mu2[j] = d
+        if d < m:
+            m = d
+    s2 = 0.0
+    for j in range(n2):
+        mu2[j] = math.exp(m - mu2[j])
+        s2 += mu2[j]
+    scale = 1.0 / (s1 * s2)
+    S[SCALE] = scale
+    f_fuzzy = 0.0
+    g_hat = 0.0
+    for i in range(n1):
+        for j in range(n2):
+            x = mu1[i] * mu2[j]
+            X[i * n2 + j] = x
+            f_fuzzy += W[0, i * n2 + j] * x
+            g_hat += W[1, i * n2 + j] * x
+    f_fuzzy *= scale
+    g_hat *= scale
+    compensate, feed_forward = K[COMPENSATE] != 0.0, K[FEED_FORWARD] != 0.0
+    if compensate or feed_forward:
+        tau_l = K[MGD] * math.cos(theta)
+        f_hat = f_fuzzy + tau_l * K[KNOWN_F] if compensate else f_fuzzy
+    else:
+        tau_l = 0.0
+        f_hat = f_fuzzy
+    th1, th2, integ = S[TH1], S[TH2], S[INTEG]
+    delta = K[DELTA]
+    inside = -delta < s < delta
+    if inside:
+        p_hat = th1 * s + th2 * integ
+    else:
+        p_hat = K[DK] if s > 0.0 else -K[DK]
+    u = (-c * e_dot - f_hat + xd_ddot - p_hat) / g_hat
+    S[L_S], S[L_F], S[L_G], S[L_TH1], S[L_TH2], S[L_U] = s, f_hat, g_hat, th1, th2, u
+    if inside or K[FUZZY_ALWAYS] != 0.0:
+        a_f = K[DT_R1] * s
+        a_g = K[DT_R2] * s * u
+        r_f = a_f * scale
+        r_g = a_g * scale
+        for l in range(X.size):
+            W[0, l] += r_f * X[l]
+            W[1, l] += r_g * X[l]
+        _bound_weights(K, S, W, abs(a_f), a_g)
+    if inside or K[PI_ALWAYS] != 0.0:
+        a_p = K[DT_R3] * s
+        th1 += a_p * s
+        th2 += a_p * integ
+        n_p = math.hypot(th1, th2)
+        M_p = K[M_P]
+        if n_p > M_p:
+            th1 *= M_p / n_p
+            th2 *= M_p / n_p
+        S[TH1] = th1
+        S[TH2] = th2
+        if inside or K[INTEGRAL_ALWAYS] != 0.0:
+            S[INTEG] = integ + K[DT] * s
+    if feed_forward:
+        return (u + K[A_OVER_JG] * tau_l) * K[INV_IB]
+    return u * K[INV_IB]
+
+
+if numba is not None:
+    _dot = numba.njit(cache=True)(_dot)
+    _project_ball_floor = numba.njit(cache=True)(_project_ball_floor)
+    _bound_weights = numba.njit(cache=True)(_bound_weights)
+    law = numba.njit(cache=True)(_law)
+else:                                 # pragma: no cover - the class is never made then
+    law = None
