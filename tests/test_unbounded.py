@@ -183,3 +183,25 @@ def test_a_twin_driven_by_hand_holds_one_window_of_a_long_run(monkeypatch):
         assert len(loop.twin.history()["t"]) <= WINDOW * loop.twin.n_sub + 1
         assert len(loop.result().tau_cmd) <= WINDOW
     assert k == 5 * WINDOW and loop.twin.time == pytest.approx(5 * WINDOW * 0.01)
+
+
+def test_a_long_run_from_the_command_line_streams_its_windows_to_the_same_files(monkeypatch,
+                                                                              tmp_path):
+    # a-axis run of a run longer than a window: timeseries.csv written a window at a time,
+    # the metrics taken window by window: the files of the run held whole
+    from twin.cli import main
+    sc = {**BASE, "sim": {**BASE["sim"], "duration": 3.005}}
+    path = tmp_path / "long.toml"
+    path.write_text(to_toml(sc))
+    assert main(["run", str(path), "--out", str(tmp_path / "whole")]) == 0
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    assert main(["run", str(path), "--out", str(tmp_path / "streamed")]) == 0
+    whole, streamed = tmp_path / "whole", tmp_path / "streamed"
+    assert sorted(p.name for p in streamed.iterdir()) == sorted(p.name for p in whole.iterdir())
+    assert (streamed / "timeseries.csv").read_text() == (whole / "timeseries.csv").read_text()
+    a = json.loads((whole / "metrics.json").read_text())
+    b = json.loads((streamed / "metrics.json").read_text())
+    assert a.keys() == b.keys()
+    for k in a:
+        if k not in ("wall_time_s", "real_time_factor") and isinstance(a[k], float):
+            assert b[k] == pytest.approx(a[k], rel=1e-12, abs=1e-15), k

@@ -81,9 +81,41 @@ def cmd_run(args) -> int:
         from twin.faces import live
         return live.cli_run(sc, prep, out, rrd, writing_rrd, sinks, args.realtime, progress,
                             write_outputs)
+    from twin.core import twin as plant_twin
+    if rrd is None and sc.sim.n_steps > plant_twin.WINDOW_PERIODS * sc.sim.n_sub:
+        return _run_streamed(sc, prep, out, progress)
     with stopping() as stop:      # SIGINT/SIGTERM end the run after the current period
         result = run(prep, progress=progress, observer=stop)
     return write_outputs(sc, result, out, rrd, writing_rrd)
+
+
+def _run_streamed(sc, prep, out, progress) -> int:
+    """A run longer than one window of the twin: its rows go to timeseries.csv a window at a
+    time and its metrics are taken window by window (twin.core.metrics.Stream), so memory does
+    not grow with the run's length."""
+    from twin.core.metrics import Stream
+    from twin.core.runner import run
+    from twin.outputs.files import RunWriter
+    try:
+        writer = RunWriter(out)
+    except OSError as e:
+        return cannot_write(e, out)
+    stream = Stream(sc)
+
+    def sink(part):
+        stream.add(part)
+        writer.add(part)
+    try:
+        with stopping() as stop:
+            result = run(prep, progress=progress, observer=stop, sink=sink)
+        met = stream.finish(result)
+    except OSError as e:       # a window could not be written (a full disk, say)
+        writer.abort()
+        return cannot_write(e, out)
+    except BaseException:
+        writer.abort()
+        raise
+    return write_outputs(sc, result, out, None, None, writer=writer, metrics=met)
 
 
 def _run_unbounded(sc, prep, out, sinks, realtime, progress) -> int:

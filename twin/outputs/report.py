@@ -39,20 +39,23 @@ def cannot_write(e: OSError, where) -> int:
     return EXIT_WRITE
 
 
-def write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None, writer=None) -> int:
+def write_outputs(sc, result, out, rrd, writing_rrd, extra_metrics=None, writer=None,
+                  metrics=None) -> int:
     """A run's outputs as one set (twin.outputs.output_set): timeseries.csv, metrics.json,
     scenario.toml in ``out`` and the recording at ``rrd`` (``writing_rrd``: its writer),
-    replaced together or not at all; then the summary and the run's exit status."""
+    replaced together or not at all; then the summary and the run's exit status. ``writer``:
+    the RunWriter a streamed run's windows went to (``result`` its last window), ``metrics``
+    the run's metrics when they were streamed too (else computed from ``result``)."""
     from twin.core import metrics as metrics_mod
     from twin.outputs.files import RUN_FILES, write_run
     from twin.outputs.output_set import OutputSet
 
-    met = metrics_mod.compute(result)
+    met = metrics_mod.compute(result) if metrics is None else dict(metrics)
     met.update(extra_metrics or {})
-    if writer is not None:      # unbounded: the metrics are those of the last window held
+    if writer is not None and metrics is None:   # the metrics of the last window held
         met["metrics_window_s"] = [float(result.t[0]), float(result.t[-1])]
     try:
-        if writer is not None:  # the unbounded run's set, streamed into its staging folder
+        if writer is not None:  # a streamed run's set, written into its staging folder
             writer.finish(result, met)
         else:
             with OutputSet(out, RUN_FILES) as outputs:
