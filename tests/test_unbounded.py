@@ -119,7 +119,7 @@ def test_a_live_twin_streams_its_rows_to_disk_and_stops_on_sigint(tmp_path):
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:       # until a first window is on disk
-            tmp = [f for f in out.glob(".timeseries.csv.*.tmp")] if out.exists() else []
+            tmp = list(out.glob(".a-axis-staging.*/timeseries.csv")) if out.exists() else []
             if tmp and tmp[0].stat().st_size > 200_000:
                 break
             time.sleep(0.2)
@@ -132,7 +132,7 @@ def test_a_live_twin_streams_its_rows_to_disk_and_stops_on_sigint(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     t_end = m["metrics_window_s"][1]
     assert m["status"] == "interrupted" and t_end > 20.0     # more than one window went by
-    assert m["realtime_factor_target"] == 40.0
+    assert m["real_time_factor_target"] == 40.0
     t = np.loadtxt(out / "timeseries.csv", delimiter=",", skiprows=1, usecols=0)
     assert t[0] == 0.0 and t[-1] == pytest.approx(t_end)
     np.testing.assert_allclose(np.diff(t), 0.005, rtol=1e-6)   # every row once, in order
@@ -145,3 +145,63 @@ def test_a_run_that_nothing_can_stop_is_refused():
     from twin.core.runner import simulate
     with pytest.raises(ScenarioError, match="inf runs until stopped"):
         simulate(unbounded())
+
+
+@pytest.mark.parametrize("name", ["sine_tsmc_sat", "step_pid", "sine_fsmc", "cut_partial"])
+def test_a_long_bounded_run_held_window_by_window_is_the_run_held_whole(monkeypatch, name):
+    # the twin holds at most WINDOW_PERIODS periods of rows; a Result without a sink joins
+    # the windows: the same arrays as one window holding the whole run
+    from twin.core.scenario import load_scenario
+    from twin.resources import scenario_dir
+    if name == "cut_partial":    # a cutting torque, and a last period cut short
+        sc = {**BASE, "sim": {**BASE["sim"], "duration": 4.005, "dt_physics": 0.001}}
+    else:
+        sc = load_scenario(scenario_dir("paper") / f"{name}.toml")
+    whole = run(prepare(sc))
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    prep = prepare(sc)
+    windowed = Twin(prep.scenario, prep.plant)
+    assert windowed.windowed and windowed.window_periods == WINDOW
+    got = run(prep)
+    for f in ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas", "tau_m",
+              "mode", "tau_load", "p_loss", "t_control", "tau_cmd"):
+        assert np.array_equal(getattr(got, f), getattr(whole, f)), f
+    assert got.signals.keys() == whole.signals.keys()
+    for k in whole.signals:
+        assert np.array_equal(got.signals[k], whole.signals[k]), k
+    assert (got.status, got.message) == (whole.status, whole.message)
+
+
+def test_a_twin_driven_by_hand_holds_one_window_of_a_long_run(monkeypatch):
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    loop = ClosedLoop(Twin({**BASE, "sim": {**BASE["sim"], "duration": 5 * WINDOW * 0.01}}))
+    loop.reset()
+    k = 0
+    while not loop.done:
+        loop.step(1.0)
+        k += 1
+        assert len(loop.twin.history()["t"]) <= WINDOW * loop.twin.n_sub + 1
+        assert len(loop.result().tau_cmd) <= WINDOW
+    assert k == 5 * WINDOW and loop.twin.time == pytest.approx(5 * WINDOW * 0.01)
+
+
+def test_a_long_run_from_the_command_line_streams_its_windows_to_the_same_files(monkeypatch,
+                                                                              tmp_path):
+    # a-axis run of a run longer than a window: timeseries.csv written a window at a time,
+    # the metrics taken window by window: the files of the run held whole
+    from twin.cli import main
+    sc = {**BASE, "sim": {**BASE["sim"], "duration": 3.005}}
+    path = tmp_path / "long.toml"
+    path.write_text(to_toml(sc))
+    assert main(["run", str(path), "--out", str(tmp_path / "whole")]) == 0
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    assert main(["run", str(path), "--out", str(tmp_path / "streamed")]) == 0
+    whole, streamed = tmp_path / "whole", tmp_path / "streamed"
+    assert sorted(p.name for p in streamed.iterdir()) == sorted(p.name for p in whole.iterdir())
+    assert (streamed / "timeseries.csv").read_text() == (whole / "timeseries.csv").read_text()
+    a = json.loads((whole / "metrics.json").read_text())
+    b = json.loads((streamed / "metrics.json").read_text())
+    assert a.keys() == b.keys()
+    for k in a:
+        if k not in ("wall_time_s", "real_time_factor") and isinstance(a[k], float):
+            assert b[k] == pytest.approx(a[k], rel=1e-12, abs=1e-15), k
