@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 import zipfile
@@ -540,23 +541,50 @@ def test_a_parameter_the_twin_refuses_is_an_error_state_not_a_crash(slave):
 
 
 # -- the documented host: a Python with numpy and mujoco only ----------------------------------
-HOST_PACKAGES = ["numpy", "mujoco>=4,<5"]    # docs/fmu.md; fmpy only drives the FMU here
+HOST_PACKAGES = ["numpy", "mujoco"]    # docs/fmu.md (mujoco 4.x); fmpy only drives the FMU here
+
+
+def _closure(names) -> dict:
+    """The installed distributions ``names`` need at run time (extras left out)."""
+    import importlib.metadata as md
+    seen, todo = {}, list(names)
+    while todo:
+        name = todo.pop()
+        key = re.sub(r"[-_.]+", "-", name).lower()
+        if key in seen:
+            continue
+        try:
+            dist = md.distribution(name)
+        except md.PackageNotFoundError:      # a requirement for another platform
+            continue
+        seen[key] = dist
+        for req in dist.requires or ():
+            if ";" in req and "extra" in req.split(";", 1)[1]:
+                continue
+            todo.append(re.match(r"[A-Za-z0-9_.\-]+", req).group(0))
+    return seen
 
 
 @pytest.fixture(scope="module")
 def minimal_python(tmp_path_factory):
-    """A fresh virtual environment holding exactly the documented host packages (and fmpy);
-    skipped only when it cannot be made (no venv module, or PyPI out of reach)."""
+    """A fresh virtual environment holding exactly the documented host packages and fmpy
+    (with what they need), each linked from this environment's installed copy: the same
+    files pip would put there, in a second instead of minutes of unpacking."""
     venv = tmp_path_factory.mktemp("host") / "venv"
-    r = subprocess.run([sys.executable, "-m", "venv", str(venv)], capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)],
+                       capture_output=True, text=True, timeout=120)
     if r.returncode != 0:
         pytest.skip(f"cannot create a virtual environment: {r.stderr.strip()[-200:]}")
     py = venv / "bin" / "python"
-    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check",
-                        *HOST_PACKAGES, "fmpy"], capture_output=True, text=True, timeout=900)
-    if r.returncode != 0:
-        pytest.skip(f"cannot install {HOST_PACKAGES} + fmpy offline: {r.stderr.strip()[-300:]}")
+    site = Path(subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()"
+                                "['purelib'])"], capture_output=True, text=True,
+                               timeout=60).stdout.strip())
+    for dist in _closure([*HOST_PACKAGES, "fmpy"]).values():
+        tops = {Path(str(f)).parts[0] for f in dist.files or ()}
+        for top in tops:
+            src = Path(dist.locate_file(top))
+            if src.exists() and not (site / top).exists() and not top.startswith(".."):
+                (site / top).symlink_to(src)
     return py
 
 
