@@ -1,6 +1,7 @@
 """The plant's constants, typed in once for every test: Table 4 of Zhao, Shi & Huang (2016) and
 the derived values docs/model.md prints. They are the independent numbers the twin is checked
-against, so they are written here by hand, never read from the MJCF or from twin.
+against, so they are written here by hand, never read from the MJCF or from twin. Below them,
+the fixtures several test modules share.
 
 Import them with ``from conftest import ...`` (pytest puts tests/ on the path), or
 ``from tests.conftest import ...`` when tests/ is imported as a package. tests/oracle.py keeps
@@ -9,7 +10,10 @@ its own copy: it is the independent reference and imports nothing of the tests o
 
 from __future__ import annotations
 
+import logging
 import math
+
+import pytest
 
 # -- Table 4 --------------------------------------------------------------------------------
 ALPHA_DEG, LAMBDA_DEG = 20.0, 5.0   # deg: pressure angle, lead angle
@@ -57,3 +61,22 @@ MU_LOCK = math.cos(math.radians(ALPHA_DEG)) * math.cos(math.radians(LAMBDA_DEG))
 # -- docs/model.md's derived values as printed (rounded there: compare with a tolerance) ------
 PRINTED = {"J_w": 0.108463, "J_g": 7.393448, "A": 9.76167, "C1": 0.055692, "C2": -0.015810,
            "C0": 0.019442, "g1": 0.098295, "g2": 0.103683, "mgd": 98.0665}
+
+
+# -- fixtures shared by test modules ---------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def dask_scheduler():
+    """The address of one Dask cluster on loopback, one worker process of one thread, for the
+    whole session of this test process. Sweeps and searches whose property is not the
+    cluster (its start, its worker count, its loss) pass ``--scheduler`` it instead of
+    ``--workers 1``: the same one worker, without a cluster started and stopped per command
+    (~3 s of wall time each). The cluster's own paths are tested with ``--workers``."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
+                                  host="127.0.0.1", dashboard_address=None,
+                                  silence_logs=logging.CRITICAL,
+                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}
+                                  ) as cluster:
+        yield cluster.scheduler_address

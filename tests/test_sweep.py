@@ -81,7 +81,7 @@ def test_two_workers_give_the_same_rows_as_one(tmp_path):
     assert (tmp_path / "w2" / "figures" / "scatter_plant_mu.png").stat().st_size > 0
 
 
-def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path):
+def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path, dask_scheduler):
     base_file(tmp_path, duration=0.5, dt_physics=0.001)
     f = sweep_file(tmp_path, 'runs = 40\nseed = 5\n[vary]\n'
                    '"controller.kind" = ["tsmc_sat", "fsmc"]\n'
@@ -107,9 +107,10 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     assert 3 <= len(done) < total, "the sweep was not interrupted mid-way"
     assert all(None not in r.values() and None not in r for r in done)
 
-    assert sweep(f, out, "--workers", "1", "--resume") == 0
+    # resumed and whole on the session's cluster (conftest): worker counts are the test above's
+    assert sweep(f, out, "--scheduler", dask_scheduler, "--resume") == 0
     resumed = rows(csv_path)
-    assert sweep(f, tmp_path / "whole", "--workers", "2") == 0
+    assert sweep(f, tmp_path / "whole", "--scheduler", dask_scheduler) == 0
     assert resumed == rows(tmp_path / "whole" / "results.csv")
     assert len(resumed) == total
 
@@ -161,7 +162,7 @@ def _normal_draw(seed, i, key, mean, std):
     return np.random.default_rng([seed, i, zlib.crc32(key.encode())]).normal(mean, std)
 
 
-def test_a_failing_run_is_a_row_with_its_error_and_the_sweep_goes_on(tmp_path):
+def test_a_failing_run_is_a_row_with_its_error_and_the_sweep_goes_on(tmp_path, dask_scheduler):
     # plant.mu ~ normal(0.02, 0.05): some draws are negative, an invalid friction coefficient.
     # Pick a seed whose draw 0 is valid (draw 0 is checked as bad input) and some later is not.
     seed = next(s for s in range(100)
@@ -170,7 +171,7 @@ def test_a_failing_run_is_a_row_with_its_error_and_the_sweep_goes_on(tmp_path):
     base_file(tmp_path)
     f = sweep_file(tmp_path, f'runs = 6\nseed = {seed}\n[vary]\n'
                    '"plant.mu" = {dist = "normal", mean = 0.02, std = 0.05}\n')
-    assert sweep(f, tmp_path / "out", "--workers", "1") == 0
+    assert sweep(f, tmp_path / "out", "--scheduler", dask_scheduler) == 0
     got = rows(tmp_path / "out" / "results.csv")
     assert len(got) == 6
     for i, r in enumerate(got):

@@ -1,7 +1,8 @@
 """Sweeps that fail for reasons that are not a run's result: a full disk, a lost scheduler, a
 bad --scheduler, a results.csv that --resume cannot trust, a sweep too large to hold in
 memory; and runs whose values break the model, which are rows. Each asserts the exit status,
-the one error line and what is on disk. Short runs (0.3 s), 1-2 workers, loopback only."""
+the one error line and what is on disk. Short runs (0.3 s), 1-2 workers, loopback only; the
+sweeps whose property is not the cluster run on the session's one (conftest's dask_scheduler)."""
 
 from __future__ import annotations
 
@@ -48,12 +49,12 @@ def temporaries(d: Path) -> list[Path]:
 
 
 @pytest.fixture(scope="module")
-def whole(tmp_path_factory):
+def whole(tmp_path_factory, dask_scheduler):
     """The small sweep run uninterrupted once: the rows every recovery must end with."""
     tmp = tmp_path_factory.mktemp("whole")
     base_file(tmp)
     f = sweep_file(tmp, BODY)
-    assert sweep(f, tmp / "out", "--workers", "2") == 0
+    assert sweep(f, tmp / "out", "--scheduler", dask_scheduler) == 0
     return f, tmp / "out"
 
 
@@ -64,7 +65,7 @@ def small(tmp: Path) -> Path:
 
 # -- full disk ----------------------------------------------------------------------------------
 def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
-        tmp_path, capsys, monkeypatch, whole):
+        tmp_path, capsys, monkeypatch, whole, dask_scheduler):
     f = small(tmp_path)
     out = tmp_path / "out"
     real = os.write
@@ -78,7 +79,7 @@ def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(sweep_results, "_write", filling)
-    assert sweep(f, out, "--workers", "1") == 1
+    assert sweep(f, out, "--scheduler", dask_scheduler) == 1
     err = error_lines(capsys.readouterr().err)
     assert len(err) == 1, err
     assert err[0].startswith(f"error: {out / 'results.csv'}: cannot write (No space left on device)")
@@ -90,12 +91,12 @@ def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
     assert not (out / "summary.md").exists()
 
     monkeypatch.setattr(sweep_results, "_write", real)
-    assert sweep(f, out, "--workers", "1", "--resume") == 0
+    assert sweep(f, out, "--scheduler", dask_scheduler, "--resume") == 0
     assert rows(out / "results.csv") == rows(whole[1] / "results.csv")
 
 
 def test_a_full_disk_when_the_summary_is_written_is_exit_1_and_resume_writes_it(
-        tmp_path, capsys, monkeypatch, whole):
+        tmp_path, capsys, monkeypatch, whole, dask_scheduler):
     from twin.outputs import files as twin_io
     from twin.studies import sweep_summary
     f = small(tmp_path)
@@ -106,7 +107,7 @@ def test_a_full_disk_when_the_summary_is_written_is_exit_1_and_resume_writes_it(
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(sweep_summary, "write_atomic", full)
-    assert sweep(f, out, "--workers", "1") == 1
+    assert sweep(f, out, "--scheduler", dask_scheduler) == 1
     err = error_lines(capsys.readouterr().err)
     assert len(err) == 1 and "cannot write (No space left on device)" in err[0], err
     assert not (out / "summary.md").exists() and not temporaries(out)
@@ -117,7 +118,8 @@ def test_a_full_disk_when_the_summary_is_written_is_exit_1_and_resume_writes_it(
     assert "## fsmc" in (out / "summary.md").read_text()
 
 
-def test_a_file_size_limit_is_a_clean_exit_1_and_resume_finishes(tmp_path, whole):
+def test_a_file_size_limit_is_a_clean_exit_1_and_resume_finishes(tmp_path, whole,
+                                                                  dask_scheduler):
     # the real thing, in a subprocess: RLIMIT_FSIZE makes write() fail with EFBIG (Python
     # ignores SIGXFSZ) once results.csv reaches half its full size, part of a row written first
     f = small(tmp_path)
@@ -127,8 +129,8 @@ def test_a_file_size_limit_is_a_clean_exit_1_and_resume_finishes(tmp_path, whole
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
 
-    p = subprocess.run([str(A_AXIS), "sweep", str(f), "--workers", "1", "--out", str(out)],
-                       capture_output=True, text=True, preexec_fn=limit, timeout=120)
+    p = subprocess.run([str(A_AXIS), "sweep", str(f), "--scheduler", dask_scheduler, "--out",
+                        str(out)], capture_output=True, text=True, preexec_fn=limit, timeout=120)
     assert p.returncode == 1, p.stderr
     err = error_lines(p.stderr)
     assert len(err) == 1, err
@@ -137,7 +139,7 @@ def test_a_file_size_limit_is_a_clean_exit_1_and_resume_finishes(tmp_path, whole
     assert data.endswith(b"\n") and len(data) <= size
     assert 1 < data.count(b"\n") < 1 + N
     assert not temporaries(out)
-    assert sweep(f, out, "--workers", "1", "--resume") == 0
+    assert sweep(f, out, "--scheduler", dask_scheduler, "--resume") == 0
     assert rows(out / "results.csv") == rows(whole[1] / "results.csv")
 
 
@@ -154,7 +156,8 @@ def _row_count(path: Path) -> int:
     return path.read_bytes().count(b"\n") - 1 if path.exists() else 0
 
 
-def test_losing_the_scheduler_stops_the_sweep_and_resume_reruns_the_rest(tmp_path):
+def test_losing_the_scheduler_stops_the_sweep_and_resume_reruns_the_rest(tmp_path,
+                                                                         dask_scheduler):
     base_file(tmp_path)
     total = 300
     f = sweep_file(tmp_path, f'runs = {total}\n[vary]\n'
@@ -194,7 +197,7 @@ def test_losing_the_scheduler_stops_the_sweep_and_resume_reruns_the_rest(tmp_pat
     assert 5 <= len(kept) < total
     assert {r["status"] for r in kept} == {"ok"}      # no row for a run the cluster lost
 
-    assert sweep(f, out, "--workers", "2", "--resume") == 0
+    assert sweep(f, out, "--scheduler", dask_scheduler, "--resume") == 0   # another cluster
     done = rows(out / "results.csv")
     assert [int(r["run"]) for r in done] == list(range(total))
     assert {r["status"] for r in done} == {"ok"}
@@ -326,7 +329,8 @@ def test_resume_takes_a_damaged_line_only_if_it_is_still_a_row_of_this_run(tmp_p
     assert row[1 + len(sw.keys)] in sweep_results.STATUSES
 
 
-def test_resume_reruns_the_cluster_failure_rows_of_earlier_versions(tmp_path, capsys, whole):
+def test_resume_reruns_the_cluster_failure_rows_of_earlier_versions(tmp_path, capsys, whole,
+                                                                    dask_scheduler):
     f, src = whole
     out = tmp_path / "out"
     shutil.copytree(src, out)
@@ -338,13 +342,13 @@ def test_resume_reruns_the_cluster_failure_rows_of_earlier_versions(tmp_path, ca
         lines[1 + r] = sweep_results.line(sweep_results.make_row(
             sw, r, sw.values(r), {"status": "error", "error": msg}))
     csv_path.write_text("".join(lines))
-    assert sweep(f, out, "--workers", "1", "--resume") == 0
+    assert sweep(f, out, "--scheduler", dask_scheduler, "--resume") == 0
     err = capsys.readouterr().err
     assert "note: 2 rows of" in err and "run again" in err
     assert rows(csv_path) == rows(src / "results.csv")
 
 
-def test_resume_reruns_a_last_line_cut_mid_row(tmp_path, whole):
+def test_resume_reruns_a_last_line_cut_mid_row(tmp_path, whole, dask_scheduler):
     f, src = whole
     out = tmp_path / "out"
     shutil.copytree(src, out)
@@ -352,7 +356,7 @@ def test_resume_reruns_a_last_line_cut_mid_row(tmp_path, whole):
     data = csv_path.read_bytes()
     last = data.rstrip(b"\n").rfind(b"\n") + 1
     csv_path.write_bytes(data[:last + (len(data) - last) // 2])    # half the last row
-    assert sweep(f, out, "--workers", "1", "--resume") == 0
+    assert sweep(f, out, "--scheduler", dask_scheduler, "--resume") == 0
     assert rows(csv_path) == rows(src / "results.csv")
 
 
@@ -409,7 +413,8 @@ def test_execute_takes_tasks_from_a_lazy_iterable_only_as_it_submits():
 
 
 # -- runs whose values break the model: rows ----------------------------------------------------
-def test_an_exception_while_preparing_a_run_is_that_runs_error_row(tmp_path, monkeypatch):
+def test_an_exception_while_preparing_a_run_is_that_runs_error_row(tmp_path, monkeypatch,
+                                                                   dask_scheduler):
     f = small(tmp_path)
     real = Sweep.scenario_raw
 
@@ -420,7 +425,7 @@ def test_an_exception_while_preparing_a_run_is_that_runs_error_row(tmp_path, mon
 
     sw = load_sweep(f)
     monkeypatch.setattr(Sweep, "scenario_raw", breaking)
-    assert sweep(f, tmp_path / "out", "--workers", "1") == 0
+    assert sweep(f, tmp_path / "out", "--scheduler", dask_scheduler) == 0
     got = {int(r["run"]): r for r in rows(tmp_path / "out" / "results.csv")}
     assert len(got) == N
     bad = N // 2 + 2                      # fsmc, draw 2
@@ -450,7 +455,8 @@ def _uniform(seed, i, key, lo, hi):
     return np.random.default_rng([seed, i, zlib.crc32(key.encode())]).uniform(lo, hi)
 
 
-def test_draws_that_break_the_model_are_error_rows_and_the_sweep_goes_on(tmp_path):
+def test_draws_that_break_the_model_are_error_rows_and_the_sweep_goes_on(tmp_path,
+                                                                         dask_scheduler):
     # mu ~ U(0.1, 30): above about 10.7 the back-driven mesh has no positive inertia (eq. 1);
     # a seed whose draw 0 is well below and some draws well above, none near the edge
     lo, hi, n = 0.1, 30.0, 6
@@ -461,7 +467,7 @@ def test_draws_that_break_the_model_are_error_rows_and_the_sweep_goes_on(tmp_pat
     base_file(tmp_path)
     f = sweep_file(tmp_path, f'runs = {n}\nseed = {seed}\n[vary]\n'
                    f'"plant.mu" = {{dist = "uniform", low = {lo}, high = {hi}}}\n')
-    assert sweep(f, tmp_path / "out", "--workers", "1") == 0
+    assert sweep(f, tmp_path / "out", "--scheduler", dask_scheduler) == 0
     got = rows(tmp_path / "out" / "results.csv")
     assert len(got) == n
     for i, r in enumerate(got):
@@ -477,12 +483,12 @@ def test_draws_that_break_the_model_are_error_rows_and_the_sweep_goes_on(tmp_pat
     assert f"{n} runs, {k} failures ({k} errors)" in summary
 
 
-def test_a_grid_point_whose_plant_breaks_the_model_is_an_error_row(tmp_path):
+def test_a_grid_point_whose_plant_breaks_the_model_is_an_error_row(tmp_path, dask_scheduler):
     # the file's values are checked (from_dict) but only each distinct controller is built at
     # load: a plant that cannot be built is that run's error row, like any draw
     base_file(tmp_path)
     f = sweep_file(tmp_path, '[vary]\n"plant.mu" = [0.15, 10.740735804101815]\n')
-    assert sweep(f, tmp_path / "out", "--workers", "1") == 0
+    assert sweep(f, tmp_path / "out", "--scheduler", dask_scheduler) == 0
     ok, bad = rows(tmp_path / "out" / "results.csv")
     assert ok["status"] == "ok" and ok["plant.mu"] == "0.15"
     assert bad["status"] == "error" and bad["error"] and bad["max_abs_error"] == ""
