@@ -1,7 +1,9 @@
 """`a-axis tune`: search ranges from the controllers' declarations, the one-line bad inputs,
 reproducibility with a seed and one worker, best.toml as a scenario's [controller], the
 scores against runs made here, --robust against the sweep's documented draws, interrupt and
---resume. Tiny searches (3 s runs, a few trials); no timing is asserted."""
+--resume. Tiny searches (3 s runs, a few trials); no timing is asserted. The searches whose
+property is not the cluster give --scheduler the session's one-worker cluster (conftest's
+dask_scheduler) besides --workers 1: one trial at a time, as with a cluster of their own."""
 
 from __future__ import annotations
 
@@ -151,13 +153,14 @@ ARGS = ("--params", "kp,ki,kd", "--trials", "6", "--seed", "3", "--workers", "1"
 
 
 @pytest.fixture(scope="module")
-def searched(tmp_path_factory):
+def searched(tmp_path_factory, dask_scheduler):
     tmp = tmp_path_factory.mktemp("tune")
     sc = scenario_file(tmp)
     outs = []
     for i in range(2):
         out = tmp / f"run{i}"
-        assert cli.main(["tune", str(sc), "--out", str(out), *ARGS]) == 0
+        assert cli.main(["tune", str(sc), "--out", str(out), *ARGS,
+                         "--scheduler", dask_scheduler]) == 0
         outs.append(out)
     return sc, outs
 
@@ -236,12 +239,12 @@ def test_report_names_the_ranges_and_the_scenarios_gains(searched):
     assert "![error against chattering](pareto.png)" in text
 
 
-def test_resume_continues_the_same_study(searched, tmp_path, capsys):
+def test_resume_continues_the_same_study(searched, tmp_path, capsys, dask_scheduler):
     sc, (first, _) = searched
     out = tmp_path / "r"
-    assert tune(capsys, sc, out, *ARGS)[0] == 0
+    assert tune(capsys, sc, out, *ARGS, "--scheduler", dask_scheduler)[0] == 0
     rc, _, _ = tune(capsys, sc, out, *ARGS[:2], "--trials", "9", "--seed", "3", "--workers", "1",
-                    "--resume")
+                    "--resume", "--scheduler", dask_scheduler)
     assert rc == 0
     before, after = rows(first / "trials.csv"), rows(out / "trials.csv")
     assert len(after) == 9
@@ -253,15 +256,17 @@ def test_resume_continues_the_same_study(searched, tmp_path, capsys):
     assert len({(r["kp"], r["ki"], r["kd"]) for r in after}) == 9
 
 
-def test_resume_of_another_search_is_refused(searched, tmp_path, capsys):
+def test_resume_of_another_search_is_refused(searched, tmp_path, capsys, dask_scheduler):
     sc, (first, _) = searched
     out = tmp_path / "r"
-    assert tune(capsys, sc, out, *ARGS)[0] == 0
-    rc, _, err = tune(capsys, sc, out, *ARGS, "--range", "kp=1:10:log", "--resume")
+    cluster = ("--scheduler", dask_scheduler)
+    assert tune(capsys, sc, out, *ARGS, *cluster)[0] == 0
+    rc, _, err = tune(capsys, sc, out, *ARGS, *cluster, "--range", "kp=1:10:log", "--resume")
     assert rc == 2 and err.count("\n") == 1 and "another search" in err
 
 
-def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, capsys):
+def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, capsys,
+                                                                      dask_scheduler):
     from twin.studies import tune as tune_mod
     sc = scenario_file(tmp_path)
     su = tune_mod.setup(str(sc), "kp,kd", trials=8, seed=2)
@@ -275,7 +280,7 @@ def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, 
             if self.done == 3:
                 raise KeyboardInterrupt
 
-    with dask_client(None, 1) as client:
+    with dask_client(dask_scheduler, 1) as client:      # one worker of one thread
         with pytest.raises(KeyboardInterrupt):
             # two in flight on one worker: one is cut by the interrupt
             tune_mod.search(su, study, opt, client, 2, run_one, progress=Stop(8, 0))
@@ -286,14 +291,14 @@ def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, 
     assert len(cut) == 1 and len(waiting) == 1    # queued again (its point: checked below)
     capsys.readouterr()
     rc, _, _ = tune(capsys, sc, out, "--params", "kp,kd", "--trials", "8", "--seed", "2",
-                    "--workers", "1", "--resume")
+                    "--workers", "1", "--resume", "--scheduler", dask_scheduler)
     assert rc == 0
     done = rows(out / "trials.csv")
     assert len(done) == 8
     assert any(float(r["kp"]) == cut[0].params["kp"] for r in done)   # evaluated on resume
 
 
-def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
+def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys, dask_scheduler):
     sc = scenario_file(tmp_path)
     out = tmp_path / "c"
     argv = ["tune", str(sc), "--params", "kp,kd", "--seed", "4", "--workers", "1", "--out",
@@ -335,7 +340,7 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
     kept = len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
     assert 4 <= kept < 500
     first = [t.params for t in study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))]
-    rc = cli.main([*argv, "--trials", str(kept + 2), "--resume"])
+    rc = cli.main([*argv, "--trials", str(kept + 2), "--resume", "--scheduler", dask_scheduler])
     capsys.readouterr()
     assert rc == 0
     after = rows(out / "trials.csv")
@@ -365,11 +370,12 @@ def test_outputs_that_cannot_be_written_exit_1_and_resume_writes_them(tmp_path, 
 
 
 # -- objectives ---------------------------------------------------------------------------------
-def test_weighted_objective_is_the_documented_sum_and_its_minimum_is_best(tmp_path, capsys):
+def test_weighted_objective_is_the_documented_sum_and_its_minimum_is_best(tmp_path, capsys,
+                                                                          dask_scheduler):
     sc = scenario_file(tmp_path)
     out = tmp_path / "w"
     rc, _, _ = tune(capsys, sc, out, "--params", "kp,kd", "--trials", "5", "--workers", "1",
-                    "--objective", "weighted", "--weight", "0.5")
+                    "--objective", "weighted", "--weight", "0.5", "--scheduler", dask_scheduler)
     assert rc == 0
     rs = [r for r in rows(out / "trials.csv") if r["status"] == "ok"]
     for r in rs:
@@ -394,7 +400,8 @@ def test_max_chattering_picks_the_lowest_error_within_it(searched, tmp_path, cap
 
 
 # -- robust ---------------------------------------------------------------------------------------
-def test_robust_scores_the_p95_over_the_sweeps_documented_draws(tmp_path, capsys):
+def test_robust_scores_the_p95_over_the_sweeps_documented_draws(tmp_path, capsys,
+                                                                dask_scheduler):
     sc = scenario_file(tmp_path)
     sw = tmp_path / "sw.toml"
     sw.write_text(f'name = "r"\nbase = "{sc.name}"\nruns = 4\nseed = 7\n[vary]\n'
@@ -403,7 +410,7 @@ def test_robust_scores_the_p95_over_the_sweeps_documented_draws(tmp_path, capsys
                   '[controller_params.tsmc_sat]\nc = 10.0\n')
     out = tmp_path / "rob"
     rc, o, _ = tune(capsys, sc, out, "--params", "kp,kd", "--trials", "2", "--workers", "1",
-                    "--robust", sw, "--draws", "3")
+                    "--robust", sw, "--draws", "3", "--scheduler", dask_scheduler)
     assert rc == 0, o
     r = rows(out / "trials.csv")[0]
     assert r["n_runs"] == "3"
