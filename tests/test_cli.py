@@ -664,7 +664,7 @@ def test_bad_input_hides_plant_warnings_behind_its_one_error_line(tmp_path, caps
 def test_accepted_input_still_shows_its_warnings(tmp_path, capsys, warnings_to_stderr):
     p = write_scenario(tmp_path, edited(plant={"mu": 0.0}, sim={"duration": 0.2}))
     rc, _, err = cli(capsys, "run", p, "--out", tmp_path / "out")
-    assert rc in (0, 3, 4)
+    assert rc == 0                       # a warning, not a failure: the run is ok
     assert err.startswith("warning: mesh = 'paper' with mu = 0"), err
 
 
