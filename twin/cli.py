@@ -294,6 +294,13 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--require-auth", action="store_true",
                     help="require a login even on a loopback address (always required on "
                          "any other)")
+    sv.add_argument("--cert-dir", default="runs/opcua-pki",
+                    help="where the server's certificate and key are kept (made there on the "
+                         "first start; default %(default)s)")
+    sv.add_argument("--cert", help="the server's certificate (DER or PEM) instead, with --key")
+    sv.add_argument("--key", help="the private key (PEM or DER) of --cert")
+    sv.add_argument("--allow-none", action="store_true",
+                    help="offer security policy None on a non-loopback endpoint too")
     sv.set_defaults(func=cmd_serve)
 
     fm = sub.add_parser("fmu", help="build an FMI 2.0 co-simulation FMU of a scenario's plant")

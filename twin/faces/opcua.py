@@ -1,154 +1,71 @@
 """The twin as an OPC UA server (asyncua): an ``AAxis`` object whose variables show the axis and
 take a setpoint or a torque command, clocked in lockstep by a ``Step(n)`` method or paced in
-real time.
+real time from a client's ``Start()``.
 
 The plant is a :class:`twin.core.twin.Twin`; what drives it each control period is either the
 scenario's own controller tracking ``Setpoint`` (``ControlSource = "scenario"``) or the
-client's ``TorqueCommand`` (``"external"``), held for the period. Written values are checked
-by a value setter per variable (asyncua's hook for validation): a rejected write raises an OPC
-UA status code back to the client and changes nothing. Authentication uses asyncua's user
-manager and a permission ruleset: anonymous sessions may read and browse but not write or call.
+client's ``TorqueCommand`` (``"external"``), held for the period. The address space and the
+checking of writes, item by item, are :mod:`twin.faces.opcua_space`'s; the identity,
+certificate, security policies and login :mod:`twin.faces.opcua_security`'s.
 
-asyncua is an optional dependency (the ``[opcua]`` extra): only this module imports it.
+asyncua is an optional dependency (the ``[opcua]`` extra): only these three modules import it.
 """
 
 from __future__ import annotations
 
 import asyncio
-import hmac
-import ipaddress
 import math
 import time
-from dataclasses import dataclass
 from urllib.parse import urlparse
 
-import numpy as np
 from asyncua import Server, ua
-from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
-from asyncua.server.user_managers import UserManager
 
 from twin.core.runner import Prepared, result_of
 from twin.core.twin import Twin
 from twin.core.wormgear import MODE_NAMES
+from twin.faces.opcua_security import (Auth, Security, SecurityError, identity, is_loopback,
+                                       policies, secure)
+from twin.faces.opcua_space import INPUTS, NAMESPACE_URI, OUTPUTS, Limits, Space
+
+__all__ = ["AxisServer", "Auth", "Security", "SecurityError", "serve_until", "run_server",
+           "is_loopback", "policies", "NAMESPACE_URI", "DEFAULT_ENDPOINT", "INPUTS", "OUTPUTS"]
 
 DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/a-axis/"
-NAMESPACE_URI = "urn:a-axis-twin"
-SOURCES = ("scenario", "external")
 MAX_STEPS_PER_CALL = 10_000_000
+SLICE_S = 0.02       # s of computing in one go within Step(n): then the server answers others
 
 
-# -- units (UNECE codes, as OPC UA Part 8 asks) ------------------------------------------------
-UNECE_URI = "http://www.opcfoundation.org/UA/units/un/cefact"
+def _arg(name: str, doc: str) -> ua.Argument:
+    return ua.Argument(Name=name, DataType=ua.NodeId(ua.ObjectIds.UInt32), ValueRank=-1,
+                       Description=ua.LocalizedText(doc))
 
 
-def eu_information(code: str, symbol: str, name: str) -> ua.EUInformation:
-    """EUInformation of a UNECE unit (UnitId: the code's characters, 8 bits each)."""
-    unit_id = 0
-    for ch in code:
-        unit_id = (unit_id << 8) | ord(ch)
-    return ua.EUInformation(NamespaceUri=UNECE_URI, UnitId=unit_id,
-                            DisplayName=ua.LocalizedText(symbol),
-                            Description=ua.LocalizedText(name))
-
-
-UNITS = {
-    "rad": eu_information("C81", "rad", "radian"),
-    "rad/s": eu_information("2A", "rad/s", "radian per second"),
-    "rad/s²": eu_information("2B", "rad/s²", "radian per second squared"),
-    "Nm": eu_information("NU", "N·m", "newton metre"),
-    "s": eu_information("SEC", "s", "second"),
-}
-
-# name: (unit or None, description); strings have no unit
-OUTPUTS = {
-    "ActualPosition": ("rad", "encoder angle of the A-axis (what a controller measures)"),
-    "ActualVelocity": ("rad/s", "velocity estimate of the A-axis (what a controller measures)"),
-    "SetpointVelocity": ("rad/s", "reference velocity: the scenario's, 0 once Setpoint is written"),
-    "SetpointAcceleration": ("rad/s²", "reference acceleration: the scenario's, 0 once Setpoint "
-                                       "is written"),
-    "AppliedTorque": ("Nm", "motor torque applied in the last control period (saturated)"),
-    "SimTime": ("s", "simulated time of the current control instant"),
-    "Mode": (None, "power flow of the worm gear: stuck, fwd or back"),
-    "Status": (None, "running, done (the scenario's duration reached) or diverged: <why>"),
-}
-INPUTS = {
-    "Setpoint": ("rad", "reference angle x_d tracked by the scenario's controller; follows the "
-                        "scenario's reference until written"),
-    "TorqueCommand": ("Nm", "motor torque applied while ControlSource is external"),
-    "ControlSource": (None, "scenario (the scenario's controller tracks Setpoint) or external "
-                            "(TorqueCommand is applied)"),
-}
-
-
-def is_loopback(endpoint: str) -> bool:
-    """True when the endpoint's host is a loopback address (names other than localhost: no)."""
-    host = urlparse(endpoint).hostname or ""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-# -- authentication ----------------------------------------------------------------------------
-class PasswordUsers(UserManager):
-    """One user name and password; anonymous sessions become read-only (UserRole.Anonymous)."""
-
-    def __init__(self, name: str, password: str):
-        self._name = name.encode()
-        self._password = password.encode()
-
-    def get_user(self, iserver, username=None, password=None, certificate=None):
-        if username is None:       # an anonymous (or certificate) token: read-only
-            return User(role=UserRole.Anonymous)
-        ok_name = hmac.compare_digest(str(username or "").encode(), self._name)
-        pw = password if isinstance(password, bytes) else str(password or "").encode()
-        ok_pw = hmac.compare_digest(pw, self._password)
-        return User(role=UserRole.User, name=username) if ok_name and ok_pw else None
-
-
-class ReadOnlyAnonymous(SimpleRoleRuleset):
-    """asyncua's role ruleset, with anonymous sessions allowed everything but Write and Call."""
-
-    def __init__(self):
-        super().__init__()
-        denied = {ua.NodeId(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary),
-                  ua.NodeId(ua.ObjectIds.CallRequest_Encoding_DefaultBinary)}
-        self._permission_dict[UserRole.Anonymous] = self._permission_dict[UserRole.User] - denied
-
-
-@dataclass
-class Auth:
-    user: str
-    password: str
-
-
-# -- the server --------------------------------------------------------------------------------
-def refusal(code: int, why: str) -> ua.UaStatusCodeError:
-    """The error a value setter raises to refuse a write: asyncua sends ``code`` back to the
-    client as the service result; ``why`` is kept on the exception for the server's log."""
-    err = ua.UaStatusCodeError(code)
-    err.why = why
-    return err
+def _bad(code: int, *inputs: int) -> ua.CallMethodResult:
+    return ua.CallMethodResult(StatusCode=ua.StatusCode(code),
+                               InputArgumentResults=[ua.StatusCode(c) for c in inputs])
 
 
 class AxisServer:
     """One twin behind an OPC UA endpoint.
 
-    ``await start()`` binds the endpoint; ``await run_realtime(stop)`` paces the twin (else the
-    client clocks it with ``Step(n)``); ``await stop()`` closes the endpoint; ``result()`` is
-    the Result of the run since the last reset.
+    ``await start()`` binds the endpoint (``url`` is then the endpoint with its real port);
+    ``await run_realtime(stop)`` paces the twin (else the client clocks it with ``Step(n)``);
+    ``await stop()`` closes the endpoint; ``result()`` is the Result of the run since the last
+    reset. ``security``: where the certificate is (:class:`Security`); a SecurityError if it
+    cannot be made or read.
     """
 
     def __init__(self, prep: Prepared, endpoint: str = DEFAULT_ENDPOINT,
-                 realtime: float | None = None, auth: Auth | None = None):
+                 realtime: float | None = None, auth: Auth | None = None,
+                 security: Security | None = None):
         self.prep = prep
-        self.endpoint = endpoint
+        self.endpoint = self.url = endpoint
         self.realtime = realtime is not None        # else lockstep
         self.factor = float(realtime) if realtime is not None else 1.0
         self.pacer = None                           # twin.faces.realtime.Pacer of the current run
         self.auth = auth
+        self.security = security or Security()
+        self.identity = identity(self.security, endpoint)
         self.twin = Twin(prep.scenario, prep.plant)
         ctrl = prep.controller
         self.ctrl = ctrl
@@ -158,16 +75,21 @@ class AxisServer:
         der = self.twin.plant.derived
         self.torque_limit = der.torque_limit if der.torque_limit is not None else math.inf
         self.setpoint_range = tuple(self.twin.plant.joint_range)
+        self.space = Space(Limits(self.setpoint_range, self.torque_limit), self._apply,
+                           guarded=auth is not None)
+        self.refused = self.space.refused      # why writes were refused (the server's log)
         self.source = "scenario"
         self.torque_command = 0.0
         self.setpoint: float | None = None     # written by a client, else the scenario's
         self.applied = 0.0                     # Nm, the torque of the last period (saturated)
         self.k = 0                             # control periods since the last reset
         self.epoch = 0                         # resets so far
-        self.refused: list[str] = []           # why writes were refused (the server's log)
+        self.started = not self.realtime       # real time: the clock runs from Start/Reset
+        self._go: asyncio.Event | None = None  # set by Start/Reset (real time)
+        self._halt: asyncio.Event | None = None
+        self._stepping: asyncio.Lock | None = None
         self._wall = 0.0
         self._server: Server | None = None
-        self._nodes: dict[str, object] = {}
         self._reset()
 
     # -- the twin ------------------------------------------------------------------------------
@@ -182,25 +104,40 @@ class AxisServer:
         self._wall = 0.0
         self.pacer = None
 
-    def advance(self, n: int) -> int:
-        """Run up to ``n`` control periods (fewer once the run is done); the number run.
+    def _apply(self, name: str, value) -> None:
+        """An accepted write of an input (from the write gate)."""
+        if name == "Setpoint":
+            self.setpoint = value
+        elif name == "TorqueCommand":
+            self.torque_command = value
+        else:
+            self.source = value
 
-        The inputs cannot change during the call (the server's event loop runs it whole), so
-        the source, the command and the setpoint are read once."""
+    def inputs(self) -> tuple:
+        """(source, torque command Nm, setpoint rad or None) as they stand."""
+        return self.source, self.torque_command, self.setpoint
+
+    def advance(self, n: int, inputs: tuple | None = None, budget_s: float = math.inf) -> int:
+        """Run up to ``n`` control periods with ``inputs`` (default: as they stand), fewer once
+        the run is done or ``budget_s`` of wall time is spent; the number run."""
         twin, step = self.twin, self.twin.step
         internals, rows = self._internals, self.sig_rows
+        source, tau, sp = inputs or self.inputs()
         obs = self.obs
         done = 0
         t0 = time.perf_counter()
-        if self.source == "external":
-            tau = self.torque_command
+        until = t0 + budget_s
+        clock = time.perf_counter
+        if source == "external":
             while done < n and not twin.done:
                 obs = step(tau)
                 done += 1
+                if clock() > until:
+                    break
             if internals is not None:
                 rows.extend([self._nan_row] * done)
         else:
-            ctrl, sp = self.ctrl, self.setpoint
+            ctrl = self.ctrl
             M = type(obs.measurement)
             tau = 0.0
             while done < n and not twin.done:
@@ -212,6 +149,8 @@ class AxisServer:
                     rows.append(internals())
                 obs = step(tau)
                 done += 1
+                if clock() > until:
+                    break
         if done:
             lim = self.torque_limit
             self.applied = lim if tau > lim else (-lim if tau < -lim else tau)
@@ -224,6 +163,8 @@ class AxisServer:
         tw = self.twin
         if tw.status != "ok":
             return f"{tw.status}: {tw.message}"
+        if not self.started:
+            return "waiting"
         return "done" if tw.done else "running"
 
     def result(self):
@@ -244,187 +185,119 @@ class AxisServer:
 
     # -- OPC UA --------------------------------------------------------------------------------
     async def start(self) -> None:
+        """Bind the endpoint (an OSError if it cannot be)."""
+        from twin.faces.opcua_security import PasswordUsers
+        self._go, self._halt, self._stepping = asyncio.Event(), asyncio.Event(), asyncio.Lock()
         server = Server(user_manager=PasswordUsers(self.auth.user, self.auth.password)
                         if self.auth else None)
         await server.init()
         server.set_endpoint(self.endpoint)
-        server.set_server_name("A-axis digital twin")
         server.allow_remote_admin(False)
-        if self.auth:
-            server.set_security_policy([ua.SecurityPolicyType.NoSecurity],
-                                       permission_ruleset=ReadOnlyAnonymous())
-            server.set_identity_tokens([ua.AnonymousIdentityToken, ua.UserNameIdentityToken])
-        else:
-            server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
-        idx = await server.register_namespace(NAMESPACE_URI)
-        axis = await server.nodes.objects.add_object(ua.NodeId("AAxis", idx), f"{idx}:AAxis")
-        nodes = self._nodes
-        for name, (unit, doc) in OUTPUTS.items():
-            nodes[name] = await self._variable(server, axis, idx, name, unit, doc, False)
-        for name, (unit, doc) in INPUTS.items():
-            nodes[name] = await self._variable(server, axis, idx, name, unit, doc, True)
-            server.set_attribute_value_setter(nodes[name].nodeid, self._setter(name))
-        n_arg = ua.Argument(Name="n", DataType=ua.NodeId(ua.ObjectIds.UInt32), ValueRank=-1,
-                            Description=ua.LocalizedText("control periods to advance"))
-        done_arg = ua.Argument(Name="advanced", DataType=ua.NodeId(ua.ObjectIds.UInt32),
-                               ValueRank=-1, Description=ua.LocalizedText(
-                                   "control periods advanced (fewer once the run is done)"))
-        await axis.add_method(ua.NodeId("Reset", idx), f"{idx}:Reset", self._m_reset, [], [])
-        await axis.add_method(ua.NodeId("Step", idx), f"{idx}:Step", self._m_step,
-                              [n_arg], [done_arg])
+        await secure(server, self.endpoint, self.identity, self.security, self.auth)
+        n_arg = _arg("n", "control periods to advance")
+        done_arg = _arg("advanced", "control periods advanced (fewer once the run is done)")
+        await self.space.build(server, {"Reset": (self._m_reset, [], []),
+                                        "Step": (self._m_step, [n_arg], [done_arg]),
+                                        "Start": (self._m_start, [], [])})
         self._server = server
         await self._publish()
         await server.start()
-
-    async def _variable(self, server, axis, idx, name, unit, doc, writable):
-        initial = {"Mode": "stuck", "Status": "running", "ControlSource": "scenario"}
-        if name in initial:
-            var = await axis.add_variable(ua.NodeId(name, idx), f"{idx}:{name}",
-                                          ua.Variant(initial[name], ua.VariantType.String))
-        else:
-            var = await axis.add_variable(ua.NodeId(name, idx), f"{idx}:{name}",
-                                          ua.Variant(0.0, ua.VariantType.Double))
-        await var.write_attribute(ua.AttributeIds.Description,
-                                  ua.DataValue(ua.Variant(ua.LocalizedText(doc))))
-        if unit is not None:
-            await var.add_property(ua.NodeId(f"{name}.EngineeringUnits", idx),
-                                   ua.QualifiedName("EngineeringUnits", 0), UNITS[unit],
-                                   datatype=ua.NodeId(ua.ObjectIds.EUInformation))
-            rng = {"Setpoint": self.setpoint_range,
-                   "TorqueCommand": (-self.torque_limit, self.torque_limit)}.get(name)
-            if rng is not None and all(math.isfinite(x) for x in rng):
-                await var.add_property(ua.NodeId(f"{name}.EURange", idx),
-                                       ua.QualifiedName("EURange", 0),
-                                       ua.Range(Low=rng[0], High=rng[1]),
-                                       datatype=ua.NodeId(ua.ObjectIds.Range))
-        if writable:
-            await var.set_writable(True)
-        return var
-
-    def _setter(self, name: str):
-        """The value setter of an input: check, then store (else raise a status code)."""
-        check = getattr(self, f"_check_{name}")
-
-        def setter(node, attr, value: ua.DataValue):
-            v = value.Value
-            if not self._internal:
-                try:
-                    if v is None or v.Value is None:
-                        raise refusal(ua.StatusCodes.BadTypeMismatch, f"{name}: no value")
-                    check(v)
-                except ua.UaStatusCodeError as e:
-                    self.refused.append(getattr(e, "why", str(e)))
-                    raise
-            node.attributes[attr].value = value
-        return setter
-
-    _internal = False
-
-    def _check_Setpoint(self, v: ua.Variant) -> None:
-        x = self._double(v, "Setpoint")
-        lo, hi = self.setpoint_range
-        if not lo <= x <= hi:
-            raise refusal(ua.StatusCodes.BadOutOfRange,
-                          f"Setpoint {x} rad outside [{lo:.6g}, {hi:.6g}] rad")
-        self.setpoint = x
-
-    def _check_TorqueCommand(self, v: ua.Variant) -> None:
-        x = self._double(v, "TorqueCommand")
-        if not abs(x) <= self.torque_limit:
-            raise refusal(ua.StatusCodes.BadOutOfRange,
-                          f"TorqueCommand {x} Nm beyond the limit ±{self.torque_limit:g} Nm")
-        self.torque_command = x
-
-    def _check_ControlSource(self, v: ua.Variant) -> None:
-        if v.VariantType != ua.VariantType.String or not isinstance(v.Value, str):
-            raise refusal(ua.StatusCodes.BadTypeMismatch, "ControlSource must be a String")
-        if v.Value not in SOURCES:
-            raise refusal(ua.StatusCodes.BadOutOfRange,
-                          f"ControlSource {v.Value!r} is not one of {', '.join(SOURCES)}")
-        self.source = v.Value
-
-    @staticmethod
-    def _double(v: ua.Variant, name: str) -> float:
-        if v.VariantType != ua.VariantType.Double or isinstance(v.Value, bool) \
-                or not isinstance(v.Value, float):
-            raise refusal(ua.StatusCodes.BadTypeMismatch, f"{name} must be a Double")
-        if not math.isfinite(v.Value):
-            raise refusal(ua.StatusCodes.BadOutOfRange, f"{name} must be finite, got {v.Value}")
-        return v.Value
+        port = server.bserver.port if server.bserver is not None else None
+        url = urlparse(self.endpoint)
+        if port and url.port != port:
+            host = f"[{url.hostname}]" if ":" in (url.hostname or "") else url.hostname
+            self.url = url._replace(netloc=f"{host}:{port}").geturl()
 
     async def _publish(self) -> None:
         """Show the current control instant on the variables."""
-        obs, nodes, server = self.obs, self._nodes, self._server
+        obs = self.obs
         m = obs.measurement
-        tau = self.applied
         overridden = self.setpoint is not None
-        values = (("ActualPosition", m.theta), ("ActualVelocity", m.theta_dot),
-                  ("SetpointVelocity", 0.0 if overridden else m.xd_dot),
-                  ("SetpointAcceleration", 0.0 if overridden else m.xd_ddot),
-                  ("AppliedTorque", tau), ("SimTime", obs.t))
-        for name, x in values:
-            await server.write_attribute_value(
-                nodes[name].nodeid, ua.DataValue(ua.Variant(float(x), ua.VariantType.Double)))
-        for name, s in (("Mode", MODE_NAMES[obs.mode]), ("Status", self.status_text())):
-            await server.write_attribute_value(
-                nodes[name].nodeid, ua.DataValue(ua.Variant(s, ua.VariantType.String)))
+        values = {"ActualPosition": m.theta, "ActualVelocity": m.theta_dot,
+                  "SetpointVelocity": 0.0 if overridden else m.xd_dot,
+                  "SetpointAcceleration": 0.0 if overridden else m.xd_ddot,
+                  "AppliedTorque": self.applied, "SimTime": obs.t,
+                  "Mode": MODE_NAMES[obs.mode], "Status": self.status_text()}
+        values = {k: (v if isinstance(v, str) else float(v)) for k, v in values.items()}
         if not overridden:
-            self._internal = True
-            try:
-                await server.write_attribute_value(
-                    nodes["Setpoint"].nodeid,
-                    ua.DataValue(ua.Variant(float(m.x_d), ua.VariantType.Double)))
-            finally:
-                self._internal = False
+            values["Setpoint"] = float(m.x_d)
+        await self.space.publish(values)
 
-    async def _m_reset(self, parent):
+    async def _m_reset(self, parent, *args):
+        if args:
+            return _bad(ua.StatusCodes.BadTooManyArguments)
         self._reset()
+        self.started = True
+        self._go.set()
         await self._publish()
+        return []
+
+    async def _m_start(self, parent, *args):
+        """Real time: start the clock (from where the twin stands; again: no effect)."""
+        if args:
+            return _bad(ua.StatusCodes.BadTooManyArguments)
+        if not self.realtime:
+            return ua.StatusCode(ua.StatusCodes.BadInvalidState)   # Step(n) clocks it
+        if not self.started:
+            self.started = True
+            self._go.set()
+            await self._publish()
         return []
 
     async def _m_step(self, parent, *args):
         if self.realtime:
             return ua.StatusCode(ua.StatusCodes.BadInvalidState)  # the clock paces the twin
         if len(args) != 1:
-            return ua.StatusCode(ua.StatusCodes.BadArgumentsMissing if not args
-                                 else ua.StatusCodes.BadTooManyArguments)
+            return _bad(ua.StatusCodes.BadArgumentsMissing if not args
+                        else ua.StatusCodes.BadTooManyArguments)
         v = args[0]
-        if v.VariantType != ua.VariantType.UInt32:
-            return ua.CallMethodResult(StatusCode=ua.StatusCode(ua.StatusCodes.BadInvalidArgument),
-                                       InputArgumentResults=[
-                                           ua.StatusCode(ua.StatusCodes.BadTypeMismatch)])
-        n = int(v.Value)
+        if v.VariantType != ua.VariantType.UInt32 or not isinstance(v.Value, int) \
+                or isinstance(v.Value, bool):
+            return _bad(ua.StatusCodes.BadInvalidArgument, ua.StatusCodes.BadTypeMismatch)
+        n = v.Value
         if not 1 <= n <= MAX_STEPS_PER_CALL:
-            return ua.CallMethodResult(StatusCode=ua.StatusCode(ua.StatusCodes.BadInvalidArgument),
-                                       InputArgumentResults=[
-                                           ua.StatusCode(ua.StatusCodes.BadOutOfRange)])
+            return _bad(ua.StatusCodes.BadInvalidArgument, ua.StatusCodes.BadOutOfRange)
         if self.twin.done:
             return ua.StatusCode(ua.StatusCodes.BadInvalidState)  # call Reset()
-        k = self.advance(n)
-        await self._publish()
+        k = await self._run_periods(n)
         return [ua.Variant(k, ua.VariantType.UInt32)]
 
+    async def _run_periods(self, n: int) -> int:
+        """Up to ``n`` periods with the inputs as they stand now, in slices of SLICE_S between
+        which the server answers (a Reset or a stop ends the call: the periods run so far)."""
+        async with self._stepping:
+            inputs, epoch, done = self.inputs(), self.epoch, 0
+            while done < n and not self.twin.done and not self._halt.is_set() \
+                    and self.epoch == epoch:
+                done += self.advance(n - done, inputs, SLICE_S)
+                await self._publish()
+                if done < n:
+                    await asyncio.sleep(0)
+            return done
+
     async def run_realtime(self, stop: asyncio.Event) -> None:
-        """Pace the twin: one control period per dt_control / factor of wall time, sampling
-        the inputs at each control instant; a late instant is run at once (none is skipped).
-        A Reset restarts the clock at t = 0. The waiting is asyncio's (the server answers
-        meanwhile) up to the last ``SPIN_S`` before a deadline; the rest, and the lateness
-        figures, are those of ``a-axis run --realtime`` (twin.faces.realtime.Pacer)."""
+        """Pace the twin from a client's Start() or Reset(): one control period per
+        dt_control / factor of wall time, sampling the inputs at each control instant; a late
+        instant is run at once (none is skipped). A Reset restarts the clock at t = 0. The
+        waiting is asyncio's (the server answers meanwhile) up to the last ``SPIN_S`` before a
+        deadline; the rest, and the lateness figures, are those of ``a-axis run --realtime``
+        (twin.faces.realtime.Pacer)."""
         from twin.faces.realtime import SPIN_S, Pacer
         dt = self.twin.dt_control
         epoch = None
         while not stop.is_set():
-            if self.twin.done:
-                await _wait(stop, 0.05)
+            if not self.started or self.twin.done:
+                self._go.clear()
+                await _wait_any((stop, self._go), 0.5)
                 continue
-            if self.epoch != epoch:
+            if self.epoch != epoch or self.pacer is None:
                 epoch = self.epoch
                 self.pacer = Pacer(self.factor)
-                self.pacer.start(0.0)
+                self.pacer.start(self.k * dt)
             t = self.k * dt
             ahead = self.pacer.start_wall + t / self.factor - time.perf_counter() - SPIN_S
             if ahead > 0:
-                await _wait(stop, ahead)
+                await _wait_any((stop,), ahead)
                 if stop.is_set() or self.epoch != epoch:
                     continue
             self.pacer.wait(t)
@@ -432,20 +305,30 @@ class AxisServer:
             await self._publish()
 
     async def stop(self) -> None:
+        if self._halt is not None:
+            self._halt.set()
         if self._server is not None:
             await self._server.stop()
             self._server = None
 
+    async def endpoints(self) -> list:
+        """The endpoints the server offers (its GetEndpoints answer)."""
+        return await self._server.get_endpoints()
 
-async def _wait(event: asyncio.Event, seconds: float) -> None:
+
+async def _wait_any(events, seconds: float) -> None:
+    """Until one of ``events`` is set or ``seconds`` have passed."""
+    waits = [asyncio.ensure_future(e.wait()) for e in events]
     try:
-        await asyncio.wait_for(event.wait(), timeout=max(seconds, 0.0))
-    except asyncio.TimeoutError:
-        pass
+        await asyncio.wait(waits, timeout=max(seconds, 0.0), return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for w in waits:
+            w.cancel()
 
 
 async def serve_until(server: AxisServer, stop: asyncio.Event, on_ready=None) -> None:
-    """Start the server, run it (paced, in real time) until ``stop`` is set, then close it."""
+    """Start the server, run it (paced, in real time) until ``stop`` is set, then close it.
+    A Step(n) running when ``stop`` is set ends within one slice (SLICE_S)."""
     await server.start()
     try:
         if on_ready is not None:

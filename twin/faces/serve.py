@@ -15,10 +15,40 @@ from twin.outputs.report import EXIT_BAD_INPUT, fail, one_line, write_outputs
 PASSWORD_ENV = "A_AXIS_OPCUA_PASSWORD"
 
 
+def _endpoint(text: str, src: str):
+    """The parsed ``--endpoint`` (opc.tcp://HOST:PORT/PATH), else a ScenarioError."""
+    from urllib.parse import urlparse
+    try:
+        url = urlparse(text)
+        port = url.port
+    except ValueError:          # an unclosed [ of an IPv6 host, a port not a number
+        url, port = None, None
+    if url is None or url.scheme != "opc.tcp" or not url.hostname or port is None:
+        raise ScenarioError("--endpoint", f"expected opc.tcp://HOST:PORT/PATH, got "
+                            f"{text!r}", src)
+    return url
+
+
+def _password(path: str, src: str) -> str:
+    """The password held in ``path`` (UTF-8 text, a trailing newline dropped)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise ScenarioError("--password-file", f"cannot read {path} ({e.strerror})",
+                            src) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ScenarioError("--password-file", f"{path} is not UTF-8 text", src) from None
+    text = text.rstrip("\r\n")
+    if any(ch in text for ch in "\0\r\n"):
+        raise ScenarioError("--password-file", f"{path} holds more than one line (or a NUL)",
+                            src)
+    return text
+
+
 def check(args):
     """The scenario, server and outputs of ``a-axis serve``, checked; a ScenarioError returned."""
-    from urllib.parse import urlparse
-
     from twin.core.runner import prepare
     from twin.core.scenario import load_scenario
     try:
@@ -29,14 +59,7 @@ def check(args):
         except ImportError as e:
             raise ScenarioError("serve", f"the OPC UA server needs asyncua ({e}): "
                                 "pip install 'a-axis-twin[opcua]'", src) from None
-        url = urlparse(args.endpoint)
-        try:
-            port = url.port
-        except ValueError:
-            port = None
-        if url.scheme != "opc.tcp" or not url.hostname or port is None:
-            raise ScenarioError("--endpoint", f"expected opc.tcp://HOST:PORT/PATH, got "
-                                f"{args.endpoint!r}", src)
+        url = _endpoint(args.endpoint, src)
         rt = args.realtime
         if rt is not None and not (math.isfinite(rt) and rt > 0):
             raise ScenarioError("--realtime", f"must be a positive factor (simulated s per "
@@ -44,11 +67,7 @@ def check(args):
         auth = None
         if args.user:
             if args.password_file:
-                try:
-                    password = Path(args.password_file).read_text().rstrip("\r\n")
-                except OSError as e:
-                    raise ScenarioError("--password-file", f"cannot read {args.password_file} "
-                                        f"({e.strerror})", src) from None
+                password = _password(args.password_file, src)
             else:
                 password = os.environ.get(PASSWORD_ENV, "")
             if not password:
@@ -65,6 +84,8 @@ def check(args):
         if math.isinf(sc.sim.duration):
             raise ScenarioError("sim.duration", "a-axis serve needs a finite duration (s), "
                                 "not inf", src)
+        if args.out is not None and not args.out.strip():
+            raise ScenarioError("--out", "must name a directory, got ''", src)
         prep = prepare(sc)
         out = Path(args.out) if args.out else Path("runs") / sc.name
         for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
@@ -78,7 +99,13 @@ def check(args):
             except ImportError as e:
                 raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
                                     src) from None
-        server = opcua.AxisServer(prep, args.endpoint, realtime=args.realtime, auth=auth)
+        security = opcua.Security(Path(args.cert_dir), Path(args.cert) if args.cert else None,
+                                  Path(args.key) if args.key else None, args.allow_none)
+        try:
+            server = opcua.AxisServer(prep, args.endpoint, realtime=args.realtime, auth=auth,
+                                      security=security)
+        except opcua.SecurityError as e:
+            raise ScenarioError(e.option, e.why, src) from None
     except ScenarioError as e:
         return e
     return sc, server, out, rrd, writing_rrd
@@ -97,9 +124,14 @@ def main(args) -> int:
              else "lockstep: call Step(n)")
     auth = f", user {args.user}" if args.user else ""
 
+    ident = server.identity
+
     def ready():
-        print(f"{sc.name}: serving {args.endpoint} ({clock}{auth}; namespace "
-              f"{opcua.NAMESPACE_URI}); stop with Ctrl-C", flush=True)
+        offered = ", ".join(p.name for p in opcua.policies(args.endpoint, args.allow_none))
+        print(f"{sc.name}: serving {server.url} ({clock}{auth}; namespace "
+              f"{opcua.NAMESPACE_URI}; policies {offered}; certificate {ident.cert} "
+              f"sha1 {ident.thumbprint}{' (new)' if ident.made else ''}); stop with Ctrl-C",
+              flush=True)
     try:
         opcua.run_server(server, ready)
     except OSError as e:
