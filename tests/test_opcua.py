@@ -1,20 +1,15 @@
-"""The OPC UA server (twin/faces/opcua.py, ``a-axis serve``), driven by asyncua's own Client over the
-loopback: a PD controller in the test process clocks the twin in lockstep and gets exactly
-simulate()'s run; bad writes and calls are refused with status codes and change nothing;
-anonymous sessions cannot write to a server that requires a login. Every wait has a timeout."""
+"""The OPC UA server (twin/faces/opcua*.py), driven by asyncua's own Client over the loopback:
+a PD controller in the test process clocks the twin in lockstep and gets exactly simulate()'s
+run; bad writes are refused item by item with status codes and change nothing while the
+other items of the request are applied; anonymous sessions cannot write to a server that
+requires a login and are shown so; the endpoints offer Basic256Sha256 with a certificate kept
+across starts; the server names itself. Every wait has a timeout. The command line:
+tests/test_serve.py; node-opcua: tests/test_opcua_interop.py."""
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import json
 import math
-import os
-import signal
-import socket
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,25 +18,9 @@ asyncua = pytest.importorskip("asyncua")
 from asyncua import Client, ua                          # noqa: E402
 
 from controllers import Measurement                      # noqa: E402
-from twin.faces.opcua import Auth, AxisServer, serve_until      # noqa: E402
-from twin.core.runner import prepare, simulate                 # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-TIMEOUT = 20.0      # s, for any one wait on the server
-LIMIT = 50.0        # Nm, the default plant's torque limit
-SINE = {"name": "opcua-check", "sim": {"duration": 2.0, "x0": [0.5, 0.0]},
-        "reference": {"kind": "sine", "amplitude": 0.5, "omega": math.pi},
-        "controller": {"kind": "pid"}}
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint() -> str:
-    return f"opc.tcp://127.0.0.1:{free_port()}/a-axis/"
+from opcua_support import LIMIT, SINE, TIMEOUT, Axis, run, running   # noqa: E402
+from twin.core.runner import prepare, simulate           # noqa: E402
+from twin.faces.opcua import Auth                        # noqa: E402
 
 
 class PD:
@@ -60,50 +39,6 @@ class PD:
         u = max(-LIMIT, min(LIMIT, u))
         self.out.append(u)
         return u
-
-
-@contextlib.asynccontextmanager
-async def running(scenario, auth=None, url=None):
-    """An AxisServer on a free loopback port, served in this event loop, closed after."""
-    url = url or endpoint()
-    server = AxisServer(prepare(scenario), url, auth=auth)
-    stop = asyncio.Event()
-    ready = asyncio.Event()
-    task = asyncio.create_task(serve_until(server, stop, ready.set))
-    waiter = asyncio.create_task(ready.wait())
-    await asyncio.wait({task, waiter}, timeout=TIMEOUT, return_when=asyncio.FIRST_COMPLETED)
-    if task.done():
-        task.result()                 # raises what went wrong
-    assert ready.is_set(), "server did not start"
-    try:
-        yield server, url
-    finally:
-        stop.set()
-        await asyncio.wait_for(task, TIMEOUT)
-
-
-class Axis:
-    """The AAxis nodes of a connected client, by name."""
-
-    def __init__(self, client, idx, obj, children):
-        self.client, self.idx, self.obj = client, idx, obj
-        self.n = children
-
-    @classmethod
-    async def of(cls, client):
-        idx = await client.get_namespace_index("urn:a-axis-twin")
-        obj = await client.nodes.objects.get_child(f"{idx}:AAxis")
-        children = {}
-        for node in await obj.get_children():
-            children[(await node.read_browse_name()).Name] = node
-        return cls(client, idx, obj, children)
-
-    async def step(self, n=1):
-        return await self.obj.call_method(f"{self.idx}:Step", ua.Variant(n, ua.VariantType.UInt32))
-
-
-def run(coro):
-    return asyncio.run(asyncio.wait_for(coro, 120.0))
 
 
 def test_a_pd_controller_over_opcua_in_lockstep_gives_simulate_bit_for_bit():
@@ -209,8 +144,8 @@ def test_bad_writes_and_calls_are_refused_with_status_codes_and_change_nothing()
     assert values[:3] == [12.5, "external", 0.0]
     assert values[3] == pytest.approx(round(0.5 / q) * q, abs=1e-15)   # the encoder's 0.5 rad
     assert applied == 12.5 and t == pytest.approx(0.03)
-    # asyncua refuses the wrong variant types itself; the other six reached the server's check
-    assert len(refused) == 6
+    # every refusal reached the server's check (and its log)
+    assert len(refused) == 10
     assert any("beyond the limit" in r and "Nm" in r for r in refused)
 
 
@@ -239,8 +174,17 @@ def test_a_server_that_requires_a_login_refuses_anonymous_writes_and_accepts_the
             async with Client(url, timeout=TIMEOUT) as anon:
                 ax = await Axis.of(anon)
                 assert await ax.n["SimTime"].read_value() == 0.0    # reading is allowed
+                anon_access = await access(ax)
                 with pytest.raises(ua.uaerrors.BadUserAccessDenied):
                     await ax.n["TorqueCommand"].write_value(5.0)
+                # each item of a write is refused, none applied (a standard node included)
+                flag = anon.get_node(ua.NodeId(2294))     # a standard node (EnabledFlag)
+                codes = await anon.write_values(
+                    [ax.n["TorqueCommand"], ax.n["ControlSource"], flag],
+                    [5.0, "external", True],
+                    raise_on_partial_error=False)
+                assert [c.name for c in codes] == ["BadUserAccessDenied"] * 3
+                assert await ax.n["ControlSource"].read_value() == "scenario"
                 with pytest.raises(ua.uaerrors.BadUserAccessDenied):
                     await ax.step(1)
             wrong = Client(url, timeout=TIMEOUT)
@@ -255,12 +199,29 @@ def test_a_server_that_requires_a_login_refuses_anonymous_writes_and_accepts_the
             user.set_password(auth.password)
             async with user:
                 ax = await Axis.of(user)
+                user_access = await access(ax)
                 await ax.n["TorqueCommand"].write_value(5.0)
                 got = await ax.n["TorqueCommand"].read_value()
                 k = await ax.step(2)
-            return got, k, server.k
+            return got, k, server.k, anon_access, user_access, server.torque_command
 
-    assert run(drive()) == (5.0, 2, 2)
+    got, k, k_server, anon, user, applied = run(drive())
+    assert (got, k, k_server, applied) == (5.0, 2, 2, 5.0)
+    # UserAccessLevel: bit 0 CurrentRead, bit 1 CurrentWrite (OPC UA Part 3, 8.57)
+    assert anon == {"TorqueCommand": 1, "Setpoint": 1, "ControlSource": 1, "Step": False,
+                    "Reset": False}
+    assert user == {"TorqueCommand": 3, "Setpoint": 3, "ControlSource": 3, "Step": True,
+                    "Reset": True}
+
+
+async def access(ax) -> dict:
+    """The session's UserAccessLevel of the inputs and UserExecutable of two methods."""
+    got = {}
+    for name in ("TorqueCommand", "Setpoint", "ControlSource"):
+        got[name] = (await ax.n[name].read_attribute(ua.AttributeIds.UserAccessLevel)).Value.Value
+    for name in ("Step", "Reset"):
+        got[name] = (await ax.n[name].read_attribute(ua.AttributeIds.UserExecutable)).Value.Value
+    return got
 
 
 def test_engineering_units_and_ranges_are_published():
@@ -287,143 +248,110 @@ def test_engineering_units_and_ranges_are_published():
     assert rng == (-LIMIT, LIMIT)
 
 
-# -- the command line (a subprocess, stopped by a signal) ----------------------------------------
-def _cli(*args, **kw):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen([sys.executable, "-m", "twin.cli", *args], cwd=kw.get("cwd"),
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def test_a_write_of_several_items_applies_the_good_ones_and_reports_each_refusal():
+    long_text = "x" * 100_000
 
-
-def _wait_ready(proc):
-    """Wait for the 'serving' line (the server is up) or the process's end."""
-    line = ""
-    import selectors
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    if sel.select(timeout=TIMEOUT):
-        line = proc.stdout.readline()
-    if "serving" not in line:
-        proc.kill()
-        out, err = proc.communicate(timeout=TIMEOUT)
-        pytest.fail(f"server did not start: {line}{out}{err}")
-    return line
-
-
-def _stop(proc, sig=signal.SIGTERM):
-    proc.send_signal(sig)
-    try:
-        out, err = proc.communicate(timeout=TIMEOUT)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate(timeout=TIMEOUT)
-        pytest.fail("server did not stop on a signal")
-    return proc.returncode, out, err
-
-
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_serve_writes_the_run_when_stopped_by_a_signal(tmp_path, sig):
-    url = endpoint()
-    scen = ROOT / "scenarios" / "paper" / "sine_pid.toml"
-    proc = _cli("serve", str(scen), "--endpoint", url, "--out", str(tmp_path / "out"),
-                "--set", "sim.duration=0.5", "--set", "metrics.settle_time=0.2",
-                "--rrd", str(tmp_path / "served.rrd"))
-    try:
-        line = _wait_ready(proc)
-        assert url in line
-
-        async def drive():
+    async def drive():
+        async with running(SINE) as (server, url):
             async with Client(url, timeout=TIMEOUT) as c:
                 ax = await Axis.of(c)
-                return await ax.step(50)
-        assert run(drive()) == 50
-    finally:
-        rc, out, err = _stop(proc, sig)
-    assert rc == 0, err
-    ts = np.genfromtxt(tmp_path / "out" / "timeseries.csv", delimiter=",", names=True,
-                       dtype=None, encoding="utf-8")
-    from twin.core.scenario import load_scenario
-    ref = simulate(load_scenario(scen, ["sim.duration=0.5", "metrics.settle_time=0.2"]))
-    assert np.array_equal(ts["theta"], ref.theta)       # repr-precise floats in the file
-    met = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert met["status"] == "ok" and met["clock"] == "lockstep"
-    assert (tmp_path / "out" / "scenario.toml").exists()
-    assert (tmp_path / "served.rrd").stat().st_size > 1000      # the recording, too
+                n = ax.n
+                codes = await c.write_values(
+                    [n["TorqueCommand"], n["Setpoint"], n["ControlSource"], n["ActualPosition"],
+                     n["Setpoint"]],
+                    [7.5, 3.0, "external", 0.0, -0.25], raise_on_partial_error=False)
+                got = [await n[k].read_value() for k in ("TorqueCommand", "ControlSource",
+                                                          "Setpoint")]
+                refused = await c.write_values([n["ControlSource"]], [long_text],
+                                               raise_on_partial_error=False)
+                # method arguments: a wrong shape or count is the caller's error, not the server's
+                calls = []
+                for name, args in (("Step", [ua.Variant([1, 2], ua.VariantType.UInt32)]),
+                                   ("Step", []), ("Reset", [ua.Variant(1, ua.VariantType.UInt32)]),
+                                   ("Start", [])):
+                    try:
+                        await ax.call(name, *args)
+                        calls.append("Good")
+                    except ua.UaStatusCodeError as e:
+                        calls.append(type(e).__name__)
+                k = await ax.step(2)
+                return codes, got, refused, calls, k, server.torque_command, list(server.refused)
+
+    codes, got, refused, calls, k, applied, log = run(drive())
+    assert [s.name for s in codes] == ["Good", "BadOutOfRange", "Good", "BadUserAccessDenied",
+                                       "Good"]
+    assert got == [7.5, "external", -0.25] and applied == 7.5 and k == 2
+    assert [s.name for s in refused] == ["BadOutOfRange"]
+    assert calls == ["BadInvalidArgument", "BadArgumentsMissing", "BadTooManyArguments",
+                     "BadInvalidState"]           # Start: lockstep is clocked by Step(n)
+    assert len(log) == 2 and "Setpoint 3.0 rad outside" in log[0]
+    assert "ControlSource 'xxx" in log[1] and "100002 characters" in log[1] and len(log[1]) < 200
 
 
-def test_serve_realtime_paces_the_twin_and_reports_lateness(tmp_path):
-    url = endpoint()
-    scen = ROOT / "scenarios" / "examples" / "open_loop_sysid.toml"
-    proc = _cli("serve", str(scen), "--endpoint", url, "--realtime", "--out", str(tmp_path),
-                "--set", "sim.duration=0.3")
-    try:
-        _wait_ready(proc)
+def test_the_endpoints_offer_basic256sha256_and_the_server_names_itself(tmp_path):
+    from asyncua.crypto import cert_gen
+    from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+    from cryptography.x509.oid import ExtendedKeyUsageOID
 
-        async def drive():
-            async with Client(url, timeout=TIMEOUT) as c:
+    import twin
+    from twin.faces.opcua import Security
+    sec = Security(tmp_path / "pki")
+    auth = Auth("operator", "pw")
+    client_key, client_cert = tmp_path / "client-key.pem", tmp_path / "client-cert.der"
+
+    async def drive():
+        await cert_gen.setup_self_signed_certificate(
+            client_key, client_cert, "urn:a-axis-test:client", "localhost",
+            [ExtendedKeyUsageOID.CLIENT_AUTH], {})
+        async with running(SINE, auth=auth, security=sec) as (server, url):
+            probe = Client(url, timeout=TIMEOUT)
+            eps = await probe.connect_and_get_server_endpoints()
+            first = server.identity
+            c = Client(url, timeout=TIMEOUT)
+            await c.set_security(SecurityPolicyBasic256Sha256, str(client_cert), str(client_key),
+                                 server_certificate=str(first.cert),
+                                 mode=ua.MessageSecurityMode.SignAndEncrypt)
+            c.set_user(auth.user)
+            c.set_password(auth.password)
+            async with c:
                 ax = await Axis.of(c)
-                with pytest.raises(ua.uaerrors.BadInvalidState):    # the clock steps it
-                    await ax.step(1)
-                for _ in range(int(TIMEOUT / 0.05)):
-                    if await ax.n["Status"].read_value() == "done":
-                        return await ax.n["SimTime"].read_value()
-                    await asyncio.sleep(0.05)
-        t_end = run(drive())
-    finally:
-        rc, out, err = _stop(proc, signal.SIGINT)
-    assert rc == 0, err
-    assert t_end == pytest.approx(0.3)
-    met = json.loads((tmp_path / "metrics.json").read_text())
-    # the pacing figures of a-axis run --realtime
-    assert met["clock"] == "realtime" and met["paced_periods"] == 30
-    assert 0.0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
-    assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= 30
-    assert met["realtime_factor_target"] == 1.0
-    # paced: the 30th period is not due before 0.29 s of wall time after the start
-    assert met["wall_time_s"] >= 0.29
+                await ax.n["TorqueCommand"].write_value(1.5)
+                build = await c.nodes.server.get_child(["0:ServerStatus", "0:BuildInfo"])
+                info = await build.read_value()
+                uri = await c.get_node(ua.ObjectIds.Server_ServerArray).read_value()
+                return eps, first, info, uri, server.torque_command
+
+    eps, first, info, uri, applied = run(drive())
+    offered = {(e.SecurityPolicyUri.rsplit("#", 1)[1], e.SecurityMode.name) for e in eps}
+    assert offered == {("None", "None_"), ("Basic256Sha256", "Sign"),
+                       ("Basic256Sha256", "SignAndEncrypt")}
+    assert {e.EndpointUrl for e in eps} == {eps[0].EndpointUrl} and ":0/" not in eps[0].EndpointUrl
+    app = eps[0].Server
+    assert (app.ApplicationUri, app.ProductUri, app.ApplicationName.Text) == \
+        ("urn:a-axis-twin:server", "urn:a-axis-twin", "A-axis digital twin")
+    assert uri == ["urn:a-axis-twin:server"]
+    assert (info.ProductName, info.SoftwareVersion, info.ProductUri) == \
+        ("A-axis digital twin", twin.__version__, "urn:a-axis-twin")
+    assert "FreeOpcUa" not in info.ManufacturerName
+    assert applied == 1.5                  # an encrypted session's write went through
+    # the endpoints carry the certificate the server made and kept in its folder
+    assert first.made and first.cert == tmp_path / "pki" / "server-cert.der"
+    assert all(e.ServerCertificate == first.cert.read_bytes() for e in eps)
+    assert (first.key.stat().st_mode & 0o777) == 0o600
+    from twin.faces.opcua_security import identity
+    again = identity(sec, "opc.tcp://127.0.0.1:0/")      # the next start: the same one
+    assert not again.made and again.thumbprint == first.thumbprint
+    given = identity(Security(tmp_path / "elsewhere", first.cert, first.key), "")
+    assert (given.cert, given.application_uri) == (first.cert, "urn:a-axis-twin:server")
+    assert not (tmp_path / "elsewhere").exists()
 
 
-@pytest.mark.parametrize("args, what", [
-    (["--endpoint", "opc.tcp://192.0.2.1:4840/a-axis/"], "not a loopback address"),
-    (["--require-auth"], "--require-auth"),
-    (["--endpoint", "http://127.0.0.1:4840/"], "--endpoint"),
-    (["--endpoint", "opc.tcp://127.0.0.1/a-axis/"], "--endpoint"),
-    (["--user", "op"], "no password"),
-    (["--user", "op", "--password-file", "/nonexistent/pw"], "--password-file"),
-    (["--realtime", "0"], "--realtime"),
-    (["--set", "sim.duration=inf", "--realtime"], "finite duration"),
-])
-def test_serve_refuses_bad_options_before_binding_anything(args, what, tmp_path):
-    scen = ROOT / "scenarios" / "paper" / "sine_pid.toml"
-    env = {k: v for k, v in os.environ.items() if k != "A_AXIS_OPCUA_PASSWORD"}
-    env["PYTHONPATH"] = str(ROOT)
-    r = subprocess.run([sys.executable, "-m", "twin.cli", "serve", str(scen), *args,
-                        "--out", str(tmp_path)], capture_output=True, text=True, env=env,
-                       timeout=60)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and what in lines[0], r.stderr
-    assert not any(tmp_path.iterdir())
-
-
-def test_importing_twin_does_not_import_asyncua():
-    code = ("import sys, twin, twin.cli, twin.core.runner, twin.core.twin; "
-            "print('asyncua' in sys.modules)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                       env={**os.environ, "PYTHONPATH": str(ROOT)})
-    assert r.stdout.strip() == "False", r.stderr
-
-
-def test_serve_on_a_port_in_use_is_one_error_line(tmp_path):
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen(1)
-        port = s.getsockname()[1]
-        r = subprocess.run([sys.executable, "-m", "twin.cli", "serve",
-                            str(ROOT / "scenarios" / "paper" / "sine_pid.toml"), "--endpoint",
-                            f"opc.tcp://127.0.0.1:{port}/a-axis/", "--out", str(tmp_path)],
-                           capture_output=True, text=True, timeout=60,
-                           env={**os.environ, "PYTHONPATH": str(ROOT)})
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: --endpoint: cannot serve"), r.stderr
-    assert not any(tmp_path.iterdir())
+def test_policy_none_is_offered_only_on_loopback_or_when_allowed():
+    from twin.faces.opcua import policies
+    names = lambda url, allow=False: [p.name for p in policies(url, allow)]   # noqa: E731
+    secure = ["Basic256Sha256_Sign", "Basic256Sha256_SignAndEncrypt"]
+    assert names("opc.tcp://192.0.2.1:4840/") == secure
+    assert names("opc.tcp://0.0.0.0:4840/") == secure
+    assert names("opc.tcp://192.0.2.1:4840/", allow=True) == ["NoSecurity", *secure]
+    for url in ("opc.tcp://127.0.0.1:4840/", "opc.tcp://[::1]:4840/", "opc.tcp://localhost:1/"):
+        assert names(url) == ["NoSecurity", *secure]
