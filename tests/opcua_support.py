@@ -138,7 +138,8 @@ def url_of(line: str) -> str:
 def stop(proc, sig=signal.SIGTERM):
     """Signal the server and wait for its end: (exit status, stdout, stderr, seconds)."""
     t0 = time.monotonic()
-    proc.send_signal(sig)
+    if proc.poll() is None:
+        proc.send_signal(sig)
     try:
         out, err = proc.communicate(timeout=TIMEOUT)
     except subprocess.TimeoutExpired:
