@@ -231,8 +231,7 @@ class Space:
                 why = f"{name or wv.NodeId.to_string()}: an anonymous session may not write"
                 verdicts[i] = ua.StatusCodes.BadUserAccessDenied
                 # asyncua refuses a non-Value attribute to any session but its own, item by
-                # item, and applies nothing: so no node is written (the standard's writable
-                # ones included), whatever its access level
+                # item, and applies nothing: so no node is written, whatever its access level
                 wv.AttributeId = ua.AttributeIds.UserAccessLevel
             elif name is None or wv.AttributeId != ua.AttributeIds.Value:
                 continue
