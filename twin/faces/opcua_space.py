@@ -145,6 +145,8 @@ class Space:
         self._skip: dict[int, ua.Variant] = {}  # id(variant) of refused items -> the variant
         self._internal = False
         self._server = None
+        self._shown: dict = {}          # name -> the value publish() last wrote (its bits)
+        self._written: set = set()      # inputs a client wrote since (publish writes them anew)
 
     async def build(self, server, methods: dict) -> None:
         """The namespace, AAxis and its variables; ``methods``: name -> (handler, input
@@ -190,13 +192,19 @@ class Space:
         return var
 
     async def publish(self, values: dict) -> None:
-        """Show ``values`` (name -> float or str) on the variables (subscribers told);
-        an input among them is the server's own value (no check)."""
-        server = self._server
+        """Show ``values`` (name -> float or str) on the variables (subscribers told); a value
+        equal to the one shown is not written again (a real-time period's work is mostly this).
+        An input among them is the server's own value (no check)."""
+        server, shown_now = self._server, self._shown
         self._internal = True
         try:
             for name, x in values.items():
+                key = x if isinstance(x, str) else x.hex()      # bits: -0.0 is not 0.0
+                if shown_now.get(name) == key and name not in self._written:
+                    continue
                 await server.write_attribute_value(self.nodes[name].nodeid, _dv(x))
+                shown_now[name] = key
+                self._written.discard(name)
         finally:
             self._internal = False
 
@@ -218,6 +226,7 @@ class Space:
             except Refused:         # a value asyncua replaced (a bad status): refused already
                 return
             self.values[name] = dv
+            self._written.add(name)
             self.apply(name, x)
         return setter
 
