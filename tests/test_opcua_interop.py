@@ -16,6 +16,7 @@ import pytest
 
 pytest.importorskip("asyncua")
 from opcua_support import ROOT, TIMEOUT, serve, stop, url_of, wait_ready   # noqa: E402
+from twin.core.loop import ClosedLoop                            # noqa: E402
 from twin.core.twin import Twin                                  # noqa: E402
 
 INTEROP = ROOT / "tests" / "interop"
@@ -55,10 +56,11 @@ def test_node_opcua_browses_reads_writes_and_steps_the_twin(tmp_path):
         ("Good", 10, "BadInvalidArgument")
     assert got["ControlSource"] == "external" and got["AppliedTorque"] == 5.0
     assert got["SimTime"] == pytest.approx(0.1, abs=1e-12)
-    # the same ten periods of 5 Nm on the twin, by hand: the encoder angle bit for bit
-    twin = Twin(SINE_PID)
-    obs = twin.reset()
+    # the same ten periods of 5 Nm on the loop, by hand: the encoder angle bit for bit
+    loop = ClosedLoop(Twin(SINE_PID))
+    loop.reset()
     for _ in range(10):
-        obs = twin.step(5.0)
-    assert got["ActualPositionHex"] == struct.pack(">d", obs.measurement.theta).hex()
-    assert obs.measurement.theta > 0.0           # it moved
+        loop.step(5.0)
+    theta = loop.obs.measurement.theta
+    assert got["ActualPositionHex"] == struct.pack(">d", theta).hex()
+    assert theta > 0.0           # it moved

@@ -134,7 +134,7 @@ def test_serve_realtime_starts_the_clock_on_start_and_reports_lateness(tmp_path)
     assert met["clock"] == "realtime" and met["paced_periods"] == 30
     assert 0.0 <= met["lateness_p99_s"] <= met["lateness_max_s"]
     assert isinstance(met["overruns"], int) and 0 <= met["overruns"] <= 30
-    assert met["realtime_factor_target"] == 1.0
+    assert met["real_time_factor_target"] == 1.0
     # paced from Start(): the 30th period is not due before 0.29 s after it
     assert 0.29 <= met["wall_time_s"] <= took + 0.05
 

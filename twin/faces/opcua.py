@@ -2,9 +2,12 @@
 take a setpoint or a torque command, clocked in lockstep by a ``Step(n)`` method or paced in
 real time from a client's ``Start()``.
 
-The plant is a :class:`twin.core.twin.Twin`; what drives it each control period is either the
-scenario's own controller tracking ``Setpoint`` (``ControlSource = "scenario"``) or the
-client's ``TorqueCommand`` (``"external"``), held for the period. The address space and the
+The server drives the scenario's closed loop (:class:`twin.core.loop.ClosedLoop`): each
+control period either the scenario's own controller tracks ``Setpoint`` (``ControlSource =
+"scenario"``) or the client's ``TorqueCommand`` (``"external"``) is applied, held for the
+period (the loop's saturation, encoder and rows). A run longer than one window of the twin
+(Twin.window_periods) hands each full window to ``sink`` and drops it, so the server's memory
+does not grow with the run. The address space and the
 checking of writes, item by item, are :mod:`twin.faces.opcua_space`'s; the identity,
 certificate, security policies and login :mod:`twin.faces.opcua_security`'s.
 
@@ -20,8 +23,8 @@ from urllib.parse import urlparse
 
 from asyncua import Server, ua
 
-from twin.core.runner import Prepared, result_of
-from twin.core.twin import Twin
+from twin.core.loop import ClosedLoop, joined
+from twin.core.runner import Prepared
 from twin.core.wormgear import MODE_NAMES
 from twin.faces.opcua_security import (Auth, Security, SecurityError, identity, is_loopback,
                                        policies, secure)
@@ -52,12 +55,14 @@ class AxisServer:
     ``await run_realtime(stop)`` paces the twin (else the client clocks it with ``Step(n)``);
     ``await stop()`` closes the endpoint; ``result()`` is the Result of the run since the last
     reset. ``security``: where the certificate is (:class:`Security`); a SecurityError if it
-    cannot be made or read.
+    cannot be made or read. ``sink(partial Result)`` takes each full window of a long run
+    (else the windows are kept and joined by ``result()``); ``on_reset()`` is told when a
+    Reset() drops the run so far.
     """
 
     def __init__(self, prep: Prepared, endpoint: str = DEFAULT_ENDPOINT,
                  realtime: float | None = None, auth: Auth | None = None,
-                 security: Security | None = None):
+                 security: Security | None = None, sink=None, on_reset=None):
         self.prep = prep
         self.endpoint = self.url = endpoint
         self.realtime = realtime is not None        # else lockstep
@@ -66,14 +71,11 @@ class AxisServer:
         self.auth = auth
         self.security = security or Security()
         self.identity = identity(self.security, endpoint)
-        self.twin = Twin(prep.scenario, prep.plant)
-        ctrl = prep.controller
-        self.ctrl = ctrl
-        self.sig_names = tuple(getattr(ctrl, "signals", ()) or ())
-        self._internals = getattr(ctrl, "internals", None) if self.sig_names else None
-        self._nan_row = (math.nan,) * len(self.sig_names)
-        der = self.twin.plant.derived
-        self.torque_limit = der.torque_limit if der.torque_limit is not None else math.inf
+        self.loop = ClosedLoop.of(prep)
+        self.twin = self.loop.twin
+        self.torque_limit = self.loop.torque_limit     # Nm (inf: unlimited)
+        self.sink, self.on_reset = sink, on_reset
+        self._window = self.twin.window_periods if self.twin.windowed else 0
         self.setpoint_range = tuple(self.twin.plant.joint_range)
         self.space = Space(Limits(self.setpoint_range, self.torque_limit), self._apply,
                            guarded=auth is not None)
@@ -81,7 +83,6 @@ class AxisServer:
         self.source = "scenario"
         self.torque_command = 0.0
         self.setpoint: float | None = None     # written by a client, else the scenario's
-        self.applied = 0.0                     # Nm, the torque of the last period (saturated)
         self.k = 0                             # control periods since the last reset
         self.epoch = 0                         # resets so far
         self.started = not self.realtime       # real time: the clock runs from Start/Reset
@@ -94,15 +95,18 @@ class AxisServer:
 
     # -- the twin ------------------------------------------------------------------------------
     def _reset(self) -> None:
-        self.obs = self.twin.reset()
-        self.ctrl.reset()
-        self.sig_rows: list = []
+        self.obs = self.loop.reset()
         self.setpoint = None
-        self.applied = 0.0
         self.k = 0
+        self._parts: list = []                 # full windows nobody took (no sink)
         self.epoch += 1
         self._wall = 0.0
         self.pacer = None
+
+    @property
+    def applied(self) -> float:
+        """Nm, the torque held over the last period (saturated)."""
+        return self.loop.applied_torque
 
     def _apply(self, name: str, value) -> None:
         """An accepted write of an input (from the write gate)."""
@@ -118,60 +122,51 @@ class AxisServer:
         return self.source, self.torque_command, self.setpoint
 
     def advance(self, n: int, inputs: tuple | None = None, budget_s: float = math.inf) -> int:
-        """Run up to ``n`` control periods with ``inputs`` (default: as they stand), fewer once
-        the run is done or ``budget_s`` of wall time is spent; the number run."""
-        twin, step = self.twin, self.twin.step
-        internals, rows = self._internals, self.sig_rows
+        """Run up to ``n`` control periods of the loop with ``inputs`` (default: as they
+        stand), fewer once the run is done or ``budget_s`` of wall time is spent; the number
+        run. A full window is handed to the sink (or kept) and dropped."""
+        loop, window = self.loop, self._window
         source, tau, sp = inputs or self.inputs()
-        obs = self.obs
+        command = tau if source == "external" else None
+        loop.setpoint = sp
         done = 0
-        t0 = time.perf_counter()
-        until = t0 + budget_s
         clock = time.perf_counter
-        if source == "external":
-            while done < n and not twin.done:
-                obs = step(tau)
-                done += 1
-                if clock() > until:
-                    break
-            if internals is not None:
-                rows.extend([self._nan_row] * done)
-        else:
-            ctrl = self.ctrl
-            M = type(obs.measurement)
-            tau = 0.0
-            while done < n and not twin.done:
-                m = obs.measurement
-                if sp is not None:
-                    m = M(m.theta, m.theta_dot, sp, 0.0, 0.0)
-                tau = float(ctrl(obs.t, m))
-                if internals is not None:
-                    rows.append(internals())
-                obs = step(tau)
-                done += 1
-                if clock() > until:
-                    break
-        if done:
-            lim = self.torque_limit
-            self.applied = lim if tau > lim else (-lim if tau < -lim else tau)
-        self.k += done
-        self.obs = obs
-        self._wall += time.perf_counter() - t0
+        t0 = clock()
+        until = t0 + budget_s
+        while done < n and not loop.done:
+            loop.step(command)
+            done += 1
+            self.k += 1
+            if window and self.k % window == 0 and not loop.done:
+                self._hand_on()
+            if clock() > until:
+                break
+        self.obs = loop.obs
+        self._wall += clock() - t0
         return done
 
+    def _hand_on(self) -> None:
+        part = self.loop.result(self._wall)
+        if self.sink is not None:
+            self.sink(part)
+        else:
+            self._parts.append(part)
+        self.loop.flush()
+
     def status_text(self) -> str:
-        tw = self.twin
-        if tw.status != "ok":
-            return f"{tw.status}: {tw.message}"
+        loop = self.loop
+        if loop.status != "ok":
+            return f"{loop.status}: {loop.message}"
         if not self.started:
             return "waiting"
-        return "done" if tw.done else "running"
+        return "done" if loop.done else "running"
 
     def result(self):
         """The Result of the run since the last Reset (up to where it stands). Its wall time
         is the twin's own computing time in lockstep, the paced time in real time."""
         wall = self.pacer.t_wall if self.pacer is not None else self._wall
-        return result_of(self.twin, self.prep, self.sig_rows, self.sig_names, wall)
+        last = self.loop.result(wall)
+        return joined(self._parts + [last]) if self._parts else last
 
     def timing(self) -> dict:
         """How the run was clocked, for metrics.json: in real time, the pacing figures of
@@ -227,6 +222,8 @@ class AxisServer:
         if args:
             return _bad(ua.StatusCodes.BadTooManyArguments)
         self._reset()
+        if self.on_reset is not None:
+            self.on_reset()
         self.started = True
         self._go.set()
         await self._publish()
@@ -257,7 +254,7 @@ class AxisServer:
         n = v.Value
         if not 1 <= n <= MAX_STEPS_PER_CALL:
             return _bad(ua.StatusCodes.BadInvalidArgument, ua.StatusCodes.BadOutOfRange)
-        if self.twin.done:
+        if self.loop.done:
             return ua.StatusCode(ua.StatusCodes.BadInvalidState)  # call Reset()
         k = await self._run_periods(n)
         return [ua.Variant(k, ua.VariantType.UInt32)]
@@ -267,7 +264,7 @@ class AxisServer:
         which the server answers (a Reset or a stop ends the call: the periods run so far)."""
         async with self._stepping:
             inputs, epoch, done = self.inputs(), self.epoch, 0
-            while done < n and not self.twin.done and not self._halt.is_set() \
+            while done < n and not self.loop.done and not self._halt.is_set() \
                     and self.epoch == epoch:
                 done += self.advance(n - done, inputs, SLICE_S)
                 await self._publish()
@@ -286,7 +283,7 @@ class AxisServer:
         dt = self.twin.dt_control
         epoch = None
         while not stop.is_set():
-            if not self.started or self.twin.done:
+            if not self.started or self.loop.done:
                 self._go.clear()
                 await _wait_any((stop, self._go), 0.5)
                 continue

@@ -1,50 +1,43 @@
 """``a-axis serve``: the command line checked, the OPC UA server (twin.faces.opcua) run until
-SIGINT/SIGTERM, and the run's outputs written as a run's."""
+SIGINT/SIGTERM, and the run's outputs written as a run's. A run longer than one window of
+the twin streams its rows into the output set's staging folder a window at a time
+(twin.outputs.files.RunWriter, as an unbounded ``a-axis run``): memory holds one window."""
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 from pathlib import Path
 
+from twin import checks
 from twin.errors import ScenarioError
-from twin.outputs.files import check_writable
-from twin.outputs.report import EXIT_BAD_INPUT, fail, one_line, write_outputs
+from twin.outputs.files import RUN_FILES
+from twin.outputs.report import EXIT_BAD_INPUT, cannot_write, fail, one_line, write_outputs
 
 PASSWORD_ENV = "A_AXIS_OPCUA_PASSWORD"
 
 
-def _endpoint(text: str, src: str):
-    """The parsed ``--endpoint`` (opc.tcp://HOST:PORT/PATH), else a ScenarioError."""
-    from urllib.parse import urlparse
-    try:
-        url = urlparse(text)
-        port = url.port
-    except ValueError:          # an unclosed [ of an IPv6 host, a port not a number
-        url, port = None, None
-    if url is None or url.scheme != "opc.tcp" or not url.hostname or port is None:
-        raise ScenarioError("--endpoint", f"expected opc.tcp://HOST:PORT/PATH, got "
-                            f"{text!r}", src)
-    return url
+def _path(value, flag: str, src) -> Path | None:
+    return Path(checks.input_file(value, flag, src)) if value is not None else None
 
 
-def _password(path: str, src: str) -> str:
-    """The password held in ``path`` (UTF-8 text, a trailing newline dropped)."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError as e:
-        raise ScenarioError("--password-file", f"cannot read {path} ({e.strerror})",
-                            src) from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ScenarioError("--password-file", f"{path} is not UTF-8 text", src) from None
-    text = text.rstrip("\r\n")
-    if any(ch in text for ch in "\0\r\n"):
-        raise ScenarioError("--password-file", f"{path} holds more than one line (or a NUL)",
-                            src)
-    return text
+class Windows:
+    """The full windows of a served run, streamed into ``out``'s staging folder (a RunWriter,
+    made at the first window); a Reset drops them (the run written is the one since)."""
+
+    def __init__(self, out: Path):
+        self.out, self.writer = out, None
+
+    def add(self, part) -> None:
+        from twin.outputs.files import RunWriter
+        if self.writer is None:
+            self.writer = RunWriter(self.out)
+        self.writer.add(part)
+
+    def reset(self) -> None:
+        if self.writer is not None:
+            self.writer.abort()
+            self.writer = None
 
 
 def check(args):
@@ -59,15 +52,12 @@ def check(args):
         except ImportError as e:
             raise ScenarioError("serve", f"the OPC UA server needs asyncua ({e}): "
                                 "pip install 'a-axis-twin[opcua]'", src) from None
-        url = _endpoint(args.endpoint, src)
-        rt = args.realtime
-        if rt is not None and not (math.isfinite(rt) and rt > 0):
-            raise ScenarioError("--realtime", f"must be a positive factor (simulated s per "
-                                f"wall s), got {rt:g}", src)
+        host, _ = checks.endpoint(args.endpoint, "--endpoint", src, random_port=True)
+        checks.factor(args.realtime, "--realtime", src)
         auth = None
         if args.user:
             if args.password_file:
-                password = _password(args.password_file, src)
+                password = checks.password_file(args.password_file, "--password-file", src)
             else:
                 password = os.environ.get(PASSWORD_ENV, "")
             if not password:
@@ -78,34 +68,33 @@ def check(args):
             raise ScenarioError("--password-file", "needs --user", src)
         if auth is None and (args.require_auth or not opcua.is_loopback(args.endpoint)):
             why = "--require-auth" if args.require_auth else \
-                f"{url.hostname} is not a loopback address"
+                f"{host} is not a loopback address"
             raise ScenarioError("--user", f"authentication is required ({why}): give --user "
                                 f"and --password-file (or {PASSWORD_ENV})", src)
-        if math.isinf(sc.sim.duration):
-            raise ScenarioError("sim.duration", "a-axis serve needs a finite duration (s), "
-                                "not inf", src)
-        if args.out is not None and not args.out.strip():
-            raise ScenarioError("--out", "must name a directory, got ''", src)
+        checks.duration(sc.sim.duration, "sim.duration", src)
         prep = prepare(sc)
-        out = Path(args.out) if args.out else Path("runs") / sc.name
-        for name in ("timeseries.csv", "metrics.json", "scenario.toml"):
-            check_writable(out / name, "--out", src)
-        rrd = Path(args.rrd) if args.rrd else None
+        out = checks.out_dir(args.out, Path("runs") / sc.name, RUN_FILES, "--out", src)
+        rrd = checks.out_file(args.rrd, "--rrd", src)
         writing_rrd = None
         if rrd is not None:
-            check_writable(rrd, "--rrd", src)
             try:
                 from twin.outputs.recording import writing_rrd
             except ImportError as e:
                 raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
                                     src) from None
-        security = opcua.Security(Path(args.cert_dir), Path(args.cert) if args.cert else None,
-                                  Path(args.key) if args.key else None, args.allow_none)
+        security = opcua.Security(Path(checks.nonempty(args.cert_dir, "--cert-dir", src)),
+                                  _path(args.cert, "--cert", src), _path(args.key, "--key", src),
+                                  args.allow_none)
         try:
             server = opcua.AxisServer(prep, args.endpoint, realtime=args.realtime, auth=auth,
                                       security=security)
         except opcua.SecurityError as e:
             raise ScenarioError(e.option, e.why, src) from None
+        if rrd is not None and server.twin.windowed:
+            raise ScenarioError("--rrd", "a served run longer than one window of the twin "
+                                f"({server.twin.window_periods} control periods) is written a "
+                                "window at a time: no recording of it (a shorter "
+                                "sim.duration, or a-axis run)", src)
     except ScenarioError as e:
         return e
     return sc, server, out, rrd, writing_rrd
@@ -119,6 +108,8 @@ def main(args) -> int:
     if isinstance(checked, ScenarioError):
         return fail(checked)
     sc, server, out, rrd, writing_rrd = checked
+    windows = Windows(out)
+    server.sink, server.on_reset = windows.add, windows.reset
     logging.getLogger("asyncua").setLevel(logging.CRITICAL)   # refusals are reported below
     clock = (f"real time x{args.realtime:g}" if args.realtime is not None
              else "lockstep: call Step(n)")
@@ -135,9 +126,15 @@ def main(args) -> int:
     try:
         opcua.run_server(server, ready)
     except OSError as e:
+        windows.reset()
+        if e.filename is not None:        # a window of rows could not be written
+            return cannot_write(e, out)
         print(f"error: --endpoint: cannot serve {args.endpoint} ({one_line(e.strerror or e)})",
               file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BaseException:
+        windows.reset()
+        raise
     for why in server.refused[-5:]:
         print(f"refused write: {why}", file=sys.stderr)
     if len(server.refused) > 5:
@@ -145,4 +142,4 @@ def main(args) -> int:
     # [expect] bounds describe the scenario's own run: a served run is the client's
     from dataclasses import replace
     return write_outputs(replace(sc, expect={}), server.result(), out, rrd, writing_rrd,
-                          server.timing())
+                         server.timing(), writer=windows.writer)
