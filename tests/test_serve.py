@@ -186,3 +186,30 @@ def test_serve_on_a_port_in_use_is_one_error_line(tmp_path):
     assert rc == 2, lines
     assert len(lines) == 1 and lines[0].startswith("error: --endpoint: cannot serve"), lines
     assert not (tmp_path / "out").exists()
+
+
+def test_a_run_longer_than_a_window_is_written_whole_and_a_reset_drops_the_run_before(tmp_path):
+    """Twin windows hold 2000 periods: 2100 periods, Reset, 2500 periods (two windows handed
+    on and streamed to disk, one dropped by the Reset): the outputs are simulate()'s 25 s."""
+    proc = serve(str(SINE_PID), "--endpoint", "opc.tcp://127.0.0.1:0/a-axis/", "--out",
+                 str(tmp_path), "--set", "sim.duration=25", "--set", "metrics.settle_time=0")
+    try:
+        url = url_of(wait_ready(proc))
+
+        async def drive():
+            async with Client(url, timeout=TIMEOUT) as c:
+                ax = await Axis.of(c)
+                first = await ax.step(2100)
+                await ax.call("Reset")
+                return first, await ax.step(2500), await ax.n["Status"].read_value()
+        assert run(drive()) == (2100, 2500, "done")
+    finally:
+        rc, out, err, _ = stop(proc, signal.SIGTERM)
+    assert rc == 0, err
+    ts = np.genfromtxt(tmp_path / "timeseries.csv", delimiter=",", names=True,
+                       dtype=None, encoding="utf-8")
+    from twin.core.scenario import load_scenario
+    ref = simulate(load_scenario(SINE_PID, ["sim.duration=25", "metrics.settle_time=0"]))
+    assert len(ts["t"]) == len(ref.t) == 5001
+    assert np.array_equal(ts["theta"], ref.theta) and np.array_equal(ts["t"], ref.t)
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]   # no staging

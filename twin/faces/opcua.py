@@ -54,7 +54,7 @@ class AxisServer:
     ``await start()`` binds the endpoint (``url`` is then the endpoint with its real port);
     ``await run_realtime(stop)`` paces the twin (else the client clocks it with ``Step(n)``);
     ``await stop()`` closes the endpoint; ``result()`` is the Result of the run since the last
-    reset. ``security``: where the certificate is (:class:`Security`); a SecurityError if it
+    reset. A sink that cannot take a window (an OSError) ends the serving: ``write_error``. ``security``: where the certificate is (:class:`Security`); a SecurityError if it
     cannot be made or read. ``sink(partial Result)`` takes each full window of a long run
     (else the windows are kept and joined by ``result()``); ``on_reset()`` is told when a
     Reset() drops the run so far.
@@ -75,6 +75,8 @@ class AxisServer:
         self.twin = self.loop.twin
         self.torque_limit = self.loop.torque_limit     # Nm (inf: unlimited)
         self.sink, self.on_reset = sink, on_reset
+        self.write_error: OSError | None = None    # the sink could not take a window
+        self._stop: asyncio.Event | None = None    # serve_until's stop
         self._window = self.twin.window_periods if self.twin.windowed else 0
         self.setpoint_range = tuple(self.twin.plant.joint_range)
         self.space = Space(Limits(self.setpoint_range, self.torque_limit), self._apply,
@@ -147,10 +149,15 @@ class AxisServer:
 
     def _hand_on(self) -> None:
         part = self.loop.result(self._wall)
-        if self.sink is not None:
-            self.sink(part)
-        else:
+        if self.sink is None:
             self._parts.append(part)
+        elif self.write_error is None:
+            try:
+                self.sink(part)
+            except OSError as e:      # a full disk, say: the run cannot be kept, so it ends
+                self.write_error = e
+                if self._stop is not None:
+                    self._stop.set()
         self.loop.flush()
 
     def status_text(self) -> str:
@@ -326,6 +333,7 @@ async def _wait_any(events, seconds: float) -> None:
 async def serve_until(server: AxisServer, stop: asyncio.Event, on_ready=None) -> None:
     """Start the server, run it (paced, in real time) until ``stop`` is set, then close it.
     A Step(n) running when ``stop`` is set ends within one slice (SLICE_S)."""
+    server._stop = stop
     await server.start()
     try:
         if on_ready is not None:

@@ -127,14 +127,15 @@ def main(args) -> int:
         opcua.run_server(server, ready)
     except OSError as e:
         windows.reset()
-        if e.filename is not None:        # a window of rows could not be written
-            return cannot_write(e, out)
         print(f"error: --endpoint: cannot serve {args.endpoint} ({one_line(e.strerror or e)})",
               file=sys.stderr)
         return EXIT_BAD_INPUT
     except BaseException:
         windows.reset()
         raise
+    if server.write_error is not None:
+        windows.reset()
+        return cannot_write(server.write_error, out)
     for why in server.refused[-5:]:
         print(f"refused write: {why}", file=sys.stderr)
     if len(server.refused) > 5:
