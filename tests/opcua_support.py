@@ -25,6 +25,8 @@ from twin.faces.opcua import AxisServer, Security, serve_until
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 20.0      # s, for any one wait on the server
+START_TIMEOUT = 120.0   # s, for a server to listen: asyncua builds its standard address space
+                        # on each start (~1 s of CPU; tens of s on this machine under load)
 LIMIT = 50.0        # Nm, the default plant's torque limit
 SINE = {"name": "opcua-check", "sim": {"duration": 2.0, "x0": [0.5, 0.0]},
         "reference": {"kind": "sine", "amplitude": 0.5, "omega": 3.141592653589793},
@@ -53,7 +55,8 @@ async def running(scenario, auth=None, url=None, security=None, realtime=None):
     ready = asyncio.Event()
     task = asyncio.create_task(serve_until(server, stop, ready.set))
     waiter = asyncio.create_task(ready.wait())
-    await asyncio.wait({task, waiter}, timeout=TIMEOUT, return_when=asyncio.FIRST_COMPLETED)
+    await asyncio.wait({task, waiter}, timeout=START_TIMEOUT,
+                       return_when=asyncio.FIRST_COMPLETED)
     if task.done():
         task.result()                 # raises what went wrong
     assert ready.is_set(), "server did not start"
@@ -88,7 +91,7 @@ class Axis:
 
 
 def run(coro):
-    return asyncio.run(asyncio.wait_for(coro, 120.0))
+    return asyncio.run(asyncio.wait_for(coro, START_TIMEOUT + 120.0))
 
 
 # -- the command line (a subprocess) -----------------------------------------------------------
@@ -109,7 +112,7 @@ def serve(*args, cwd=None):
                             stderr=subprocess.PIPE, text=True)
 
 
-def serve_refused(*args, timeout=60):
+def serve_refused(*args, timeout=START_TIMEOUT):
     """``a-axis serve ARGS`` run to its end (a refusal): (exit status, stderr lines)."""
     r = subprocess.run(serve_args(*args), capture_output=True, text=True, env=cli_env(),
                        timeout=timeout)
@@ -121,7 +124,7 @@ def wait_ready(proc) -> str:
     line = ""
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
-    if sel.select(timeout=TIMEOUT):
+    if sel.select(timeout=START_TIMEOUT):
         line = proc.stdout.readline()
     if "serving" not in line:
         proc.kill()

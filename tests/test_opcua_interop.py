@@ -15,7 +15,7 @@ import subprocess
 import pytest
 
 pytest.importorskip("asyncua")
-from opcua_support import ROOT, TIMEOUT, serve, stop, url_of, wait_ready   # noqa: E402
+from opcua_support import ROOT, START_TIMEOUT, serve, stop, url_of, wait_ready   # noqa: E402
 from twin.core.loop import ClosedLoop                            # noqa: E402
 from twin.core.twin import Twin                                  # noqa: E402
 
@@ -37,7 +37,7 @@ def test_node_opcua_browses_reads_writes_and_steps_the_twin(tmp_path):
         url = url_of(wait_ready(proc))
         r = subprocess.run([NODE, "client.js", url, str(tmp_path / "pki" / "server-cert.der"),
                             str(tmp_path / "node-pki"), "op", "s3cret-ä"], cwd=INTEROP,
-                           capture_output=True, text=True, timeout=3 * TIMEOUT)
+                           capture_output=True, text=True, timeout=START_TIMEOUT)
     finally:
         rc, _, err, _ = stop(proc, signal.SIGTERM)
     assert r.returncode == 0, r.stderr

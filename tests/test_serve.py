@@ -19,7 +19,7 @@ import pytest
 asyncua = pytest.importorskip("asyncua")
 from asyncua import Client, ua                          # noqa: E402
 
-from opcua_support import (ROOT, TIMEOUT, Axis, cli_env, endpoint, run, serve,  # noqa: E402
+from opcua_support import (ROOT, START_TIMEOUT, TIMEOUT, Axis, cli_env, endpoint, run, serve,  # noqa: E402
                            serve_refused, stop, url_of, wait_ready)
 from twin.core.runner import simulate                    # noqa: E402
 
@@ -196,8 +196,8 @@ def test_a_run_longer_than_a_window_is_written_whole_and_a_reset_drops_the_run_b
     try:
         url = url_of(wait_ready(proc))
 
-        async def drive():
-            async with Client(url, timeout=TIMEOUT) as c:
+        async def drive():     # a Step of 2000 periods may take long on a loaded machine
+            async with Client(url, timeout=START_TIMEOUT) as c:
                 ax = await Axis.of(c)
                 first = await ax.step(2100)
                 await ax.call("Reset")
