@@ -19,8 +19,8 @@ import pytest
 asyncua = pytest.importorskip("asyncua")
 from asyncua import Client, ua                          # noqa: E402
 
-from opcua_support import (ROOT, START_TIMEOUT, TIMEOUT, Axis, cli_env, endpoint, run, serve,  # noqa: E402
-                           serve_refused, stop, url_of, wait_ready)
+from opcua_support import (ROOT, START_TIMEOUT, TIMEOUT, Axis, cli_env,  # noqa: E402
+                           endpoint, run, serve, serve_refused, stop, url_of, wait_ready)
 from twin.core.runner import simulate                    # noqa: E402
 
 SINE_PID = ROOT / "scenarios" / "paper" / "sine_pid.toml"

@@ -54,10 +54,11 @@ class AxisServer:
     ``await start()`` binds the endpoint (``url`` is then the endpoint with its real port);
     ``await run_realtime(stop)`` paces the twin (else the client clocks it with ``Step(n)``);
     ``await stop()`` closes the endpoint; ``result()`` is the Result of the run since the last
-    reset. A sink that cannot take a window (an OSError) ends the serving: ``write_error``. ``security``: where the certificate is (:class:`Security`); a SecurityError if it
+    reset. ``security``: where the certificate is (:class:`Security`); a SecurityError if it
     cannot be made or read. ``sink(partial Result)`` takes each full window of a long run
     (else the windows are kept and joined by ``result()``); ``on_reset()`` is told when a
-    Reset() drops the run so far.
+    Reset() drops the run so far. A sink that cannot take a window (an OSError) ends the
+    serving (``write_error``).
     """
 
     def __init__(self, prep: Prepared, endpoint: str = DEFAULT_ENDPOINT,
