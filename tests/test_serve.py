@@ -24,7 +24,8 @@ from opcua_support import (ROOT, START_TIMEOUT, TIMEOUT, Axis, cli_env,  # noqa:
 from twin.core.runner import simulate                    # noqa: E402
 
 SINE_PID = ROOT / "scenarios" / "paper" / "sine_pid.toml"
-STOP_BOUND_S = 5.0   # s from the signal to the exit, outputs written (a slice is 0.02 s)
+STOP_BOUND_S = 15.0  # s from the signal to the exit, outputs written (a slice is 0.02 s;
+                     # closing asyncua and writing take ~1 s, several under a load of 30)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
@@ -57,11 +58,11 @@ def test_serve_writes_the_run_when_stopped_by_a_signal(tmp_path, sig):
 
 
 def test_sigterm_stops_the_server_promptly_in_the_middle_of_a_long_step(tmp_path):
-    """Step(200 000) (some 5 s of computing) from one client; once another client sees the
+    """Step(10⁶) (27 s of computing at least) from one client; once another client sees the
     twin moving (the server answers between slices), SIGTERM: the server exits within a
-    bound, with the periods run so far written."""
+    bound shorter than the Step, with the periods run so far written."""
     proc = serve(str(SINE_PID), "--endpoint", "opc.tcp://127.0.0.1:0/a-axis/", "--out",
-                 str(tmp_path), "--set", "sim.duration=2000", "--set", "metrics.settle_time=0")
+                 str(tmp_path), "--set", "sim.duration=20000", "--set", "metrics.settle_time=0")
     took = None
     try:
         url = url_of(wait_ready(proc))
@@ -73,7 +74,7 @@ def test_sigterm_stops_the_server_promptly_in_the_middle_of_a_long_step(tmp_path
             await a.connect()
             await b.connect()
             ax, bx = await Axis.of(a), await Axis.of(b)
-            long_step = asyncio.ensure_future(ax.step(200_000))
+            long_step = asyncio.ensure_future(ax.step(1_000_000))
             t = 0.0
             for _ in range(400):               # until the twin is seen moving (bounded)
                 t = await bx.n["SimTime"].read_value()
@@ -90,14 +91,14 @@ def test_sigterm_stops_the_server_promptly_in_the_middle_of_a_long_step(tmp_path
                     await asyncio.wait_for(c.disconnect(), 1.0)
             return t, took
         seen, took = run(drive())
-        assert 0.0 < seen < 2000.0
+        assert 0.0 < seen < 10_000.0
     finally:
         rc, out, err, _ = stop(proc, signal.SIGTERM)
     assert rc == 0, err
     assert took < STOP_BOUND_S, f"{took:.2f} s to stop"
     ts = np.genfromtxt(tmp_path / "timeseries.csv", delimiter=",", names=True,
                        dtype=None, encoding="utf-8")
-    assert seen <= ts["t"][-1] < 1000.0        # up to where it stood, not the whole duration
+    assert seen <= ts["t"][-1] < 10_000.0      # up to where it stood: the Step was cut
     assert json.loads((tmp_path / "metrics.json").read_text())["status"] == "ok"
 
 
