@@ -286,9 +286,9 @@ def _add_serve(sub) -> None:
     sv.add_argument("--require-auth", action="store_true",
                     help="require a login even on a loopback address (always required on "
                          "any other)")
-    sv.add_argument("--cert-dir", default="runs/opcua-pki",
+    sv.add_argument("--cert-dir",
                     help="where the server's certificate and key are kept (made there on the "
-                         "first start; default %(default)s)")
+                         "first start; default runs/opcua-pki)")
     sv.add_argument("--cert", help="the server's certificate (DER or PEM) instead, with --key")
     sv.add_argument("--key", help="the private key (PEM or DER) of --cert")
     sv.add_argument("--allow-none", action="store_true",

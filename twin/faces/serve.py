@@ -82,9 +82,11 @@ def check(args):
             except ImportError as e:
                 raise ScenarioError("--rrd", f"Rerun recording is not available ({e})",
                                     src) from None
-        security = opcua.Security(Path(checks.nonempty(args.cert_dir, "--cert-dir", src)),
-                                  _path(args.cert, "--cert", src), _path(args.key, "--key", src),
-                                  args.allow_none)
+        checks.nonempty(args.cert_dir, "--cert-dir", src)
+        security = opcua.Security(cert=_path(args.cert, "--cert", src),
+                                  key=_path(args.key, "--key", src), allow_none=args.allow_none)
+        if args.cert_dir is not None:
+            security.cert_dir = Path(args.cert_dir)
         try:
             server = opcua.AxisServer(prep, args.endpoint, realtime=args.realtime, auth=auth,
                                       security=security)
