@@ -153,6 +153,7 @@ def test_serve_realtime_starts_the_clock_on_start_and_reports_lateness(tmp_path)
     (["--realtime", "0"], "--realtime"),
     (["--set", "sim.duration=inf", "--realtime"], "finite duration"),
     (["--out", ""], "--out"),
+    (["--cert-dir", ""], "--cert-dir"),
     (["--cert", str(SINE_PID)], "--cert and --key go together"),
     (["--cert", str(SINE_PID), "--key", str(SINE_PID)], "not a DER or PEM"),
 ])
