@@ -70,7 +70,8 @@ def test_sigterm_stops_the_server_promptly_in_the_middle_of_a_long_step(tmp_path
 
         async def drive():
             import asyncio
-            a, b = Client(url, timeout=TIMEOUT), Client(url, timeout=TIMEOUT)
+            a = Client(url, timeout=TIMEOUT, watchdog_intervall=START_TIMEOUT)   # Step's caller
+            b = Client(url, timeout=TIMEOUT)
             await a.connect()
             await b.connect()
             ax, bx = await Axis.of(a), await Axis.of(b)
@@ -198,8 +199,9 @@ def test_a_run_longer_than_a_window_is_written_whole_and_a_reset_drops_the_run_b
     try:
         url = url_of(wait_ready(proc))
 
-        async def drive():     # a Step of 2000 periods may take long on a loaded machine
-            async with Client(url, timeout=START_TIMEOUT) as c:
+        async def drive():     # a Step of 2000 periods may take long on a loaded machine: the
+            # client's watchdog (a read every second, answered only after the Step) waits too
+            async with Client(url, timeout=START_TIMEOUT, watchdog_intervall=START_TIMEOUT) as c:
                 ax = await Axis.of(c)
                 first = await ax.step(2100)
                 await ax.call("Reset")
