@@ -217,3 +217,9 @@ def test_a_run_longer_than_a_window_is_written_whole_and_a_reset_drops_the_run_b
     assert len(ts["t"]) == len(ref.t) == 5001
     assert np.array_equal(ts["theta"], ref.theta) and np.array_equal(ts["t"], ref.t)
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]   # no staging
+    # the metrics are the whole run's (taken window by window), not the last window's
+    from twin.core.metrics import compute
+    met, want = json.loads((tmp_path / "metrics.json").read_text()), compute(ref)
+    assert met["max_abs_error"] == want["max_abs_error"]
+    assert met["rms_error"] == pytest.approx(want["rms_error"], rel=1e-12)
+    assert "metrics_window_s" not in met

@@ -23,21 +23,29 @@ def _path(value, flag: str, src) -> Path | None:
 
 class Windows:
     """The full windows of a served run, streamed into ``out``'s staging folder (a RunWriter,
-    made at the first window); a Reset drops them (the run written is the one since)."""
+    made at the first window) and into the run's metrics (twin.core.metrics.Stream); a Reset
+    drops them (the run written is the one since)."""
 
-    def __init__(self, out: Path):
-        self.out, self.writer = out, None
+    def __init__(self, out: Path, scenario):
+        self.out, self.scenario = out, scenario
+        self.writer = self.stream = None
 
     def add(self, part) -> None:
+        from twin.core.metrics import Stream
         from twin.outputs.files import RunWriter
         if self.writer is None:
-            self.writer = RunWriter(self.out)
+            self.writer, self.stream = RunWriter(self.out), Stream(self.scenario)
+        self.stream.add(part)
         self.writer.add(part)
+
+    def metrics(self, last) -> dict | None:
+        """The whole run's metrics (``last`` its last window), None if it fit one window."""
+        return self.stream.finish(last) if self.stream is not None else None
 
     def reset(self) -> None:
         if self.writer is not None:
             self.writer.abort()
-            self.writer = None
+        self.writer = self.stream = None
 
 
 def check(args):
@@ -110,7 +118,9 @@ def main(args) -> int:
     if isinstance(checked, ScenarioError):
         return fail(checked)
     sc, server, out, rrd, writing_rrd = checked
-    windows = Windows(out)
+    from dataclasses import replace
+    sc = replace(sc, expect={})   # [expect] bounds describe the scenario's own run, not a client's
+    windows = Windows(out, sc)
     server.sink, server.on_reset = windows.add, windows.reset
     logging.getLogger("asyncua").setLevel(logging.CRITICAL)   # refusals are reported below
     clock = (f"real time x{args.realtime:g}" if args.realtime is not None
@@ -142,7 +152,6 @@ def main(args) -> int:
         print(f"refused write: {why}", file=sys.stderr)
     if len(server.refused) > 5:
         print(f"({len(server.refused)} writes refused in all)", file=sys.stderr)
-    # [expect] bounds describe the scenario's own run: a served run is the client's
-    from dataclasses import replace
-    return write_outputs(replace(sc, expect={}), server.result(), out, rrd, writing_rrd,
-                         server.timing(), writer=windows.writer)
+    result = server.result()
+    return write_outputs(sc, result, out, rrd, writing_rrd, server.timing(),
+                         writer=windows.writer, metrics=windows.metrics(result))
