@@ -132,8 +132,10 @@ def port(value, flag: str, src) -> int:
     return value
 
 
-def endpoint(url: str, flag: str, src, scheme: str = "opc.tcp") -> tuple[str, int]:
-    """``scheme://HOST:PORT/PATH`` → (host, port)."""
+def endpoint(url: str, flag: str, src, scheme: str = "opc.tcp",
+             random_port: bool = False) -> tuple[str, int]:
+    """``scheme://HOST:PORT/PATH`` → (host, port); ``random_port``: port 0 (the system's
+    choice) allowed."""
     from urllib.parse import urlsplit
     expected = f"expected {scheme}://HOST:PORT/PATH, got {url!r}"
     try:
@@ -143,7 +145,7 @@ def endpoint(url: str, flag: str, src, scheme: str = "opc.tcp") -> tuple[str, in
         raise ScenarioError(flag, expected, src) from None
     if parts.scheme != scheme or not host or p is None:
         raise ScenarioError(flag, expected, src)
-    return host, port(p, flag, src)
+    return host, (p if random_port and p == 0 else port(p, flag, src))
 
 
 def rerun_url(url: str | None, flag: str, src, reachable: bool = True) -> str | None:
