@@ -158,6 +158,8 @@ class ClosedLoop:
         while left > 0 and not self.done:
             into = tw.steps_done % nsub
             if into == 0:
+                if self._k >= self._window and tw.windowed:
+                    self.flush()      # a full window nobody took: drop it
                 if not self._decide(command):
                     break
             elif command is not None:
