@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import io
 import math
 import os
 import sys
@@ -384,13 +385,45 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _stdout_failed(e: OSError) -> int:
-    """stdout could not be written (``> /dev/full``): one line on stderr; what is still
-    buffered goes nowhere (else the interpreter would report it again at exit)."""
+class StdoutFailed(Exception):
+    """stdout could not be written (``> /dev/full``, a closed pipe); not an OSError, so that
+    no command takes it for one of its outputs."""
+
+    def __init__(self, errno_: int | None, strerror: str | None):
+        super().__init__(strerror)
+        self.errno, self.strerror = errno_, strerror
+
+
+class _GuardedStdout:
+    """sys.stdout while a command runs: a failing write or flush is a StdoutFailed (told
+    apart from the command's own outputs)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except OSError as e:
+            raise StdoutFailed(e.errno, e.strerror) from None
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except OSError as e:
+            raise StdoutFailed(e.errno, e.strerror) from None
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _stdout_failed(e: StdoutFailed, stream) -> int:
+    """One line on stderr; what is still buffered goes nowhere (else the interpreter would
+    report it again, with a traceback, at exit)."""
     print(f"error: <stdout>: cannot write ({one_line(e.strerror or e)})", file=sys.stderr)
-    with contextlib.suppress(OSError, ValueError, AttributeError):
+    with contextlib.suppress(OSError, ValueError, AttributeError, io.UnsupportedOperation):
         devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
+        os.dup2(devnull, stream.fileno())
         os.close(devnull)
     return EXIT_WRITE
 
@@ -398,39 +431,38 @@ def _stdout_failed(e: OSError) -> int:
 def main(argv=None) -> int:
     """``a-axis``: every command under the one stop policy (twin.stop): SIGINT and SIGTERM
     alike; numpy's overflow warnings silenced (a run that overflows says so in one line,
-    ``diverged: ...``)."""
+    ``diverged: ...``); stdout that cannot be written is one line, exit 1."""
     import numpy as np
 
     from twin.stop import interrupting
     warnings.formatwarning = _warning_line
     args = build_parser().parse_args(argv)
-    with interrupting(), np.errstate(over="ignore", invalid="ignore"):
-        try:
-            code = args.func(args)
-        except ScenarioError as e:
-            code = fail(e)
-        except KeyboardInterrupt:
-            print("interrupted: stopped by SIGINT/SIGTERM before anything was written",
-                  file=sys.stderr)
-            code = EXIT_INTERRUPTED
-        except OSError as e:      # one a command did not expect: still one line
-            if _stdout_broken():
-                return _stdout_failed(e)
-            code = cannot_write(e, args.command)
-        try:
+    stream = sys.stdout
+    sys.stdout = _GuardedStdout(stream)
+    code = None
+    try:
+        with interrupting(), np.errstate(over="ignore", invalid="ignore"):
+            code = _dispatch(args)
             sys.stdout.flush()
-        except OSError as e:
-            failed = _stdout_failed(e)
-            return failed if code == EXIT_OK else code
+    except StdoutFailed as e:
+        failed = _stdout_failed(e, stream)
+        code = failed if code in (None, EXIT_OK) else code
+    finally:
+        sys.stdout = stream
     return code
 
 
-def _stdout_broken() -> bool:
+def _dispatch(args) -> int:
     try:
-        sys.stdout.flush()
-    except OSError:
-        return True
-    return False
+        return args.func(args)
+    except ScenarioError as e:
+        return fail(e)
+    except KeyboardInterrupt:
+        print("interrupted: stopped by SIGINT/SIGTERM before anything was written",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except OSError as e:      # one a command did not expect: still one line
+        return cannot_write(e, args.command)
 
 
 if __name__ == "__main__":
