@@ -117,6 +117,11 @@ class _Designer:
         """The phases [(torque Nm, periods), ...] of a move from rest at th0 to rest near
         target, and the θ (rad) reached."""
         d = 1.0 if target > th0 else -1.0
+        lo, hi = _band(self.plant, th0)
+        if not -FAST_NM < lo <= hi < FAST_NM:      # found at once, not after the search
+            raise CannotMove(f"at {math.degrees(th0):.1f} deg the axis moves only beyond "
+                             f"[{lo:.3g}, {hi:.3g}] Nm of motor torque, more than the "
+                             f"{FAST_NM:g} Nm of a move")
         if speed == "bounce":   # away past the turning point and back, without a stop there
             e = 1.0 if turn > th0 else -1.0
             ta, tr = e * FAST_NM, -e * FAST_NM
