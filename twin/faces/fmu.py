@@ -150,8 +150,8 @@ def complete(xml: bytes, values: dict, units: dict) -> bytes:
 
 def main(args) -> int:
     """The ``a-axis fmu`` command (twin/cli.py parses the arguments)."""
+    from twin import checks
     from twin.errors import ScenarioError
-    from twin.outputs.files import check_writable
     from twin.outputs.report import EXIT_OK, cannot_write, fail
     from twin.core.runner import prepare
     from twin.core.scenario import load_scenario
@@ -163,13 +163,10 @@ def main(args) -> int:
         except ImportError as e:
             raise ScenarioError("fmu", f"building an FMU needs pythonfmu ({e}): "
                                 "pip install 'a-axis-twin[fmi]'", src) from None
-        out = Path(args.output)
+        out = checks.out_file(args.output, "-o", src)
         if out.suffix != ".fmu":
             raise ScenarioError("-o", f"the FMU file must end in .fmu, got {out}", src)
-        check_writable(out, "-o", src)
-        if math.isinf(sc.sim.duration):
-            raise ScenarioError("sim.duration", "a-axis fmu needs a finite duration (s), "
-                                "not inf", src)
+        checks.duration(sc.sim.duration, "sim.duration", src)
         prep = prepare(sc)
     except ScenarioError as e:
         return fail(e)
