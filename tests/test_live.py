@@ -286,7 +286,8 @@ def test_a_plain_run_has_no_logging_observer(monkeypatch, tmp_path):
 def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
     """--serve: the run hosts its own server; once the run is over it keeps serving until
     SIGINT, so a viewer connecting late (rerun's client, saving what it gets) receives the
-    whole run; the .rrd given too holds the same numbers; exit 0."""
+    whole run; the .rrd given too holds the same numbers, written with the other outputs as
+    one set when the serving ends; exit 0."""
     port, client_port = _free_port(), _free_port()
     out, rrd = tmp_path / "out", tmp_path / "run.rrd"
     run = subprocess.Popen(_cli("run", SINE_FSMC, "--set", "sim.duration=2", *SETTLE,
@@ -300,7 +301,8 @@ def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
             if "still serving" in line:
                 break
         assert any(f"rerun+http://127.0.0.1:{port}/proxy" in ln for ln in lines), lines
-        assert (out / "timeseries.csv").exists() and not rrd.exists()   # served, unfinished
+        # the outputs and the recording are one set: written once the serving ends
+        assert not (out / "timeseries.csv").exists() and not rrd.exists()
         client = subprocess.Popen([RERUN, "--bind", "127.0.0.1", "--port", str(client_port),
                                    f"rerun+http://127.0.0.1:{port}/proxy", "--save",
                                    str(tmp_path / "late.rrd")], stdout=subprocess.DEVNULL,
