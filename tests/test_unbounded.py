@@ -16,6 +16,7 @@ import pytest
 
 import twin.core.twin
 from twin.outputs.files import RunWriter, timeseries_csv
+from twin.core.loop import ClosedLoop
 from twin.core.runner import prepare, run
 from twin.core.scenario import to_toml
 from twin.core.twin import Twin
@@ -38,17 +39,19 @@ def small_window(monkeypatch):
 
 def test_an_unbounded_twin_follows_the_bounded_trajectory_across_its_windows(small_window):
     periods = 4 * WINDOW + 11
-    bounded = Twin({**BASE, "sim": {**BASE["sim"], "duration": periods * 0.01}})
-    live = Twin(unbounded())
-    assert live.unbounded and live.window_periods == WINDOW and live.n_steps is None
+    bounded = ClosedLoop(Twin({**BASE, "sim": {**BASE["sim"], "duration": periods * 0.01}}))
+    live = ClosedLoop(Twin(unbounded()))
+    tw = live.twin
+    assert tw.unbounded and tw.window_periods == WINDOW and tw.n_steps is None
     a, b = bounded.reset(), live.reset()
     for k in range(periods):
         tau = 30.0 * math.sin(0.05 * k) - 40.0 * (a.theta - a.measurement.x_d)
         a, b = bounded.step(tau), live.step(tau)
         assert (b.t, b.theta, b.theta_dot, b.measurement) == (a.t, a.theta, a.theta_dot,
                                                               a.measurement), k
-        assert len(live._TAU) <= WINDOW and len(live._TH) == WINDOW * live.n_sub + 1
-    assert bounded.done and not live.done and live.time == pytest.approx(periods * 0.01)
+        # the twin holds no more than one window of rows (the plant drops a full one)
+        assert len(tw.history()["t"]) <= WINDOW * tw.n_sub + 1
+    assert bounded.done and not live.done and tw.time == pytest.approx(periods * 0.01)
 
 
 def test_the_windows_handed_on_make_up_the_bounded_run_row_for_row(small_window, tmp_path):
@@ -142,3 +145,63 @@ def test_a_run_that_nothing_can_stop_is_refused():
     from twin.core.runner import simulate
     with pytest.raises(ScenarioError, match="inf runs until stopped"):
         simulate(unbounded())
+
+
+@pytest.mark.parametrize("name", ["sine_tsmc_sat", "step_pid", "sine_fsmc", "cut_partial"])
+def test_a_long_bounded_run_held_window_by_window_is_the_run_held_whole(monkeypatch, name):
+    # the twin holds at most WINDOW_PERIODS periods of rows; a Result without a sink joins
+    # the windows: the same arrays as one window holding the whole run
+    from twin.core.scenario import load_scenario
+    from twin.resources import scenario_dir
+    if name == "cut_partial":    # a cutting torque, and a last period cut short
+        sc = {**BASE, "sim": {**BASE["sim"], "duration": 4.005, "dt_physics": 0.001}}
+    else:
+        sc = load_scenario(scenario_dir("paper") / f"{name}.toml")
+    whole = run(prepare(sc))
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    prep = prepare(sc)
+    windowed = Twin(prep.scenario, prep.plant)
+    assert windowed.windowed and windowed.window_periods == WINDOW
+    got = run(prep)
+    for f in ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas", "tau_m",
+              "mode", "tau_load", "p_loss", "t_control", "tau_cmd"):
+        assert np.array_equal(getattr(got, f), getattr(whole, f)), f
+    assert got.signals.keys() == whole.signals.keys()
+    for k in whole.signals:
+        assert np.array_equal(got.signals[k], whole.signals[k]), k
+    assert (got.status, got.message) == (whole.status, whole.message)
+
+
+def test_a_twin_driven_by_hand_holds_one_window_of_a_long_run(monkeypatch):
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    loop = ClosedLoop(Twin({**BASE, "sim": {**BASE["sim"], "duration": 5 * WINDOW * 0.01}}))
+    loop.reset()
+    k = 0
+    while not loop.done:
+        loop.step(1.0)
+        k += 1
+        assert len(loop.twin.history()["t"]) <= WINDOW * loop.twin.n_sub + 1
+        assert len(loop.result().tau_cmd) <= WINDOW
+    assert k == 5 * WINDOW and loop.twin.time == pytest.approx(5 * WINDOW * 0.01)
+
+
+def test_a_long_run_from_the_command_line_streams_its_windows_to_the_same_files(monkeypatch,
+                                                                              tmp_path):
+    # a-axis run of a run longer than a window: timeseries.csv written a window at a time,
+    # the metrics taken window by window: the files of the run held whole
+    from twin.cli import main
+    sc = {**BASE, "sim": {**BASE["sim"], "duration": 3.005}}
+    path = tmp_path / "long.toml"
+    path.write_text(to_toml(sc))
+    assert main(["run", str(path), "--out", str(tmp_path / "whole")]) == 0
+    monkeypatch.setattr(twin.core.twin, "WINDOW_PERIODS", WINDOW)
+    assert main(["run", str(path), "--out", str(tmp_path / "streamed")]) == 0
+    whole, streamed = tmp_path / "whole", tmp_path / "streamed"
+    assert sorted(p.name for p in streamed.iterdir()) == sorted(p.name for p in whole.iterdir())
+    assert (streamed / "timeseries.csv").read_text() == (whole / "timeseries.csv").read_text()
+    a = json.loads((whole / "metrics.json").read_text())
+    b = json.loads((streamed / "metrics.json").read_text())
+    assert a.keys() == b.keys()
+    for k in a:
+        if k not in ("wall_time_s", "real_time_factor") and isinstance(a[k], float):
+            assert b[k] == pytest.approx(a[k], rel=1e-12, abs=1e-15), k
