@@ -331,12 +331,19 @@ def test_a_password_file_of_one_line_is_read_without_its_line_end(tmp_path):
 
 
 def test_identify_on_a_fifo_with_no_writer_is_refused_at_once(tmp_path, capsys):
+    import twin.studies.identify  # noqa: F401  (its imports are not what is timed)
     fifo = tmp_path / "log.csv"
     os.mkfifo(fifo)
+    got = []
+    th = threading.Thread(target=lambda: got.append(
+        main(["identify", str(fifo), "--out", str(tmp_path / "o")])), daemon=True)
     t0 = time.monotonic()
-    rc, _, err = cli(capsys, "identify", fifo, "--out", tmp_path / "o")
-    assert rc == EXIT_BAD_INPUT and "is not a regular file" in one_line(err)
-    assert time.monotonic() - t0 < 5.0 and not (tmp_path / "o").exists()
+    th.start()
+    th.join(30.0)                                 # a read of the FIFO would block forever
+    assert not th.is_alive() and time.monotonic() - t0 < 5.0
+    err = capsys.readouterr().err
+    assert got == [EXIT_BAD_INPUT] and "is not a regular file" in one_line(err)
+    assert not (tmp_path / "o").exists()
 
 
 # -- 4. one line, never a traceback -------------------------------------------------------------
