@@ -375,3 +375,20 @@ def test_a_diverging_run_says_so_in_one_line_without_numpy_warnings(tmp_path, ca
     assert rc == 3 and one_line(err).startswith("diverged: ")
     with np.errstate(over="warn"):               # the command's silence was its own
         assert np.geterr()["over"] == "warn"
+
+
+def test_a_study_that_cannot_be_written_is_one_line_exit_1(tmp_path, capsys, monkeypatch):
+    """Under a full disk or ``ulimit -f`` SQLite fails inside optuna (SQLAlchemy's error)."""
+    import contextlib
+
+    sqlalchemy = pytest.importorskip("sqlalchemy")
+    from twin.studies import tune as tune_mod
+
+    def full(*a, **k):
+        raise sqlalchemy.exc.OperationalError("INSERT", {}, Exception("database or disk is full"))
+    monkeypatch.setattr(tune_mod, "_sweep_api", lambda: (None, lambda *a: contextlib.nullcontext(
+        None), None))
+    monkeypatch.setattr(tune_mod, "open_study", full)
+    rc, _, err = cli(capsys, *_tune(tmp_path))
+    assert rc == EXIT_WRITE and "cannot write the study" in one_line(err)
+    assert "database or disk is full" in err

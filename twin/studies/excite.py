@@ -219,8 +219,6 @@ def check(scenario: dict, perturb=PERTURB, base_plant: dict | None = None) -> li
 
 def main(args) -> int:
     """The ``a-axis excite`` command (twin/cli.py parses the arguments)."""
-    from pathlib import Path
-
     from twin import checks
     from twin.errors import ScenarioError
     from twin.outputs.files import write_atomic
