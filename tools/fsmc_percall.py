@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import controllers  # noqa: E402
-from twin.cli import Parser  # noqa: E402
+from twin.arguments import Parser  # noqa: E402
 from twin.core.runner import prepare, simulate  # noqa: E402
 from twin.core.scenario import from_dict, read_toml  # noqa: E402
 

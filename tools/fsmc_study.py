@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from controllers.fsmc import FSMC, LITERAL, VARIANTS, WORM_LAYER, Reading  # noqa: E402
-from twin.cli import Parser  # noqa: E402
+from twin.arguments import Parser  # noqa: E402
 from twin.outputs.files import write_atomic  # noqa: E402
 from twin.core.metrics import compute  # noqa: E402
 from twin.core.runner import nominal_plant, prepare, simulate  # noqa: E402

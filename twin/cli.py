@@ -3,7 +3,6 @@ commands handed to their modules. The exit statuses are twin.outputs.report' (re
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import importlib
 import io
@@ -15,6 +14,7 @@ import warnings
 from pathlib import Path
 
 from twin import checks
+from twin.arguments import DEFAULT_VIEWER, build_parser
 from twin.errors import ScenarioError
 from twin.outputs.files import RUN_FILES
 from twin.outputs.report import (EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED,  # noqa: F401
@@ -22,7 +22,6 @@ from twin.outputs.report import (EXIT_BAD_INPUT, EXIT_CONTROLLER, EXIT_DIVERGED,
                           fail, one_line, write_outputs)
 from twin.stop import stopping
 
-DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"   # rerun's local viewer / server
 
 def _warning_line(message, category, filename, lineno, line=None):
     return f"warning: {message}\n"
@@ -261,160 +260,9 @@ def cmd_scenarios(args) -> int:
         return cannot_write(e, args.copy)
 
 
-class Parser(argparse.ArgumentParser):
-    """Command-line mistakes are bad input too: one line, exit 2 (not argparse's usage block).
-    The tools' command lines (tools/*.py) use it as well."""
-
-    def error(self, message):
-        self.exit(EXIT_BAD_INPUT, f"error: {self.prog}: command line: {one_line(message)} "
-                                  f"(see {self.prog} --help)\n")
-
-
-def _sets(p, help="override a scenario value (repeatable)"):
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=help)
-
-
-def _add_run(sub) -> None:
-    r = sub.add_parser("run", help="run one scenario")
-    r.add_argument("scenario", help="scenario TOML file")
-    r.add_argument("--out", help="output directory (default runs/<name>/)")
-    r.add_argument("--rrd", help="also write a Rerun recording to this file")
-    _sets(r)
-    r.add_argument("--duration", metavar="SECONDS",
-                   help="simulated time (s), as --set sim.duration=...; inf: a twin that runs "
-                        "until stopped (Ctrl-C), with --realtime")
-    r.add_argument("--controller", metavar="MODULE:CLASS",
-                   help="use your own controller class instead of [controller].kind; it is "
-                        "built as CLASS(nominal=..., dt=..., **[controller] parameters)")
-    lv = r.add_argument_group("live runs (Rerun) and real time")
-    lv.add_argument("--spawn", action="store_true",
-                    help="start a Rerun viewer and stream the run to it while it goes")
-    lv.add_argument("--connect", nargs="?", const=DEFAULT_VIEWER, metavar="URL",
-                    help="stream to a running Rerun viewer or server (default "
-                         f"{DEFAULT_VIEWER})")
-    lv.add_argument("--serve", nargs="?", const=9876, type=int, metavar="PORT",
-                    help="host a Rerun gRPC server viewers connect to (default port 9876; "
-                         "after the run it keeps serving until Ctrl-C)")
-    lv.add_argument("--realtime", nargs="?", const=1.0, type=float, metavar="FACTOR",
-                    help="pace simulated time to the wall clock (1 real time, 0.5 half "
-                         "speed); metrics.json reports the lateness")
-    r.set_defaults(func=cmd_run)
-
-
-def _add_serve(sub) -> None:
-    sv = sub.add_parser("serve", help="serve one scenario's twin over OPC UA")
-    sv.add_argument("scenario", help="scenario TOML file")
-    sv.add_argument("--endpoint", default="opc.tcp://127.0.0.1:4840/a-axis/",
-                    help="opc.tcp://HOST:PORT/PATH to listen on (default %(default)s)")
-    sv.add_argument("--realtime", nargs="?", const=1.0, type=float, metavar="FACTOR",
-                    help="pace the twin: FACTOR simulated s per wall s (default 1; without "
-                         "--realtime: lockstep, clocked by Step(n))")
-    sv.add_argument("--out", help="output directory, written when the server stops "
-                                  "(default runs/<name>/)")
-    sv.add_argument("--rrd", help="also write a Rerun recording to this file")
-    _sets(sv)
-    sv.add_argument("--user", help="user name clients must log in with")
-    sv.add_argument("--password-file", help="file holding the password (default: the "
-                                            "A_AXIS_OPCUA_PASSWORD environment variable)")
-    sv.add_argument("--require-auth", action="store_true",
-                    help="require a login even on a loopback address (always required on "
-                         "any other)")
-    sv.set_defaults(func=cmd_serve)
-
-
-def _add_fmu_reproduce_scenarios(sub) -> None:
-    fm = sub.add_parser("fmu", help="build an FMI 2.0 co-simulation FMU of a scenario's plant")
-    fm.add_argument("scenario", help="scenario TOML file")
-    fm.add_argument("-o", "--output", default="AAxis.fmu", help="FMU file (default %(default)s)")
-    fm.add_argument("--with-controller", action="store_true",
-                    help="embed the scenario's controller: input x_d instead of tau_m")
-    _sets(fm)
-    fm.set_defaults(func=cmd_fmu)
-
-    rp = sub.add_parser("reproduce", help="run the paper's experiments and compare")
-    rp.add_argument("--out", default="runs/reproduce", help="output directory")
-    rp.add_argument("--no-rrd", action="store_true", help="skip the Rerun recordings")
-    _sets(rp, "override a value in every run, e.g. sim.duration=3 for a quick look")
-    rp.set_defaults(func=cmd_reproduce)
-
-    sc = sub.add_parser("scenarios", help="list the shipped scenario files, or copy them out")
-    sc.add_argument("--copy", metavar="DIR", help="copy them into DIR (paper/, examples/, "
-                                                  "sweeps/) to edit and run")
-    sc.add_argument("--force", action="store_true", help="overwrite files already in DIR")
-    sc.set_defaults(func=cmd_scenarios)
-
-
-def _add_sweep(sub) -> None:
-    s = sub.add_parser("sweep", help="run many scenarios (Dask)")
-    s.add_argument("sweep", help="sweep TOML file")
-    s.add_argument("--scheduler", help="address of a running Dask scheduler")
-    s.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
-    s.add_argument("--out", help="output directory (default runs/sweeps/<name>/)")
-    s.add_argument("--resume", action="store_true", help="run only the rows not yet in results.csv")
-    s.set_defaults(func=cmd_sweep)
-
-
-def _add_tune(sub) -> None:
-    t = sub.add_parser("tune", help="search controller parameters (optuna TPE on Dask)")
-    t.add_argument("scenario", help="scenario TOML file")
-    t.add_argument("--params", required=True, metavar="NAME[,NAME...]",
-                   help="the [controller] parameters to tune, e.g. kp,ki,kd")
-    t.add_argument("--range", action="append", default=[], metavar="NAME=LO:HI[:log]",
-                   help="search range of a parameter (default: the controller's declaration, "
-                        "or decades around its default); repeatable")
-    t.add_argument("--robust", metavar="SWEEP.toml",
-                   help="score each trial on the sweep's perturbed plants (p95 of max |e|)")
-    t.add_argument("--draws", type=int, help="with --robust: use the sweep's first N draws")
-    t.add_argument("--trials", type=int, default=60, help="trials in the study (default 60)")
-    t.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
-    t.add_argument("--objective", default="pareto", choices=("pareto", "weighted"),
-                   help="pareto: error and chattering (default); weighted: log10(error) + "
-                        "WEIGHT*log10(chattering)")
-    t.add_argument("--weight", type=float, default=0.1,
-                   help="weight of log10(chattering) in the weighted objective (default 0.1)")
-    t.add_argument("--max-chattering", type=float, metavar="NM_PER_S",
-                   help="pick the best among trials with chattering <= this (Nm/s)")
-    t.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
-    t.add_argument("--scheduler", help="address of a running Dask scheduler")
-    t.add_argument("--out", help="output directory (default runs/tune/<name>/)")
-    _sets(t)
-    t.add_argument("--resume", action="store_true", help="continue the study in --out")
-    t.set_defaults(func=cmd_tune)
-
-
-def _add_bench_identify_excite(sub) -> None:
-    b = sub.add_parser("bench", help="print the performance figures")
-    b.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    b.add_argument("--quick", action="store_true", help="fewer repetitions")
-    b.set_defaults(func=cmd_bench)
-
-    i = sub.add_parser("identify", help="fit plant parameters to a machine's log")
-    i.add_argument("log", help="CSV with a header: t (s), tau_m (Nm), theta (rad) [, theta_dot]")
-    i.add_argument("--fit", metavar="NAMES",
-                   help="comma-separated parameters to fit (default mu,J_s,load_mass,viscous)")
-    i.add_argument("--base", metavar="SCENARIO.toml",
-                   help="scenario whose [plant] gives the values not fitted (default: the model)")
-    i.add_argument("--out", help="output directory (default runs/identify/<log name>/)")
-    i.add_argument("--window", type=float, metavar="S",
-                   help="multiple-shooting window length in s (default 1)")
-    i.set_defaults(func=cmd_identify)
-
-    e = sub.add_parser("excite", help="write an identification experiment (open-loop torque)")
-    e.add_argument("--duration", type=float, default=20.0, help="s (default 20)")
-    e.add_argument("--out", required=True, metavar="FILE.toml", help="scenario file to write")
-    e.add_argument("--base", metavar="SCENARIO.toml",
-                   help="design with this scenario's [plant] (default: the model)")
-    e.set_defaults(func=cmd_excite)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="a-axis", description="Digital twin of the A-axis of a "
-                                          "five-axis CNC milling head (Zhao, Shi & Huang 2016).")
-    sub = p.add_subparsers(dest="command", required=True)
-    for add in (_add_run, _add_serve, _add_fmu_reproduce_scenarios, _add_sweep, _add_tune,
-                _add_bench_identify_excite):
-        add(sub)
-    return p
+COMMANDS = {"run": cmd_run, "serve": cmd_serve, "fmu": cmd_fmu, "reproduce": cmd_reproduce,
+            "scenarios": cmd_scenarios, "sweep": cmd_sweep, "tune": cmd_tune,
+            "bench": cmd_bench, "identify": cmd_identify, "excite": cmd_excite}
 
 
 class StdoutFailed(Exception):
@@ -486,7 +334,7 @@ def main(argv=None) -> int:
 
 def _dispatch(args) -> int:
     try:
-        return args.func(args)
+        return COMMANDS[args.command](args)
     except ScenarioError as e:
         return fail(e)
     except KeyboardInterrupt:
