@@ -331,6 +331,9 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys):
     assert done >= 4, f"the search ended before it could be interrupted: {err}"
     assert proc.returncode == 5, err
     assert "tune interrupted" in err and "--resume" in err
+    # a clean stop: no warnings of leaked semaphores, no traceback, no SQLite journal left
+    assert "resource_tracker" not in err and "Traceback" not in err, err
+    assert sorted(p.name for p in out.iterdir()) == ["study.db"]
     study = optuna.load_study(study_name="a-axis-tune", storage=f"sqlite:///{out / 'study.db'}")
     kept = len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
     assert 4 <= kept < 500
