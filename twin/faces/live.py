@@ -255,11 +255,11 @@ def cli_run(sc, prep, out, rrd, writing_rrd, sinks: Sinks, realtime, progress,
         if uri:
             print(f"serving the run at {uri}", file=sys.stderr, flush=True)
     observer = LiveRun(prep, rec, pacer, rrd_file)
-    if pacer is not None:
-        print(f"{sc.name}: running at {pacer.factor:g} × real time "
-              f"({sc.sim.duration:g} s simulated); Ctrl-C stops it", file=sys.stderr,
-              flush=True)
-    with stopping(observer.stop):
+    with stopping(observer.stop):      # the banner once Ctrl-C does what it says
+        if pacer is not None:
+            print(f"{sc.name}: running at {pacer.factor:g} × real time "
+                  f"({sc.sim.duration:g} s simulated); Ctrl-C stops it", file=sys.stderr,
+                  flush=True)
         result = run(prep, progress=progress, observer=observer, sink=sink)
     observer.finish(result)
     extra = pacer.metrics() if pacer is not None else {}
