@@ -10,6 +10,7 @@ from functools import partial
 from typing import Any, Callable, Mapping
 
 from .base import ControllerConfigError, Controller, Measurement, NominalPlant, check_dt
+from .cascade import Cascade
 from .fsmc import FSMC, VARIANTS
 from .fuzzy import FuzzyBasis
 from .open_loop import OpenLoop
@@ -17,7 +18,7 @@ from .pid import PID
 from .smc import TSMC
 
 __all__ = ["Measurement", "NominalPlant", "ControllerConfigError", "Controller", "make", "KINDS", "VARIANTS",
-           "PID", "TSMC", "FSMC", "OpenLoop", "FuzzyBasis"]
+           "PID", "TSMC", "FSMC", "OpenLoop", "FuzzyBasis", "Cascade"]
 
 _FACTORIES: dict[str, Callable[..., Controller]] = {
     "pid": PID,
@@ -25,6 +26,7 @@ _FACTORIES: dict[str, Callable[..., Controller]] = {
     "tsmc_sat": lambda params, **kw: TSMC(params, saturation=True, **kw),
     "fsmc": FSMC,
     "open_loop": OpenLoop,
+    "cascade": Cascade,
 }
 # Named variants (controllers.fsmc.VARIANTS, docs/fsmc.md): a base kind with a structural
 # reading and preset parameters; the scenario's parameters override the presets.

@@ -31,6 +31,9 @@ class Measurement(NamedTuple):
     x_d: float        # rad, reference
     xd_dot: float     # rad/s, reference velocity
     xd_ddot: float    # rad/s², reference acceleration
+    # rad/s, the motor's own encoder (a compliant plant, [plant] belt_stiffness); None: the
+    # twin has no motor degree of freedom, the motor turns at i_b·i_wg·θ̇
+    motor_velocity: float | None = None
 
 
 @dataclass(frozen=True)
@@ -53,18 +56,19 @@ class NominalPlant:
     load_arm: float      # m, d
     gravity: float       # m/s², g
     torque_limit: float | None  # Nm, motor torque limit (None: unlimited)
+    i_wg: float | None = None   # -, worm-gear ratio (the cascade's motor speed); None: unknown
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name == "torque_limit" and v is None:
+            if f.name in ("torque_limit", "i_wg") and v is None:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ControllerConfigError(f.name, f"must be a number, got {type(v).__name__}")
             if not math.isfinite(v):
                 raise ControllerConfigError(f.name, f"must be finite, got {v!r}")
-        for name in ("A", "J_g", "g1", "g2", "i_b"):
-            if getattr(self, name) <= 0:
+        for name in ("A", "J_g", "g1", "g2", "i_b", "i_wg"):
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise ControllerConfigError(name, f"must be > 0, got {getattr(self, name)!r}")
         if self.torque_limit is not None and self.torque_limit <= 0:
             raise ControllerConfigError("torque_limit", f"must be > 0 or None, got {self.torque_limit!r}")
@@ -82,7 +86,8 @@ class NominalPlant:
     def from_derived(cls, derived: Mapping[str, float] | Any, *, load_mass: float, load_arm: float,
                      gravity: float, torque_limit: float | None) -> "NominalPlant":
         """Build from the derived values (a mapping or an object with attributes A, J_g, C1, C2,
-        g1, g2, i_b, such as `Result.derived`); other keys are ignored."""
+        g1, g2, i_b, such as `Result.derived`, and i_wg when it has one); other keys are
+        ignored."""
         def get(name: str) -> float:
             if isinstance(derived, Mapping):
                 if name not in derived:
@@ -92,10 +97,13 @@ class NominalPlant:
                 raise ControllerConfigError(name, "missing from the derived plant values")
             return float(getattr(derived, name))
 
+        i_wg = derived.get("i_wg") if isinstance(derived, Mapping) else \
+            getattr(derived, "i_wg", None)
         return cls(A=get("A"), J_g=get("J_g"), C1=get("C1"), C2=get("C2"), g1=get("g1"),
                    g2=get("g2"), i_b=get("i_b"), load_mass=float(load_mass),
                    load_arm=float(load_arm), gravity=float(gravity),
-                   torque_limit=None if torque_limit is None else float(torque_limit))
+                   torque_limit=None if torque_limit is None else float(torque_limit),
+                   i_wg=None if i_wg is None else float(i_wg))
 
 
 @runtime_checkable

@@ -290,7 +290,7 @@ class FSMC:
         self._last = (0.0, 0.0, 0.0, self.theta_p1, self.theta_p2, 0.0)
 
     def __call__(self, t: float, m: Measurement) -> float:
-        theta, theta_dot, x_d, xd_dot, xd_ddot = m
+        theta, theta_dot, x_d, xd_dot, xd_ddot, _ = m      # _: the motor velocity, unused
         (c, delta, dk, dt, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
          compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
         memberships, mu, mu1, mu2, xi2d, xi, xi_row, weights, rates, step, fg = self._buffers

@@ -30,7 +30,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def nominal(torque_limit: float | None = TORQUE_LIMIT) -> NominalPlant:
     return NominalPlant(A=A, J_g=J_G, C1=C1, C2=C2, g1=G1, g2=G2, i_b=I_B, load_mass=M,
-                        load_arm=D, gravity=G, torque_limit=torque_limit)
+                        load_arm=D, gravity=G, torque_limit=torque_limit, i_wg=I_WG)
 
 
 NOM = nominal()
@@ -72,8 +72,8 @@ def test_nominal_rejects_nonpositive_inertia():
 # ---- make / protocol ---------------------------------------------------------------------
 
 def test_kinds_are_the_documented_five_and_the_named_variants():
-    assert KINDS == ("pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop", "fsmc_worm_layer",
-                     "fsmc_robust")
+    assert KINDS == ("pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop", "cascade",
+                     "fsmc_worm_layer", "fsmc_robust")
 
 
 def test_a_named_variant_is_its_base_kind_with_presets_that_parameters_override():
@@ -94,7 +94,7 @@ def test_a_named_variant_is_its_base_kind_with_presets_that_parameters_override(
     assert err.value.key == "u_is_worm_torque"
 
 
-@pytest.mark.parametrize("kind", ["pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop"])
+@pytest.mark.parametrize("kind", ["pid", "tsmc_sign", "tsmc_sat", "fsmc", "open_loop", "cascade"])
 def test_every_controller_exposes_its_parameters_with_defaults_filled(kind):
     ctl = build(kind)
     assert isinstance(ctl.params, dict) and ctl.params
