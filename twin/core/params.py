@@ -58,6 +58,12 @@ class PlantParams:
     joint_limit: bool = param("-", "A-axis range [-120°, +30°] (MJCF joint range) as a rigid end "
                                "stop: the axis stops there (θ̇ := 0) and stays while pushed on it; "
                                "off by default, the paper's model has none", False)
+    belt_stiffness: float | None = param(
+        "Nm/rad", "timing belt's torsional stiffness on the motor shaft; unset (None) = a "
+        "rigid belt, the paper's one-DOF model; set: the motor angle becomes a second degree "
+        "of freedom (docs/model.md, 'A compliant belt')", gt=0.0)
+    belt_damping: float = param("Nm·s/rad", "the belt's damping on the motor shaft (only with "
+                                "belt_stiffness)", 0.0, ge=0.0)
     J_w0: float | None = param("kg m²", "Table 4", gt=0.0)
     J_b2: float | None = param("kg m²", "Table 4", gt=0.0)
     J_m: float | None = param("kg m²", "Table 4 / 1FT7105 datasheet", gt=0.0)

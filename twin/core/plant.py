@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 
 from twin import resources
-from twin.core import inertia
+from twin.core import belt, inertia
 from twin.errors import ModelError, PlantError
 from twin.core.params import INERTIA_BODIES, MOTOR_SIDE, Derived, PlantParams
 from twin.core.wormgear import BACK, FWD, STUCK, WormGear, mesh_coefficients
@@ -105,6 +105,8 @@ class Plant:
         # stop of the mesh), not by MuJoCo's soft limit: that would act on the mode-scaled
         # joint inertia and let the axis overshoot. The range stays in the model as data.
         spec.joint(JOINT).limited = mujoco.mjtLimited.mjLIMITED_FALSE
+        if self.params.belt_stiffness is not None:
+            belt.add_to_spec(spec, p, self.params.belt_stiffness, self.params.belt_damping)
         act = spec.actuator(MOTOR)
         tl = p["torque_limit"]
         if tl > 0:
@@ -133,8 +135,9 @@ class Plant:
         self.i_motor = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
         self.i_load = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, LOAD)
         self.i_cut = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, CUTTING)
-        if m.nv != 1:
-            raise ModelError(f"the A-axis model must have exactly one DOF, it has {m.nv}")
+        nv = 1 if self.params.belt_stiffness is None else 2
+        if m.nv != nv:
+            raise ModelError(f"the A-axis model must have exactly {nv} DOF, it has {m.nv}")
 
         try:
             J_w = inertia.worm_side_inertia(self.full_model, p["i_b"])
@@ -174,6 +177,10 @@ class Plant:
         except ValueError as e:
             raise PlantError(self._culprits(), f"the mesh's transmission gains are not "
                              f"usable: {e}") from None
+        # the compliant belt: the motor's own DOF, and mode gains of its own (twin/core/belt.py)
+        self.belt = None if self.params.belt_stiffness is None else belt.BeltModel(self)
+        if self.belt is not None:
+            self.set_mode = self.belt.set_mode
         self.mode = -1
         self.set_mode(STUCK)
 
@@ -232,6 +239,8 @@ class Plant:
         mujoco.mj_resetData(m, d)
         d.qpos[self.qadr] = theta0
         d.qvel[self.dof] = theta_dot0
+        if self.belt is not None:           # the belt relaxed: the motor at i_b i_wg θ
+            self.belt.relax(theta0, theta_dot0)
         self.mode = -1
         self.set_mode(STUCK)
         mujoco.mj_forward(m, d)

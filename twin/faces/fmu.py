@@ -30,10 +30,11 @@ UNIT_DEFS = {
     "deg": {"rad": 1, "factor": math.pi / 180.0}, "kg": {"kg": 1}, "m": {"m": 1},
     "m/s2": {"m": 1, "s": -2}, "kg.m2": {"kg": 1, "m": 2},
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
+    "N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1},
 }
 # the units PlantParams states -> FMI unit names ("-": dimensionless, no unit)
-PARAM_UNITS = {"Nm": "N.m", "kg m²": "kg.m2", "m/s²": "m/s2", "Nm·s/rad": "N.m.s/rad",
-               "deg": "deg", "kg": "kg", "m": "m", "-": None}
+PARAM_UNITS = {"Nm": "N.m", "Nm/rad": "N.m/rad", "kg m²": "kg.m2", "m/s²": "m/s2",
+               "Nm·s/rad": "N.m.s/rad", "deg": "deg", "kg": "kg", "m": "m", "-": None}
 SIGNAL_UNITS = {"tau_m": "N.m", "tau_cut": "N.m", "x_d": "rad", "theta": "rad",
                 "theta_dot": "rad/s", "theta_meas": "rad"}
 
@@ -43,6 +44,8 @@ def parameters(sc: Scenario, plant) -> tuple[dict, dict, dict]:
     values, docs, units = {}, {}, {}
     for f in fields(PlantParams):
         v = getattr(sc.plant, f.name)
+        if f.name.startswith("belt_") and sc.plant.belt_stiffness is None:
+            continue      # a rigid plant has no belt parameters
         if v is None:
             v = plant.values[f.name]
         name = f"plant.{f.name}"

@@ -1,0 +1,112 @@
+"""The compliant belt ([plant] belt_stiffness): the MuJoCo model with the motor's own hinge and
+the belt tendon, its accelerations in every mesh mode against the two-DOF equations written
+here, and its event-located stepping against the independent oracle (tests/oracle_belt.py)."""
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from twin.core.belt_step import BeltStepper
+from twin.core.params import PlantParams
+from twin.core.plant import Plant
+from twin.core.scenario import from_dict
+from twin.core.wormgear import BACK, FWD, STUCK
+from twin.errors import ScenarioError
+
+try:                                   # tests/ as a package or as a plain directory
+    from tests import oracle, oracle_belt
+    from tests.conftest import A, I_B, I_WG, J_B1, J_B2, J_E, J_G, J_M, J_W0, MGD, mesh_c1, mesh_c2
+except ImportError:                    # pragma: no cover
+    import oracle
+    import oracle_belt
+    from conftest import A, I_B, I_WG, J_B1, J_B2, J_E, J_G, J_M, J_W0, MGD, mesh_c1, mesh_c2
+
+N = I_B * I_WG
+J_1, A_2 = J_M + J_E + J_B1, (J_W0 + J_B2) * I_WG
+C1, C2 = mesh_c1(), mesh_c2()
+# lowered, raised, stopped and held in one second (fwd, back, stuck, stops, starts)
+SCHEDULE = [(0.0, 5.0), (0.3, -8.0), (0.6, -1.0), (0.8, 3.0)]
+
+
+def test_rigid_plant_has_no_belt():
+    p = Plant(PlantParams())
+    assert p.belt is None and p.model.nv == 1 and p.model.ntendon == 0
+    assert p.model.actuator_trnid[p.i_motor, 0] == p.model.jnt_dofadr[0]
+
+
+def test_compliant_model_has_the_motor_hinge_and_the_belt():
+    p = Plant(PlantParams(belt_stiffness=1e4, belt_damping=0.3))
+    v = p.belt.values
+    assert p.model.nv == 2 and p.model.ntendon == 1
+    assert v.J_1 == pytest.approx(J_1, rel=1e-12) and v.A_2 == pytest.approx(A_2, rel=1e-12)
+    assert (v.k, v.c, v.ratio) == (1e4, 0.3, N)
+    assert p.derived.A == pytest.approx(A, rel=1e-6)          # the rigid nominal stays
+    f_r, f_a = v.frequencies(C1, J_G, I_B)
+    J_2 = (A_2 + C1 * J_G) / (I_B ** 2 * I_WG)
+    assert f_a == pytest.approx(math.sqrt(1e4 / J_2) / 2 / math.pi, rel=1e-6)
+    assert f_r == pytest.approx(math.sqrt(1e4 * (1 / J_1 + 1 / J_2)) / 2 / math.pi, rel=1e-6)
+
+
+@pytest.mark.parametrize("mode", [FWD, BACK, STUCK])
+def test_accelerations_are_the_two_dof_equations(mode):
+    k, c, tau_m, th = 1e4, 0.3, 3.0, 0.2
+    p = Plant(PlantParams(belt_stiffness=k, belt_damping=c))
+    b, m, d = p.belt, p.model, p.data
+    p.reset(th, 0.0)
+    w = 0.01 if mode != STUCK else 0.0
+    d.qvel[p.dof] = w
+    d.qpos[b.qadr] += 1e-3
+    d.qvel[b.dof] = N * w + 0.5
+    p.set_mode(mode)
+    d.ctrl[p.i_motor] = tau_m
+    mujoco.mj_forward(m, d)
+    tau_s = k * (d.qpos[b.qadr] - N * th) + c * (d.qvel[b.dof] - N * w)
+    assert tau_s == pytest.approx(k * 1e-3 + c * 0.5, rel=1e-9)       # 10.15 Nm
+    C = {FWD: C1, BACK: C2}.get(mode)
+    want = 0.0 if mode == STUCK else (I_B * tau_s + C * MGD * math.cos(th)) / (A_2 + C * J_G)
+    assert d.qacc[p.dof] == pytest.approx(want, rel=1e-9, abs=0.0)
+    assert d.qacc[b.dof] == pytest.approx((tau_m - tau_s) / J_1, rel=1e-9)
+
+
+@pytest.mark.parametrize("plant,why", [({"belt_stiffness": 0.0}, "> 0"),
+                                       ({"belt_stiffness": -5.0}, "> 0"),
+                                       ({"belt_stiffness": math.inf}, "finite"),
+                                       ({"belt_stiffness": math.nan}, "finite"),
+                                       ({"belt_stiffness": 1e4, "belt_damping": -1.0}, ">= 0")])
+def test_bad_belt_values_are_bad_input(plant, why):
+    with pytest.raises(ScenarioError) as err:
+        from_dict({"name": "x", "plant": plant})
+    assert "belt_" in str(err.value)
+
+
+def run_stepper(k, c, dt, T=1.0, schedule=SCHEDULE):
+    p = Plant(PlantParams(belt_stiffness=k, belt_damping=c))
+    p.model.opt.timestep = dt
+    p.reset(0.0, 0.0)
+    st = BeltStepper(p, dt, lambda th, tb, tl: p.belt.gear.mode(0.0, tb, tl))
+    n = int(round(T / dt))
+    tq = oracle.torque_at(schedule, np.arange(n) * dt)
+    rows = np.zeros((n + 1, 4))
+    modes = np.zeros(n, int)
+    for i in range(n):
+        rows[i] = st.state()
+        d = p.data
+        d.ctrl[p.i_motor] = tq[i]
+        modes[i] = st.step(0.0)
+    rows[n] = st.state()
+    return np.arange(n + 1) * dt, rows, modes
+
+
+@pytest.mark.parametrize("k,c,dt,tol", [(1e4, 0.5, 1e-4, 1e-9), (1e4, 0.0, 1e-4, 1e-6),
+                                        (1e5, 2 * 0.3 * math.sqrt(1e5 * J_1), 5e-5, 1e-9)])
+def test_stepping_matches_the_oracle_with_stick_and_slip(k, c, dt, tol):
+    t, rows, modes = run_stepper(k, c, dt)
+    sol = oracle_belt.solve(SCHEDULE, 1.0, k=k, c=c)
+    o = sol(t)
+    assert {"start", "stop"} <= {kind for _, kind in sol.events}
+    assert set(modes) == {STUCK, FWD, BACK}
+    assert np.max(np.abs(rows[:, 0] - o["theta"])) <= tol
+    assert np.max(np.abs(rows[:, 2] - o["motor_angle"])) <= 200 * tol
