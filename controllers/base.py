@@ -55,13 +55,16 @@ class NominalPlant:
     load_mass: float     # kg, m
     load_arm: float      # m, d
     gravity: float       # m/s², g
-    torque_limit: float | None  # Nm, motor torque limit (None: unlimited)
+    torque_limit: float = math.inf  # Nm, motor torque limit (math.inf: unlimited)
     i_wg: float | None = None   # -, worm-gear ratio (the cascade's motor speed); None: unknown
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("torque_limit", "i_wg") and v is None:
+            if f.name == "torque_limit" and (v is None or v == math.inf):
+                object.__setattr__(self, f.name, math.inf)   # None: the older spelling
+                continue
+            if f.name == "i_wg" and v is None:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ControllerConfigError(f.name, f"must be a number, got {type(v).__name__}")
@@ -70,8 +73,9 @@ class NominalPlant:
         for name in ("A", "J_g", "g1", "g2", "i_b", "i_wg"):
             if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise ControllerConfigError(name, f"must be > 0, got {getattr(self, name)!r}")
-        if self.torque_limit is not None and self.torque_limit <= 0:
-            raise ControllerConfigError("torque_limit", f"must be > 0 or None, got {self.torque_limit!r}")
+        if self.torque_limit <= 0:
+            raise ControllerConfigError("torque_limit", f"must be > 0 (math.inf: unlimited), "
+                                        f"got {self.torque_limit!r}")
 
     @property
     def mgd(self) -> float:
@@ -84,7 +88,7 @@ class NominalPlant:
 
     @classmethod
     def from_derived(cls, derived: Mapping[str, float] | Any, *, load_mass: float, load_arm: float,
-                     gravity: float, torque_limit: float | None) -> "NominalPlant":
+                     gravity: float, torque_limit: float = math.inf) -> "NominalPlant":
         """Build from the derived values (a mapping or an object with attributes A, J_g, C1, C2,
         g1, g2, i_b, such as `Result.derived`, and i_wg when it has one); other keys are
         ignored."""
@@ -102,7 +106,7 @@ class NominalPlant:
         return cls(A=get("A"), J_g=get("J_g"), C1=get("C1"), C2=get("C2"), g1=get("g1"),
                    g2=get("g2"), i_b=get("i_b"), load_mass=float(load_mass),
                    load_arm=float(load_arm), gravity=float(gravity),
-                   torque_limit=None if torque_limit is None else float(torque_limit),
+                   torque_limit=math.inf if torque_limit is None else float(torque_limit),
                    i_wg=None if i_wg is None else float(i_wg))
 
 

@@ -93,8 +93,8 @@ class Cascade:
         self._ff = ff = p["ktff"] * torque_feedforward(self.nominal, m.x_d, m.xd_dot,
                                                        m.xd_ddot) if p["ktff"] else 0.0
         tau = pi + ff
-        lim = self.limit
-        if lim is not None and (tau >= lim or tau <= -lim):
+        lim = self.limit      # math.inf: unlimited
+        if tau >= lim or tau <= -lim:
             if ti > 0.0 and not ((tau >= lim and e > 0.0) or (tau <= -lim and e < 0.0)):
                 self.integral += e * self.dt
             return lim if tau > 0.0 else -lim

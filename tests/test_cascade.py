@@ -42,11 +42,11 @@ def law_by_hand(ms, kv, kp, ti, kvff, ktff, limit):
         w_m = N * m.theta_dot if m.motor_velocity is None else m.motor_velocity
         e = w_ref - w_m
         u = kp * (e + (integ / ti if ti else 0.0)) + ktff * ff_by_hand(m.x_d, m.xd_dot, m.xd_ddot)
-        sat = limit is not None and abs(u) >= limit
+        sat = abs(u) >= limit
         pushes = sat and e * u > 0
         if ti and not pushes:
             integ += e * DT
-        out.append(max(-limit, min(limit, u)) if limit is not None else u)
+        out.append(max(-limit, min(limit, u)))
     return out
 
 
@@ -68,7 +68,7 @@ def test_feedforward_by_hand_values():
     ({}, 50.0, False),
     ({"kv": 20.0, "kp": 2.0, "ti": 0.02}, 50.0, True),      # saturates: anti-windup
     ({"kv": 8.0, "kp": 1.0, "ti": 0.0, "kvff": 0.5, "ktff": 0.0}, 5.0, True),
-    ({"kv": 8.0, "kp": 1.0, "ti": 0.1}, None, False),
+    ({"kv": 8.0, "kp": 1.0, "ti": 0.1}, math.inf, False),
 ])
 def test_cascade_equals_the_law_computed_by_hand(params, limit, motor):
     rng = np.random.default_rng(3)
@@ -84,8 +84,7 @@ def test_cascade_equals_the_law_computed_by_hand(params, limit, motor):
     p = {"kv": 5.0, "kp": 0.5, "ti": 0.05, "kvff": 1.0, "ktff": 1.0, **params}
     want = law_by_hand(ms, limit=limit, **p)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
-    if limit is not None:
-        assert max(abs(x) for x in got) <= limit
+    assert max(abs(x) for x in got) <= limit
     if params.get("kp") == 2.0:
         assert sum(abs(x) == limit for x in got) > 10       # the case does saturate
 
