@@ -3,13 +3,14 @@ the belt tendon, its accelerations in every mesh mode against the two-DOF equati
 here, and its event-located stepping against the independent oracle (tests/oracle_belt.py)."""
 from __future__ import annotations
 
+import functools
 import math
 
 import mujoco
 import numpy as np
 import pytest
 
-from twin.core.belt_step import BeltStepper
+from twin.core.runner import simulate
 from twin.core.params import PlantParams
 from twin.core.plant import Plant
 from twin.core.scenario import from_dict
@@ -82,31 +83,74 @@ def test_bad_belt_values_are_bad_input(plant, why):
     assert "belt_" in str(err.value)
 
 
-def run_stepper(k, c, dt, T=1.0, schedule=SCHEDULE):
-    p = Plant(PlantParams(belt_stiffness=k, belt_damping=c))
-    p.model.opt.timestep = dt
-    p.reset(0.0, 0.0)
-    st = BeltStepper(p, dt, lambda th, tb, tl: p.belt.gear.mode(0.0, tb, tl))
-    n = int(round(T / dt))
-    tq = oracle.torque_at(schedule, np.arange(n) * dt)
-    rows = np.zeros((n + 1, 4))
-    modes = np.zeros(n, int)
-    for i in range(n):
-        rows[i] = st.state()
-        d = p.data
-        d.ctrl[p.i_motor] = tq[i]
-        modes[i] = st.step(0.0)
-    rows[n] = st.state()
-    return np.arange(n + 1) * dt, rows, modes
+def scenario(k, c, dt, T=1.0, schedule=SCHEDULE, **extra):
+    sc = {"name": "belt", "sim": {"duration": T, "dt_physics": dt},
+          "controller": {"kind": "open_loop", "torque": [list(map(float, r)) for r in schedule]},
+          "sensors": {"encoder_step_deg": 0},
+          "plant": {"belt_stiffness": k, "belt_damping": c}}
+    sc.update(extra)
+    return sc
+
+
+@functools.lru_cache(maxsize=None)
+def compliant_run(k, c, dt):
+    r = simulate(scenario(k, c, dt))
+    assert r.status == "ok", r.message
+    return r
 
 
 @pytest.mark.parametrize("k,c,dt,tol", [(1e4, 0.5, 1e-4, 1e-9), (1e4, 0.0, 1e-4, 1e-6),
                                         (1e5, 2 * 0.3 * math.sqrt(1e5 * J_1), 5e-5, 1e-9)])
-def test_stepping_matches_the_oracle_with_stick_and_slip(k, c, dt, tol):
-    t, rows, modes = run_stepper(k, c, dt)
+def test_twin_matches_the_oracle_with_stick_and_slip(k, c, dt, tol):
+    r = compliant_run(k, c, dt)
     sol = oracle_belt.solve(SCHEDULE, 1.0, k=k, c=c)
-    o = sol(t)
+    o = sol(r.t)
     assert {"start", "stop"} <= {kind for _, kind in sol.events}
-    assert set(modes) == {STUCK, FWD, BACK}
-    assert np.max(np.abs(rows[:, 0] - o["theta"])) <= tol
-    assert np.max(np.abs(rows[:, 2] - o["motor_angle"])) <= 200 * tol
+    assert set(np.unique(r.mode)) == {STUCK, FWD, BACK}
+    assert np.max(np.abs(r.theta - o["theta"])) <= tol
+    assert np.max(np.abs(r.motor_angle - o["motor_angle"])) <= 200 * tol
+    assert np.all(r.p_loss >= 0.0)
+
+
+def test_stuck_rows_hold_theta_exactly_while_the_motor_winds_the_belt():
+    r = compliant_run(1e4, 0.5, 1e-4)
+    stuck = r.mode == STUCK
+    first = np.flatnonzero(~stuck)[0]             # the first start, after the belt wound up
+    assert first > 0 and np.all(r.theta[:first] == 0.0) and r.theta[first] > 0.0
+    assert r.motor_angle[first] > 0.0 and np.all(np.diff(r.motor_angle[:first + 1]) >= 0)
+    # the start is where i_b τ_s reaches the band's lowering edge −C2 τ_l (to one step)
+    tau_s = 1e4 * (r.motor_angle - N * r.theta) + 0.5 * (r.motor_velocity - N * r.theta_dot)
+    edge = -C2 * MGD / I_B
+    assert tau_s[first - 1] <= edge <= tau_s[first] + 1e-9
+
+
+def test_timeseries_has_the_motor_columns_only_when_compliant(tmp_path):
+    from twin.outputs.files import timeseries_csv
+    r = compliant_run(1e4, 0.5, 1e-4)
+    head = timeseries_csv(r).splitlines()[0].split(",")
+    assert head[10:12] == ["motor_angle", "motor_velocity"]
+    rigid = simulate(scenario(1e4, 0.0, 1e-3, T=0.05, plant={}))
+    assert rigid.motor_angle is None and "motor_angle" not in timeseries_csv(rigid)
+
+
+def test_controller_sees_the_motor_velocity():
+    seen = []
+
+    class Spy:
+        def reset(self):
+            pass
+
+        def __call__(self, t, m):
+            seen.append(m.motor_velocity)
+            return 5.0
+    r = simulate(scenario(1e4, 0.5, 1e-4, T=0.1), controller=Spy())
+    k = np.searchsorted(r.t, 0.05)
+    assert seen[5] == r.motor_velocity[k] and seen[5] > 0
+    rigid = simulate(scenario(1e4, 0.0, 1e-3, T=0.05, plant={}), controller=Spy())
+    assert rigid.status == "ok" and seen[-1] is None
+
+
+def test_a_physics_step_too_long_for_the_belt_is_bad_input():
+    with pytest.raises(ScenarioError) as err:
+        simulate(scenario(1e4, 0.0, 0.005))
+    assert err.value.where == "sim.dt_physics" and "belt" in str(err.value)

@@ -19,6 +19,32 @@ import mujoco
 from twin.core.wormgear import BACK, FWD, STUCK
 
 MAX_EVENTS = 16      # events one physics step may hold (a stop, a start, a switch, ...)
+RK4_LIMIT = 2.5      # |λ|·dt beyond which RK4 (stable to 2.78 on the imaginary axis) diverges
+
+
+def fastest_rate(plant) -> float:
+    """The largest eigenvalue magnitude (1/s) of the belt's dynamics over the mesh modes: the
+    resonance 2π f_r when underdamped, the damping's c (1/J_1 + 1/J_2) when it dominates."""
+    b, g, der = plant.belt.values, plant.gear, plant.derived
+    rate = 0.0
+    for C in (g.C1, g.C2):
+        f_r, _ = b.frequencies(C, g.J_g, der.i_b)
+        inv = 1.0 / b.J_1 + 1.0 / b.J_2(C, g.J_g, der.i_b)
+        rate = max(rate, 2.0 * math.pi * f_r, b.c * inv)
+    return rate
+
+
+def check_step(plant, dt: float, source: str = "") -> None:
+    """ScenarioError (bad input) when RK4 at ``dt`` cannot integrate the belt (it would
+    diverge): |λ|·dt above RK4_LIMIT. Accuracy needs far less (docs/model.md)."""
+    from twin.errors import ScenarioError
+    rate = fastest_rate(plant)
+    if rate * dt > RK4_LIMIT:
+        raise ScenarioError("sim.dt_physics", f"{dt:g} s is too long for the belt "
+                            f"(belt_stiffness = {plant.belt.values.k:g} Nm/rad): its fastest "
+                            f"rate {rate:.4g} 1/s needs dt_physics <= {RK4_LIMIT / rate:.3g} s "
+                            f"for RK4 to be stable, about {0.3 / rate:.2g} s for 1e-8 rad",
+                            source)
 
 
 def _root(f, f0: float, f1: float, h1: float, h0: float = 0.0) -> float:

@@ -184,7 +184,7 @@ class ClosedLoop:
             ctrl = self.controller
             sp = self.setpoint
             if sp is not None:
-                m = self._M(m.theta, m.theta_dot, sp, 0.0, 0.0)
+                m = self._M(m.theta, m.theta_dot, sp, 0.0, 0.0, m.motor_velocity)
             try:   # zero-cost unless it raises (CPython 3.11)
                 u = ctrl(obs.t, m)
                 tau = u if type(u) is float else as_torque(u)
@@ -231,7 +231,8 @@ class ClosedLoop:
         else:                      # the run ended inside a period: at the end time
             t = st.t
             xd, xdd, xddd = (float(a[0]) for a in tw.task.setpoint(np.array([t])))
-        return Observation(t, self._M(thm, wm, xd, xdd, xddd), st.theta, st.theta_dot, st.mode)
+        return Observation(t, self._M(thm, wm, xd, xdd, xddd, st.motor_velocity), st.theta,
+                           st.theta_dot, st.mode)
 
     # -- the batch run -------------------------------------------------------------------------
     def run(self, progress=None, observer=None, sink=None) -> Result:
@@ -335,7 +336,8 @@ class ClosedLoop:
             signal_units=dict(zip(names, units)), tau_cmd=np.asarray(self._TCMD),
             status=status, message=message, wall_time_s=wall,
             derived=tw.plant.derived.as_dict(), plant=tw.plant,
-            controller_params=self.controller_params)
+            controller_params=self.controller_params, motor_angle=h.get("motor_angle"),
+            motor_velocity=h.get("motor_velocity"))
 
 
 class _NoController:

@@ -15,6 +15,7 @@ from twin.core.wormgear import MODE_NAMES
 
 COLUMNS = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas", "tau_m", "mode")
 EXTRA_COLUMNS = ("tau_load", "p_loss")
+MOTOR_COLUMNS = ("motor_angle", "motor_velocity")   # a compliant plant's ([plant] belt_stiffness)
 
 
 @dataclass
@@ -40,6 +41,8 @@ class Result:
     derived: dict = field(default_factory=dict)
     plant: object = None          # twin.core.plant.Plant
     controller_params: dict = field(default_factory=dict)
+    motor_angle: np.ndarray | None = None      # rad, motor shaft (compliant plant only)
+    motor_velocity: np.ndarray | None = None   # rad/s, motor shaft (compliant plant only)
 
     @property
     def error(self) -> np.ndarray:

@@ -22,7 +22,7 @@ def nominal_plant(plant: Plant):
     d = plant.derived
     return NominalPlant(A=d.A, J_g=d.J_g, C1=d.C1, C2=d.C2, g1=d.g1, g2=d.g2, i_b=d.i_b,
                         load_mass=d.load_mass, load_arm=d.load_arm, gravity=d.gravity,
-                        torque_limit=d.torque_limit)
+                        torque_limit=d.torque_limit, i_wg=d.i_wg)
 
 
 @functools.lru_cache(maxsize=4)

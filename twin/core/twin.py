@@ -21,6 +21,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
+from twin.core import belt_step
 from twin.core.events import step_with_events
 from twin.core.plant import Plant
 from twin.core.scenario import Scenario, as_scenario
@@ -52,6 +53,7 @@ class PlantState(NamedTuple):
     theta: float              # rad, A-axis angle
     theta_dot: float          # rad/s
     mode: int                 # mesh mode of the last physics step (twin.core.wormgear.MODE_NAMES)
+    motor_velocity: float | None = None   # rad/s, motor shaft (a compliant plant); None: rigid
 
 
 def build_plant(sc: Scenario) -> Plant:
@@ -99,6 +101,10 @@ class Twin:
             bool(np.any(self.cut))
         # the A-axis range as a rigid end stop (plant.joint_limit), else unbounded
         self.range = self.plant.joint_range if sc.plant.joint_limit else (-math.inf, math.inf)
+        belt = self.plant.belt       # a compliant belt ([plant] belt_stiffness), else None
+        self._gear = self.plant.gear if belt is None else belt.gear
+        if belt is not None:
+            belt_step.check_step(self.plant, self.dt_physics, sc.source)
         self._ready = False
         self.done = True            # until reset()
         self.status, self.message = "ok", ""
@@ -130,6 +136,8 @@ class Twin:
         self._TH = [0.0] * (N + 1)
         self._W = [0.0] * (N + 1)
         self._MODE = [0] * (N + 1)
+        if plant.belt is not None:     # the motor's angle and velocity per row
+            self._PHM, self._WM = [0.0] * (N + 1), [0.0] * (N + 1)
         self._TAU: list[float] = []    # per hold: the torque held (Nm)
         self._HOLD: list[int] = []     # per hold: its first physics row
         self._i = 0                    # physics steps done (in this window)
@@ -138,7 +146,7 @@ class Twin:
         self._warned, self._calm = d.warning.number, bytes(d.warning.number.nbytes)
         self._th, self._w = d.qpos.item(plant.qadr), d.qvel.item(plant.dof)
         self._cth = cos(self._th)
-        self._steps = self._stepper()
+        self._steps = self._stepper() if plant.belt is None else self._belt_stepper()
         self._ready = True
         self.done = N <= 0
         return self.observe()
@@ -245,6 +253,32 @@ class Twin:
 
         return steps
 
+    def _belt_stepper(self):
+        """The per-step loop of a compliant plant (twin.core.belt_step): the same signature
+        as ``_stepper``'s, the motor's angle and velocity kept per row too."""
+        plant = self.plant
+        stepper = belt_step.BeltStepper(plant, self.dt_physics, self._rest_mode, *self.range)
+        ctrl, imotor, icut = plant.data.ctrl, plant.i_motor, plant.i_cut
+        cutl, TH, W, MODE, PHM, WM = self._cutl, self._TH, self._W, self._MODE, self._PHM, \
+            self._WM
+        state, step = stepper.state, stepper.step
+
+        def steps(tau, i, n, has_cut, th, w, cth):
+            ctrl[imotor] = tau
+            i_end = i + n
+            c = 0.0
+            while i < i_end:
+                if has_cut:
+                    c = cutl[i]
+                    ctrl[icut] = c
+                TH[i], W[i], PHM[i], WM[i] = state()
+                MODE[i] = step(c)
+                i += 1
+            th, w = state()[:2]
+            return i, th, w, cos(th)
+
+        return steps
+
     def flush(self) -> None:
         """Drop the rows held so far (an unbounded run: whoever keeps them takes
         ``history()`` first, as runner.run's ``sink`` does); the current state becomes the
@@ -259,7 +293,11 @@ class Twin:
 
     def observe(self) -> PlantState:
         """The true state now."""
-        return PlantState(self.time, self._th, self._w, self.plant.mode)
+        belt = self.plant.belt
+        if belt is None:
+            return PlantState(self.time, self._th, self._w, self.plant.mode)
+        return PlantState(self.time, self._th, self._w, self.plant.mode,
+                          self.plant.data.qvel.item(belt.dof))
 
     def load_torque(self, theta, theta_dot, cut=0.0):
         """τ_lt = m g d cos θ + τ_cut − b θ̇ (Nm): the torque on the gear (vectorised)."""
@@ -327,7 +365,7 @@ class Twin:
 
     def _rest_mode(self, th: float, tb: float, tlt: float) -> tuple[int, int]:
         """The power-flow rule at rest, and the end stop: pushed against it, the axis stays."""
-        mode, sigma = self.plant.gear.mode(0.0, tb, tlt)
+        mode, sigma = self._gear.mode(0.0, tb, tlt)
         lo, hi = self.range
         if (sigma > 0 and th >= hi) or (sigma < 0 and th <= lo):
             return STUCK, 0
@@ -341,7 +379,7 @@ class Twin:
         from its own state by the same rule as every step.
         """
         plant = self.plant
-        gear, der = plant.gear, plant.derived
+        gear, der = self._gear, plant.derived
         n = self._i
         th, w = self._th, self._w
         TH = self._TH[:n + 1]
@@ -351,14 +389,24 @@ class Twin:
         TAU = self.held(n + 1)
         TLT = self.load_torque(TH, W, self.cut[:n + 1] if self._has_cut else 0.0)
         MODE = np.asarray(self._MODE[:n + 1], dtype=np.int8)
-        tb_n = der.i_b * TAU[n]
+        motor = {}
+        if plant.belt is None:
+            TB = der.i_b * TAU
+        else:          # behind the belt the worm's torque is i_b τ_s, a state
+            PHM, WM = self._PHM[:n + 1], self._WM[:n + 1]
+            PHM[n], WM[n] = plant.data.qpos.item(plant.belt.qadr), \
+                plant.data.qvel.item(plant.belt.dof)
+            PHM, WM = np.asarray(PHM), np.asarray(WM)
+            TB = der.i_b * plant.belt.belt_torque(TH, W, PHM, WM)
+            motor = {"motor_angle": PHM, "motor_velocity": WM}
+        tb_n = float(TB[n])
         MODE[n] = (self._rest_mode(th, tb_n, TLT[n]) if w == 0.0 else
                    gear.mode(w, tb_n, TLT[n]))[0]
         t = self.t_rows[:n + 1]
         ref, ref_dot, _ = self.task.setpoint(t)
         return {"t": t, "theta": TH, "theta_dot": W, "theta_ref": ref, "theta_ref_dot": ref_dot,
                 "tau_m": TAU, "mode": MODE, "tau_load": TLT,
-                "p_loss": gear.loss_power(MODE, W, der.i_b * TAU, TLT)}
+                "p_loss": gear.loss_power(MODE, W, TB, TLT), **motor}
 
     def held(self, rows: int) -> np.ndarray:
         """The torque held on each of the first ``rows`` physics rows of the window (Nm); rows

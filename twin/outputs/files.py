@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.errors import ScenarioError
-from twin.core.result import COLUMNS, EXTRA_COLUMNS
+from twin.core.result import COLUMNS, EXTRA_COLUMNS, MOTOR_COLUMNS
 from twin.core.wormgear import MODE_NAMES
 
 
@@ -120,12 +120,16 @@ def write_all_atomic(files: dict, written: dict | None = None) -> dict[str, Path
 
 
 def timeseries_csv(result) -> str:
-    """timeseries.csv: the contract's columns, then tau_load, p_loss, then controller signals
-    (at the last control instant, held, as the zero-order hold sees them)."""
+    """timeseries.csv: the contract's columns, then tau_load, p_loss, on a compliant plant
+    motor_angle, motor_velocity, then controller signals (at the last control instant, held,
+    as the zero-order hold sees them)."""
     cols = [result.t, result.theta, result.theta_dot, result.theta_ref, result.theta_ref_dot,
             result.theta_meas, result.tau_m]
     extra = [result.tau_load, result.p_loss]
     names = list(COLUMNS) + list(EXTRA_COLUMNS)
+    if result.motor_angle is not None:
+        names += MOTOR_COLUMNS
+        extra += [result.motor_angle, result.motor_velocity]
     if result.signals and len(result.t_control) and all(len(v) for v in result.signals.values()):
         idx = np.minimum(np.searchsorted(result.t_control, result.t + 1e-12, side="right") - 1,
                          len(result.t_control) - 1)
