@@ -346,7 +346,8 @@ def test_scenario_toml_has_every_default_filled_in(good_run):
     assert d["sim"]["dt_physics"] == 0.005 and d["sim"]["seed"] == 0
     assert d["reference"] == {"kind": "sine", "amplitude": 0.5, "omega": math.pi, "phase": 0.0}
     assert d["controller"] == {"kind": "tsmc_sat", "c": 15.0, "k": 5.0, "delta": 0.05}
-    assert set(d["plant"]) == {f for f in PlantParams.__dataclass_fields__}
+    assert set(d["plant"]) == {f for f in PlantParams.__dataclass_fields__} - {
+        "belt_stiffness", "belt_damping"}                    # rigid: no belt keys
     assert d["plant"]["mu"] == 0.15 and d["plant"]["torque_limit"] == 50.0
     assert d["sensors"] == {"encoder_step_deg": 1e-4, "velocity": "estimate"}
     assert d["metrics"] == {"settle_time": 0.1}

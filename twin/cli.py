@@ -209,6 +209,11 @@ def cmd_excite(args) -> int:
     return excite_main(args)
 
 
+def cmd_frf(args) -> int:
+    from twin.studies.frf import main as frf_main
+    return frf_main(args)
+
+
 def cmd_reproduce(args) -> int:
     from twin.studies.reproduce import main as reproduce_main
     return reproduce_main(args)
@@ -375,6 +380,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--base", metavar="SCENARIO.toml",
                    help="design with this scenario's [plant] (default: the model)")
     e.set_defaults(func=cmd_excite)
+
+    f = sub.add_parser("frf", help="frequency response, motor torque to motor velocity "
+                       "(docs/model.md, 'A compliant belt')")
+    f.add_argument("scenario", metavar="SCENARIO.toml", help="its [plant] and sim.dt_physics")
+    f.add_argument("--out", required=True, metavar="DIR", help="frf.csv, frf.json, frf.png")
+    f.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", default=[])
+    f.add_argument("--speed", type=float, default=0.2,
+                   help="rad/s, |θ̇| of the operating point (mode fwd; default 0.2)")
+    f.add_argument("--amplitude", type=float, default=1.0,
+                   help="Nm, RMS of the multisine (default 1)")
+    f.add_argument("--period", type=float, default=1.0,
+                   help="s, multisine period = 1/line spacing (default 1)")
+    f.add_argument("--periods", type=int, default=4,
+                   help="periods run, the first dropped (default 4)")
+    f.add_argument("--fmax", type=float, default=None,
+                   help="Hz, highest line (default 3 f_r of the belt, or 500 Hz; < 1/(4 dt))")
+    f.set_defaults(func=cmd_frf)
     return p
 
 

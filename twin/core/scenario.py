@@ -127,7 +127,10 @@ class Scenario:
             sc = replace(sc, plant=replace(sc.plant, **{
                 f.name: plant_values[f.name] for f in fields(PlantParams)
                 if getattr(sc.plant, f.name) is None and plant_values.get(f.name) is not None}))
-        return _write(sc)
+        d = _write(sc)
+        if sc.plant.belt_stiffness is None and sc.plant.belt_damping == 0.0:
+            d.get("plant", {}).pop("belt_damping", None)   # a rigid plant has no belt
+        return d
 
 
 SECTIONS = tuple(f.name for f in fields(Scenario) if f.metadata.get("file", True))
