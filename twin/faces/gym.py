@@ -141,7 +141,8 @@ class AAxisEnv(gym.Env):
         self._obs, self._tau_prev, self._tau = obs, None, 0.0
         info = self._info(obs)
         info["plant"] = dict(overrides or {})
-        return np.array(obs.measurement, dtype=np.float32), info
+        # the first five fields (the motor velocity is not in the observation space)
+        return np.array(obs.measurement[:5], dtype=np.float32), info
 
     def step(self, action):
         try:
@@ -167,7 +168,7 @@ class AAxisEnv(gym.Env):
         tw = loop.twin
         terminated = tw.status == "diverged"
         truncated = tw.done and not terminated
-        return (np.array(m, dtype=np.float32), float(reward), terminated, truncated,
+        return (np.array(m[:5], dtype=np.float32), float(reward), terminated, truncated,
                 self._info(obs))
 
     def render(self):
