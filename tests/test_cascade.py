@@ -112,3 +112,29 @@ def test_cascade_needs_the_worm_gear_ratio_and_checks_its_weights():
 def test_measurement_without_motor_velocity_is_the_old_five_fields():
     m = Measurement(0.1, 0.2, 0.3, 0.4, 0.5)
     assert m.motor_velocity is None and tuple(m)[:5] == (0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+def test_shipped_cascade_scenario_meets_its_bounds():
+    from pathlib import Path
+
+    from twin.core import metrics
+    from twin.core.runner import simulate
+    from twin.core.scenario import load_scenario
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "examples" /
+                       "sine_cascade.toml")
+    r = simulate(sc)
+    m = metrics.compute(r)
+    assert metrics.check_expect(m, sc.expect) == []
+    assert 5e-4 < m["max_abs_error"] < 1.05e-3
+
+
+def test_on_a_compliant_plant_the_speed_loop_reads_the_motor_encoder():
+    from twin.core.runner import simulate
+    sc = {"name": "c", "sim": {"duration": 0.2, "dt_physics": 1e-4},
+          "reference": {"kind": "sine", "amplitude": 0.1, "omega": 3.0},
+          "controller": {"kind": "cascade"},
+          "plant": {"belt_stiffness": 1e4, "belt_damping": 1.0}}
+    r = simulate(sc)
+    rows = np.searchsorted(r.t, r.t_control)              # the row of each control instant
+    np.testing.assert_array_equal(r.signals["w_m"], r.motor_velocity[rows])
+    assert np.any(r.signals["w_m"] != N * r.theta_dot[rows])
