@@ -141,37 +141,75 @@ class BeltSolution:
                 "mode": list(modes)}
 
 
+class _Model:
+    """The two-DOF equations of one parameter set: torques, the band, the mode rules and the
+    right-hand side and event functions of a segment (state s = (θ, θ̇, δ, δ̇))."""
+
+    def __init__(self, **params):
+        p = _params(params)
+        d = derived(**params)
+        self.p, self.d = p, d
+        self.J_1, self.A_2, self.J_g, self.i_b, self.N = (d[x] for x in
+                                                          ("J_1", "A_2", "J_g", "i_b", "N"))
+        self.k, self.c, self.C = d["k"], d["c"], {"fwd": d["C1"], "back": d["C2"]}
+        self.mgd = float(p["m"]) * float(p["g"]) * float(p["d"])
+        self.b, self.tau_cut = float(p["b"]), float(p["tau_cut"])
+
+    def tau_lt(self, th, w):
+        return self.mgd * math.cos(th) + self.tau_cut - self.b * w
+
+    def tau_b(self, s):
+        return self.i_b * (self.k * s[2] + self.c * s[3])
+
+    def phi(self, s):
+        return self.J_g * self.tau_b(s) - self.A_2 * self.tau_lt(s[0], s[1])
+
+    def rest(self, s):
+        """The band rule at rest (tests/oracle.py's, with A_2 for A)."""
+        p = self.p
+        return oracle.rest_decision(
+            self.tau_b(s), self.tau_lt(s[0], 0.0), J_w=self.A_2 / self.d["i_wg"], J_g=self.J_g,
+            i_wg=self.d["i_wg"], i_b=self.i_b, alpha_deg=p["alpha_deg"],
+            lambda_deg=p["lambda_deg"], r_w=p["r_w"], r_g=p["r_g"], mu=p["mu"], m=p["m"],
+            d=p["d"], g=p["g"], b=self.b, tau_cut=self.tau_cut, mesh=p["mesh"])
+
+    def segment(self, mode, direction, tau_m, s0):
+        """(rhs, event functions, their names) of a segment in ``mode`` under τ_m."""
+        k, c, J_1, N = self.k, self.c, self.J_1, self.N
+        if mode == "stuck":
+            tl = self.tau_lt(s0[0], 0.0)
+            lo, hi = sorted((-self.C["fwd"] * tl, -self.C["back"] * tl))
+
+            def rhs(_t, s):
+                return [0.0, 0.0, s[3], (tau_m - k * s[2] - c * s[3]) / J_1]
+            evs = (lambda _t, s: hi - self.tau_b(s), lambda _t, s: self.tau_b(s) - lo)
+            names = ("start+", "start-")
+        else:
+            Cm, sgn = self.C[mode], (1.0 if mode == "fwd" else -1.0)
+            inv = 1.0 / (self.A_2 + Cm * self.J_g)
+
+            def rhs(_t, s):
+                ts = k * s[2] + c * s[3]
+                acc = (self.i_b * ts + Cm * self.tau_lt(s[0], s[1])) * inv
+                return [s[1], acc, s[3], (tau_m - ts) / J_1 - N * acc]
+            evs = (lambda _t, s: direction * s[1], lambda _t, s: sgn * direction * self.phi(s))
+            names = ("stop", "switch")
+        for e in evs:
+            e.terminal, e.direction = True, -1
+        return rhs, evs, names
+
+
 def solve(schedule, t_end: float, x0=(0.0, 0.0), *, rtol: float = 1e-11, atol: float = 1e-13,
           max_step: float | None = None, max_segments: int = 100_000,
           **params) -> BeltSolution:
     """Integrate the two-DOF model from rest of the belt: θ(0), θ̇(0) = x0, δ(0) = δ̇(0) = 0
     (φ_m(0) = N θ0, ω_m(0) = N θ̇0), under the motor-torque schedule [(t_i, τ_m_i), ...]."""
-    p = _params(params)
-    d = derived(**params)
-    J_1, A_2, J_g, c1, c2, i_b, N = (d[k] for k in ("J_1", "A_2", "J_g", "C1", "C2", "i_b", "N"))
-    k, c = d["k"], d["c"]
-    mgd = float(p["m"]) * float(p["g"]) * float(p["d"])
-    b, tau_cut = float(p["b"]), float(p["tau_cut"])
-    C = {"fwd": c1, "back": c2}
+    model = _Model(**params)
     if max_step is None:
         f_fast = max(two_mass(m, **params)["f_r"] for m in ("fwd", "back"))
         max_step = min(0.02, 1.0 / (4.0 * f_fast))
     times = [float(t) for t, _ in schedule]
     breaks = sorted({x for x in times if 0.0 < x < t_end} | {float(t_end)})
-
-    def tau_lt(th, w):
-        return mgd * math.cos(th) + tau_cut - b * w
-
-    def tau_b(y):
-        return i_b * (k * y[2] + c * y[3])
-
-    def band(th):
-        tl = tau_lt(th, 0.0)
-        return sorted((-c1 * tl, -c2 * tl))
-
-    def phi(y):
-        return J_g * tau_b(y) - A_2 * tau_lt(y[0], y[1])
-
     segments: list[Segment] = []
     events: list[tuple[float, str]] = []
     t = 0.0
@@ -184,76 +222,40 @@ def solve(schedule, t_end: float, x0=(0.0, 0.0), *, rtol: float = 1e-11, atol: f
         if forced is not None:
             mode, direction = forced
         elif y[1] == 0.0:
-            mode, direction = oracle.rest_decision(
-                tau_b(y), tau_lt(y[0], 0.0), J_w=A_2 / d["i_wg"], J_g=J_g, i_wg=d["i_wg"],
-                i_b=i_b, alpha_deg=p["alpha_deg"], lambda_deg=p["lambda_deg"], r_w=p["r_w"],
-                r_g=p["r_g"], mu=p["mu"], m=p["m"], d=p["d"], g=p["g"], b=b, tau_cut=tau_cut,
-                mesh=p["mesh"])
+            mode, direction = model.rest(y)
         else:
             direction = 1 if y[1] > 0 else -1
-            mode = "fwd" if phi(y) * direction > 0 else "back"
+            mode = "fwd" if model.phi(y) * direction > 0 else "back"
         forced = None
         if t >= t_end:
             segments.append(Segment(t, t, mode, tau_m, tuple(y)))
             break
         t_next = next(x for x in breaks if x > t)
-        if mode == "stuck":
-            th = y[0]
-            lo, hi = band(th)
-
-            def rhs(_t, s, tau_m=tau_m):
-                ts = k * s[2] + c * s[3]
-                return [0.0, 0.0, s[3], (tau_m - ts) / J_1]
-
-            def ev_hi(_t, s, hi=hi):
-                return hi - tau_b(s)
-
-            def ev_lo(_t, s, lo=lo):
-                return tau_b(s) - lo
-            evs = (ev_hi, ev_lo)
-            names = ("start+", "start-")
-        else:
-            Cm, sgn = C[mode], (1.0 if mode == "fwd" else -1.0)
-            inv = 1.0 / (A_2 + Cm * J_g)
-
-            def rhs(_t, s, tau_m=tau_m, Cm=Cm, inv=inv):
-                ts = k * s[2] + c * s[3]
-                acc = (i_b * ts + Cm * tau_lt(s[0], s[1])) * inv
-                return [s[1], acc, s[3], (tau_m - ts) / J_1 - N * acc]
-
-            def ev_stop(_t, s, direction=direction):
-                return direction * s[1]
-
-            def ev_switch(_t, s, direction=direction, sgn=sgn):
-                return sgn * direction * phi(s)
-            evs = (ev_stop, ev_switch)
-            names = ("stop", "switch")
-        for e in evs:
-            e.terminal, e.direction = True, -1
+        rhs, evs, names = model.segment(mode, direction, tau_m, y)
         res = solve_ivp(rhs, (t, t_next), y, method="DOP853", rtol=rtol, atol=atol,
                         dense_output=True, events=evs, max_step=max_step)
         if res.status < 0:
             raise RuntimeError(f"oracle_belt: solve_ivp failed: {res.message}")
         segments.append(Segment(t, t_next, mode, tau_m, tuple(y), res.sol))
-        if res.status == 1:
-            t_ev, kind, y_ev = math.inf, None, None
-            for j, name in enumerate(names):
-                if len(res.t_events[j]) and res.t_events[j][0] < t_ev:
-                    t_ev, kind, y_ev = float(res.t_events[j][0]), name, res.y_events[j][0]
-            segments[-1].t1 = t_ev
-            t, y = t_ev, [float(v) for v in y_ev]
-            if kind == "stop":
-                y[1] = 0.0
-            elif kind == "switch":
-                forced = ("back" if mode == "fwd" else "fwd", direction)
-            else:                      # the belt torque left the band: the axis starts
-                direction = 1 if kind == "start+" else -1
-                forced = ("fwd" if phi(y) * direction > 0 else "back", direction)
-                kind = "start"
-            events.append((t, kind))
+        if res.status != 1:
+            t, y = t_next, [float(v) for v in res.y[:, -1]]
             continue
-        t, y = t_next, [float(v) for v in res.y[:, -1]]
-    return BeltSolution(segments, events, p)
+        t_ev, kind, y_ev = math.inf, None, None
+        for j, name in enumerate(names):
+            if len(res.t_events[j]) and res.t_events[j][0] < t_ev:
+                t_ev, kind, y_ev = float(res.t_events[j][0]), name, res.y_events[j][0]
+        segments[-1].t1 = t_ev
+        t, y = t_ev, [float(v) for v in y_ev]
+        if kind == "stop":
+            y[1] = 0.0
+        elif kind == "switch":
+            forced = ("back" if mode == "fwd" else "fwd", direction)
+        else:                      # the belt torque left the band: the axis starts
+            direction = 1 if kind == "start+" else -1
+            forced = ("fwd" if model.phi(y) * direction > 0 else "back", direction)
+            kind = "start"
+        events.append((t, kind))
+    return BeltSolution(segments, events, model.p)
 
 
 def energy_terms(sol: BeltSolution, n_per_segment: int = 2001) -> dict[str, float]:
