@@ -35,7 +35,7 @@ CONTROLLERS = (
     ("FSMC robust, paper", "paper/sine_fsmc_robust.toml", {}),
     ("FSMC robust, tuned (c 31.7, k 8.28, Δ 0.0841)", "paper/sine_fsmc_robust.toml",
      {"c": 31.7, "k": 8.28, "delta": 0.0841}),
-    ("cascade, shipped", "examples/sine_cascade.toml", {}),
+    ("cascade, tuned on the rigid plant (shipped)", "examples/sine_cascade.toml", {}),
 )
 
 
@@ -99,7 +99,7 @@ def figure(rows: dict, ks: list, path: Path) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/belt_study")
-    p.add_argument("--stiffness", default="1e5,3e4,1e4,3e3,1e3")
+    p.add_argument("--stiffness", default="1e5,3e4,1e4,3e3,1e3,300,100")
     p.add_argument("--zeta", type=float, default=0.05)
     a = p.parse_args(argv)
     ks = [None] + [float(x) for x in a.stiffness.split(",")]
