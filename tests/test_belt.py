@@ -154,3 +154,34 @@ def test_a_physics_step_too_long_for_the_belt_is_bad_input():
     with pytest.raises(ScenarioError) as err:
         simulate(scenario(1e4, 0.0, 0.005))
     assert err.value.where == "sim.dt_physics" and "belt" in str(err.value)
+
+
+def test_cutting_torque_and_viscous_friction_match_the_oracle():
+    """A constant cutting torque (steps from t = 0) and bearing friction behind the belt."""
+    sc = scenario(1e4, 0.5, 1e-4, plant={"belt_stiffness": 1e4, "belt_damping": 0.5,
+                                         "viscous": 30.0},
+                  disturbance={"kind": "steps", "torque": [[0.0, -20.0]]})
+    r = simulate(sc)
+    assert r.status == "ok", r.message
+    o = oracle_belt.solve(SCHEDULE, 1.0, k=1e4, c=0.5, b=30.0, tau_cut=-20.0)(r.t)
+    assert set(np.unique(r.mode)) >= {STUCK, FWD}
+    assert np.max(np.abs(r.theta - o["theta"])) <= 1e-9
+
+
+def test_end_stop_holds_a_compliant_axis():
+    """Lowered onto the +30° end (plant.joint_limit): θ stops there (θ̇ := 0) while the motor
+    runs on into the belt; the wound belt throws the axis back off the end a few times (the
+    spring's energy, damped) until it rests on it, pushed."""
+    hi = math.radians(30.0)
+    sc = scenario(1e4, 0.5, 1e-4, T=1.0, schedule=[(0.0, 10.0)],
+                  plant={"belt_stiffness": 1e4, "belt_damping": 0.5, "joint_limit": True})
+    sc["sim"]["x0"] = [0.45, 0.0]
+    r = simulate(sc)
+    assert r.status == "ok", r.message
+    assert np.max(r.theta) <= hi
+    at = np.flatnonzero(r.theta == hi)
+    assert len(at) and r.theta_dot[at[0]] == 0.0
+    assert 0.0 < hi - np.min(r.theta[at[0]:]) < 0.02          # bounces back, a little
+    last = r.t >= 0.8
+    assert np.all(r.theta[last] == hi) and np.all(r.theta_dot[last] == 0.0)
+    assert np.all(r.mode[last] == STUCK)
