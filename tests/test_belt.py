@@ -18,10 +18,9 @@ from twin.core.wormgear import BACK, FWD, STUCK
 from twin.errors import ScenarioError
 
 try:                                   # tests/ as a package or as a plain directory
-    from tests import oracle, oracle_belt
+    from tests import oracle_belt
     from tests.conftest import A, I_B, I_WG, J_B1, J_B2, J_E, J_G, J_M, J_W0, MGD, mesh_c1, mesh_c2
 except ImportError:                    # pragma: no cover
-    import oracle
     import oracle_belt
     from conftest import A, I_B, I_WG, J_B1, J_B2, J_E, J_G, J_M, J_W0, MGD, mesh_c1, mesh_c2
 

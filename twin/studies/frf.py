@@ -3,13 +3,13 @@
 A drive's measuring function, done on the twin: about an operating point of constant velocity
 in mesh mode ``fwd`` (the motor lifts the load: θ̇ against the load torque's sign), a periodic
 multisine torque (Schroeder phases, one line per 1/period Hz) is added to the torque that
-holds the operating point: the load's torque by eq. 1 in ``fwd`` plus a weak motor-speed P
-loop (far below the band measured) that keeps the mean speed; the analysed periods are
-centred on the scenario's θ0 (the load torque drifts least there when θ0 = 0). The twin runs it with the torque
-held one physics step (the control period is set to dt_physics) and the true motor velocity
-(φ̇_m on a compliant plant, i_b·i_wg·θ̇ on a rigid one) is the output. The estimate is
-S_uy/S_uu (scipy.signal.csd/welch, boxcar window over whole periods, the first period dropped
-as the transient), with the coherence, at the excited lines only.
+holds the operating point: the load's torque by eq. 1 in ``fwd`` plus a motor-speed P loop of
+HOLD_HZ bandwidth (below the band measured) that keeps the mean speed; the analysed periods
+are centred on the scenario's θ0 (the load torque drifts least there when θ0 = 0). The twin
+runs it with the torque held one physics step (the control period is set to dt_physics) and
+the true motor velocity (φ̇_m on a compliant plant, i_b·i_wg·θ̇ on a rigid one) is the
+output. The estimate is S_uy/S_uu (scipy.signal.csd/welch, boxcar window over whole periods,
+the first period dropped as the transient), with the coherence, at the excited lines only.
 
 Outputs in DIR: ``frf.csv`` (frequency_hz, gain_db, phase_deg, coherence), ``frf.json``
 (resonance_hz, antiresonance_hz, mode, the operating point, the fraction of rows in that mode,
@@ -132,7 +132,7 @@ def measure(raw: dict, ex: Experiment, source: str | None = None) -> dict:
     """Run the experiment of ``raw`` (a scenario dict) and estimate the response."""
     from scipy import signal
 
-    from twin.core.runner import prepare, run
+    from twin.core.runner import prepare
     from twin.core.scenario import from_dict
     from twin.errors import ScenarioError
 
@@ -277,7 +277,8 @@ def main(args) -> int:
     try:
         m = measure(raw, ex, src)
     except RuntimeError as e:
-        print(f"error: {e}")
+        import sys
+        print(f"error: {e}", file=sys.stderr)
         return EXIT_DIVERGED
     try:
         write(m, out, raw.get("name", Path(src).stem))
