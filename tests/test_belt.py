@@ -184,3 +184,17 @@ def test_end_stop_holds_a_compliant_axis():
     last = r.t >= 0.8
     assert np.all(r.theta[last] == hi) and np.all(r.theta_dot[last] == 0.0)
     assert np.all(r.mode[last] == STUCK)
+
+
+# full torque both ways: the ringing belt carries φ = J_g τ_b − A_2 τ_lt through zero while
+# moving, fwd <-> back switches by the dozen (hundreds undamped)
+FULL_TORQUE = [(0.0, 50.0), (0.2, 0.0), (0.4, -50.0), (0.6, 0.0)]
+
+
+@pytest.mark.parametrize("c,dt,tol", [(0.5, 1e-4, 2e-9), (0.0, 5e-5, 1e-6)])
+def test_switches_while_moving_match_the_oracle(c, dt, tol):
+    sol = oracle_belt.solve(FULL_TORQUE, 1.0, k=1e4, c=c)
+    assert sum(kind == "switch" for _, kind in sol.events) >= 10
+    r = simulate(scenario(1e4, c, dt, schedule=FULL_TORQUE))
+    assert r.status == "ok", r.message
+    assert np.max(np.abs(r.theta - sol(r.t)["theta"])) <= tol
