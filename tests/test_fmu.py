@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 import zipfile
@@ -341,3 +342,305 @@ def test_importing_twin_does_not_import_the_fmi_packages():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env=ENV)
     assert r.stdout.strip() == "False", r.stderr
+
+
+# -- the FMI 2.0 state machine, through fmpy's low-level FMU2Slave -----------------------------
+_LOG: list = []          # (instance name, status, message) of every FMU instance here
+_CALLBACKS = []
+
+
+def _callbacks():
+    """One set of callbacks for all instances (fmpy's logger proxy, which formats the
+    message's arguments, is one per process): messages are told apart by instance name."""
+    if not _CALLBACKS:
+        from ctypes import byref
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+        from fmpy.logging import addLoggerProxy
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(lambda env, name, status, cat, msg:
+                                           _LOG.append((name.decode(), status, msg.decode())))
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(cb))
+        _CALLBACKS.append(cb)
+    return _CALLBACKS[0]
+
+
+class Slave:
+    """An instance of the FMU driven call by call, its log messages kept as (status, text)."""
+
+    def __init__(self, fmu, where):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        md = read_model_description(str(fmu))
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        self.name = where.name
+        self.s = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(where)),
+                           modelIdentifier=md.coSimulation.modelIdentifier, instanceName=self.name)
+        self.s.instantiate(callbacks=_callbacks(), loggingOn=True)
+
+    @property
+    def log(self):
+        return [(s, m) for n, s, m in _LOG if n == self.name]
+
+    def call(self, name, *args):
+        """The status of one call (0 ok, 2 discard, 3 error, 4 fatal) and the log it wrote."""
+        from fmpy.fmi1 import FMICallException
+        n = len(self.log)
+        try:
+            getattr(self.s, name)(*args)
+            status = 0
+        except FMICallException as e:
+            status = int(str(e).split("status ")[1].split()[0])
+        return status, [m for _, m in self.log[n:]], [s for s, _ in self.log[n:]]
+
+    def start(self, stop=None, start=0.0):
+        assert self.call("setupExperiment", None, start, stop)[0] == 0
+        assert self.call("enterInitializationMode")[0] == 0
+        assert self.call("exitInitializationMode")[0] == 0
+
+    def real(self, name):
+        return self.s.getReal([self.vr[name]])[0]
+
+    def steps(self, n, h=0.01, t0=0.0, tau=20.0):
+        out = []
+        for k in range(n):
+            self.s.setReal([self.vr["tau_m"]], [tau])
+            assert self.call("doStep", t0 + k * h, h)[0] == 0
+            out.append(self.real("theta"))
+        return out
+
+    def close(self):
+        self.call("terminate")
+        self.s.freeInstance()
+
+
+@pytest.fixture
+def slave(built, tmp_path):
+    made = []
+
+    def make():
+        made.append(Slave(built[0], tmp_path / f"unzip{len(made)}"))
+        return made[-1]
+    yield make
+    for s in made:
+        s.close()
+
+
+def reference_theta(slave, n, **kw):
+    s = slave()
+    s.start(stop=n * 0.01)
+    return s.steps(n, **kw)
+
+
+def test_an_infinite_stop_time_runs_until_stopped_and_terminates(slave):
+    s = slave()
+    status, log, _ = s.call("setupExperiment", None, 0.0, math.inf)
+    assert status == 0 and log == []
+    assert s.call("enterInitializationMode")[0] == 0 and s.call("exitInitializationMode")[0] == 0
+    # past the scenario's duration (1.2 s) and the twin's window of 2000 physics steps (10 s)
+    theta = s.steps(1100)
+    assert theta[:50] == reference_theta(slave, 50)
+    assert s.real("theta") == theta[-1] and math.isfinite(theta[-1])
+    assert s.call("terminate")[0] == 0
+
+
+def test_a_fixed_parameter_set_after_initialization_is_refused_and_changes_nothing(slave):
+    ref = reference_theta(slave, 40)
+    s = slave()
+    s.start(stop=0.4)
+    first = s.steps(20)
+    status, log, levels = s.call("setReal", [s.vr["plant.mu"]], [0.3])
+    # pythonfmu 0.7 returns fmi2OK from setReal (see docs/fmu.md); the refusal is in the log
+    assert status == 0 and levels == [3] and "plant.mu is a fixed parameter" in log[0]
+    assert s.real("plant.mu") == 0.15
+    assert first + s.steps(20, t0=0.2) == ref            # the run is the run without the set
+    # before exitInitializationMode it is taken
+    p = slave()
+    assert p.call("setupExperiment", None, 0.0, 0.4)[0] == 0
+    assert p.call("setReal", [p.vr["plant.mu"]], [0.3])[1] == []
+    assert p.call("enterInitializationMode")[0] == 0 and p.call("exitInitializationMode")[0] == 0
+    assert p.real("plant.mu") == 0.3 and p.steps(40) != ref
+
+
+def test_setting_an_output_is_refused_and_changes_nothing(slave):
+    s = slave()
+    s.start(stop=0.4)
+    s.steps(5)
+    before = s.real("theta")
+    status, log, levels = s.call("setReal", [s.vr["theta"]], [3.0])
+    assert status == 0 and levels == [3] and "theta is an output" in log[0]
+    assert s.real("theta") == before
+    status, log, levels = s.call("setReal", [99999], [1.0])         # no such variable
+    assert levels == [3] and "value reference 99999" in log[0]
+    assert s.steps(5, t0=0.05) == reference_theta(slave, 10)[5:]
+
+
+@pytest.mark.parametrize("h, why", [(math.nan, "not a finite number"), (-0.01, "not a finite"),
+                                    (math.inf, "not a finite"), (0.0075, "whole number")])
+def test_a_step_of_a_bad_size_is_discarded_with_its_reason_and_the_run_goes_on(slave, h, why):
+    s = slave()
+    s.start(stop=0.4)
+    s.steps(3)
+    status, log, levels = s.call("doStep", 0.03, h)
+    assert status == 2 and levels == [2] and why in log[0]
+    assert s.steps(7, t0=0.03) == reference_theta(slave, 10)[3:]
+
+
+def test_a_step_past_the_stop_time_or_off_the_slaves_time_is_discarded(slave):
+    s = slave()
+    s.start(stop=0.1)
+    s.steps(8)
+    status, log, _ = s.call("doStep", 0.08, 0.03)
+    assert status == 2 and "past the stop time (0.1 s)" in log[0]
+    status, log, _ = s.call("doStep", 0.09, 0.01)
+    assert status == 2 and "not the slave's time 0.08" in log[0]
+    assert s.steps(2, t0=0.08) and s.call("doStep", 0.1, 0.01)[0] == 2
+
+
+def test_a_stop_time_before_the_start_time_is_refused_and_no_step_is_taken(slave):
+    s = slave()
+    status, log, levels = s.call("setupExperiment", None, 1.0, 0.5)
+    assert status == 0 and levels == [3] and "stopTime 0.5 s is not after startTime 1.0 s" in log[0]
+    s.call("enterInitializationMode")
+    s.call("exitInitializationMode")
+    status, log, _ = s.call("doStep", 1.0, 0.01)
+    assert status == 2 and "error state (fmi2SetupExperiment: stopTime 0.5" in log[0]
+
+
+def test_a_step_before_initialization_or_after_reset_is_discarded(slave):
+    s = slave()
+    status, log, _ = s.call("doStep", 0.0, 0.01)
+    assert status == 2 and "in state instantiated" in log[0]
+    s.start(stop=0.4)
+    s.steps(3)
+    assert s.call("reset")[0] == 0
+    status, log, _ = s.call("doStep", 0.03, 0.01)
+    assert status == 2 and "in state instantiated" in log[0]
+    status, log, _ = s.call("doStep", 0.0, 0.01)
+    assert status == 2
+    # initialised again, it runs from the start
+    s.start(stop=0.4)
+    assert s.steps(10) == reference_theta(slave, 10)
+    s.call("terminate")
+    status, log, _ = s.call("doStep", 0.1, 0.01)
+    assert status == 2 and "after fmi2Terminate" in log[0], (status, log)
+
+
+def test_a_parameter_the_twin_refuses_is_an_error_state_not_a_crash(slave):
+    s = slave()
+    assert s.call("setupExperiment", None, 0.0, 0.4)[0] == 0
+    assert s.call("setReal", [s.vr["plant.mu"]], [-1.0])[0] == 0
+    s.call("enterInitializationMode")
+    status, log, levels = s.call("exitInitializationMode")
+    assert status == 0 and 3 in levels and any("plant.mu" in m for m in log)
+    status, log, _ = s.call("doStep", 0.0, 0.01)
+    assert status == 2 and "cannot be built" in log[0]
+
+
+# -- the documented host: a Python with numpy and mujoco only ----------------------------------
+HOST_PACKAGES = ["numpy", "mujoco"]    # docs/fmu.md (mujoco 4.x); fmpy only drives the FMU here
+
+
+def _closure(names) -> dict:
+    """The installed distributions ``names`` need at run time (extras left out)."""
+    import importlib.metadata as md
+    seen, todo = {}, list(names)
+    while todo:
+        name = todo.pop()
+        key = re.sub(r"[-_.]+", "-", name).lower()
+        if key in seen:
+            continue
+        try:
+            dist = md.distribution(name)
+        except md.PackageNotFoundError:      # a requirement for another platform
+            continue
+        seen[key] = dist
+        for req in dist.requires or ():
+            if ";" in req and "extra" in req.split(";", 1)[1]:
+                continue
+            todo.append(re.match(r"[A-Za-z0-9_.\-]+", req).group(0))
+    return seen
+
+
+@pytest.fixture(scope="module")
+def minimal_python(tmp_path_factory):
+    """A fresh virtual environment holding exactly the documented host packages and fmpy
+    (with what they need), each linked from this environment's installed copy: the same
+    files pip would put there, in a second instead of minutes of unpacking."""
+    venv = tmp_path_factory.mktemp("host") / "venv"
+    r = subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)],
+                       capture_output=True, text=True, timeout=120)
+    if r.returncode != 0:
+        pytest.skip(f"cannot create a virtual environment: {r.stderr.strip()[-200:]}")
+    py = venv / "bin" / "python"
+    site = Path(subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()"
+                                "['purelib'])"], capture_output=True, text=True,
+                               timeout=60).stdout.strip())
+    for dist in _closure([*HOST_PACKAGES, "fmpy"]).values():
+        tops = {Path(str(f)).parts[0] for f in dist.files or ()}
+        for top in tops:
+            src = Path(dist.locate_file(top))
+            if src.exists() and not (site / top).exists() and not top.startswith(".."):
+                (site / top).symlink_to(src)
+    return py
+
+
+def test_the_fmu_runs_in_a_python_with_only_numpy_and_mujoco(built, minimal_python, tmp_path):
+    fmu, _ = built
+    code = ("import sys, fmpy, numpy as np\n"
+            "inp = np.array([(0.0, 30.0), (0.5, 30.0)], dtype=[('time', 'f8'), ('tau_m', 'f8')])\n"
+            f"r = fmpy.simulate_fmu({str(fmu)!r}, stop_time=0.5, output_interval=0.01, input=inp,"
+            " output=['theta'])\n"
+            "print(repr(float(r['theta'][-1])), sys.modules['twin'].__file__)\n"
+            "print(sorted(m for m in ('tomli_w', 'scipy', 'dask', 'rerun', 'matplotlib', "
+            "'gymnasium') if m in sys.modules))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    r = subprocess.run([str(minimal_python), "-c", code], capture_output=True, text=True,
+                       cwd=tmp_path, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    first, second = r.stdout.strip().splitlines()[-2:]
+    theta, where = first.split()
+    assert Path(where).parts[-3:] == ("resources", "twin", "__init__.py")
+    assert second == "[]"                       # none of the twin's other dependencies
+    ref = simulate({**load_scenario(SYSID).to_dict(), "controller": {
+        "kind": "open_loop", "torque": [[0.0, 30.0]]}, "sim": {"duration": 0.5}})
+    assert float(theta) == ref.theta[-1]
+    # and the environment lacks them (not merely unimported)
+    missing = subprocess.run([str(minimal_python), "-c", "import tomli_w"], capture_output=True,
+                             text=True, env=env, timeout=60)
+    assert missing.returncode != 0 and "No module named 'tomli_w'" in missing.stderr
+
+
+def test_a_host_without_mujoco_is_told_so_in_the_fmus_log(built, minimal_python, tmp_path):
+    fmu, _ = built
+    code = ("import sys\n"
+            "sys.modules['mujoco'] = None      # the host lacks it\n"
+            "import fmpy, numpy as np\n"
+            "log = []\n"
+            "r = fmpy.simulate_fmu(%r, stop_time=0.1, output_interval=0.01, debug_logging=True,"
+            " logger=lambda c, n, s, cat, m: log.append((s, m.decode())))\n"
+            "print(r['time'][-1]); print([m for s, m in log if s == 3][0])\n") % str(fmu)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    r = subprocess.run([str(minimal_python), "-c", code], capture_output=True, text=True,
+                       cwd=tmp_path, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    last_time, message = r.stdout.strip().splitlines()[-2:]
+    assert float(last_time) == 0.0                      # no step taken (fmi2Discard)
+    assert message.startswith("the FMU needs numpy and mujoco 4.x in the Python that runs it")
+    assert str(minimal_python.parent) in message and "mujoco" in message.split(": ", 1)[1]
+
+
+def test_fmu_builds_a_scenario_whose_metrics_window_a_shorter_run_would_empty(tmp_path):
+    # step_pid's metrics.settle_time is 2 s: a 2 s run leaves no error window, but an FMU
+    # computes no metrics
+    out = tmp_path / "pid.fmu"
+    r = cli("fmu", str(ROOT / "scenarios" / "paper" / "step_pid.toml"), "--with-controller",
+            "--set", "sim.duration=2", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    assert validate_fmu(str(out)) == []
+    run = cli("run", str(ROOT / "scenarios" / "paper" / "step_pid.toml"), "--set",
+              "sim.duration=2", "--out", str(tmp_path / "run"))
+    assert run.returncode == 2 and "metrics.settle_time" in run.stderr   # a run does

@@ -31,14 +31,13 @@ MOTOR_PARTS = ("J_m", "J_e", "J_b1")     # on the motor shaft: J_1
 WORM_PARTS = ("J_w0", "J_b2")            # on the worm shaft: A_2 = (J_w0 + J_b2) i_wg
 
 
-def add_to_spec(spec, p: dict, k: float, c: float) -> None:
+def add_to_spec(spec, J_1: float, ratio: float, k: float, c: float) -> None:
     """Add the motor hinge, the belt tendon and move the motor actuator onto the hinge.
 
-    ``p`` holds the resolved parameter values (PlantParams over the MJCF's). The hinge's body
-    sits on the motor's axis (world +x, through the rotor) with inertia J_1 about it and its
-    centre of mass on it; it has no geoms (the drawn motor side stays static)."""
-    J_1 = sum(p[n] for n in MOTOR_PARTS)
-    ratio = p["i_b"] * p["i_wg"]
+    J_1 (kg m²) the motor side's inertia, ratio N = i_b i_wg, k (Nm/rad) and c (Nm s/rad) the
+    belt's. The hinge's body sits on the motor's axis (world +x, through the rotor) with
+    inertia J_1 about it and its centre of mass on it; it has no geoms (the drawn motor side
+    stays static)."""
     body = spec.worldbody.add_body(name=BELT_BODY, pos=list(spec.body("motor_rotor").pos))
     body.ipos, body.iquat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
     body.mass, body.inertia, body.explicitinertial = 1.0, [J_1, 0.5 * J_1, 0.5 * J_1], True

@@ -120,7 +120,7 @@ def experiment_scenario(raw: dict, ex: Experiment, dt: float) -> dict:
     th0 = float(sc.get("sim", {}).get("x0", [0.0, 0.0])[0])
     sim = dict(sc.get("sim", {}))
     sim.update({"dt_physics": dt, "dt_control": dt, "duration": ex.period * ex.periods,
-                "x0": [th0, 0.0]})
+                "x0": [th0, 0.0]})      # x0 is set to the operating point by measure()
     sc.update({"sim": sim, "sensors": {"encoder_step_deg": 0.0, "velocity": "ideal"},
                "controller": {"kind": "open_loop", "torque": [[0.0, 0.0]]}})
     sc.pop("reference", None)
@@ -165,13 +165,11 @@ def measure(raw: dict, ex: Experiment, source: str | None = None) -> dict:
     from twin.core.loop import ClosedLoop
     from twin.core.twin import Twin
     holder = _Holder(der, ratio, w0, u_ex, dt)
-    loop = ClosedLoop(Twin(prep.scenario, plant), holder)
     # centred on θ0: the analysed periods pass θ0 half way, where the load torque (∝ cos θ
     # near θ0 = 0) drifts least; a drift of the operating point leaks into the lowest lines
-    loop.reset((th0 - w0 * ex.period * (1 + ex.periods) / 2, w0))
-    while not loop.done:
-        loop.step()
-    r = loop.result()
+    sc["sim"]["x0"] = [th0 - w0 * ex.period * (1 + ex.periods) / 2, w0]
+    run_sc = from_dict(sc, source)
+    r = ClosedLoop(Twin(run_sc, plant), holder).run()
     if r.status != "ok":
         raise RuntimeError(f"the experiment ended {r.status}: {r.message}")
     y_all = r.motor_velocity if r.motor_velocity is not None else ratio * r.theta_dot
