@@ -145,11 +145,29 @@ def _add_bench_identify_excite(sub) -> None:
     e.add_argument("--base", metavar="SCENARIO.toml",
                    help="design with this scenario's [plant] (default: the model)")
 
+def _add_frf(sub) -> None:
+    f = sub.add_parser("frf", help="frequency response, motor torque to motor velocity "
+                       "(docs/model.md, 'A compliant belt')")
+    f.add_argument("scenario", metavar="SCENARIO.toml", help="its [plant] and sim.dt_physics")
+    f.add_argument("--out", required=True, metavar="DIR", help="frf.csv, frf.json, frf.png")
+    _sets(f)
+    f.add_argument("--speed", type=float, default=0.2,
+                   help="rad/s, |θ̇| of the operating point (mode fwd; default 0.2)")
+    f.add_argument("--amplitude", type=float, default=1.0,
+                   help="Nm, RMS of the multisine (default 1)")
+    f.add_argument("--period", type=float, default=1.0,
+                   help="s, multisine period = 1/line spacing (default 1)")
+    f.add_argument("--periods", type=int, default=4,
+                   help="periods run, the first dropped (default 4)")
+    f.add_argument("--fmax", type=float, default=None,
+                   help="Hz, highest line (default 3 f_r of the belt, or 500 Hz; < 1/(4 dt))")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="a-axis", description="Digital twin of the A-axis of a "
                                           "five-axis CNC milling head (Zhao, Shi & Huang 2016).")
     sub = p.add_subparsers(dest="command", required=True)
     for add in (_add_run, _add_serve, _add_fmu_reproduce_scenarios, _add_sweep, _add_tune,
-                _add_bench_identify_excite):
+                _add_bench_identify_excite, _add_frf):
         add(sub)
     return p

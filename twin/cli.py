@@ -232,6 +232,11 @@ def cmd_excite(args) -> int:
     return excite_main(args)
 
 
+def cmd_frf(args) -> int:
+    from twin.studies.frf import main as frf_main
+    return frf_main(args)
+
+
 def cmd_reproduce(args) -> int:
     from twin.studies.reproduce import main as reproduce_main
     return reproduce_main(args)
@@ -262,7 +267,8 @@ def cmd_scenarios(args) -> int:
 
 COMMANDS = {"run": cmd_run, "serve": cmd_serve, "fmu": cmd_fmu, "reproduce": cmd_reproduce,
             "scenarios": cmd_scenarios, "sweep": cmd_sweep, "tune": cmd_tune,
-            "bench": cmd_bench, "identify": cmd_identify, "excite": cmd_excite}
+            "bench": cmd_bench, "identify": cmd_identify, "excite": cmd_excite,
+            "frf": cmd_frf}
 
 
 class StdoutFailed(Exception):

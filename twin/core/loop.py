@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from twin.core.result import Result
+from twin.core.result import MOTOR_COLUMNS, Result
 from twin.core.sensors import Encoder
 from twin.core.twin import Twin, per_row
 from twin.errors import ScenarioError
@@ -187,7 +187,7 @@ class ClosedLoop:
             ctrl = self.controller
             sp = self.setpoint
             if sp is not None:
-                m = self._M(m.theta, m.theta_dot, sp, 0.0, 0.0)
+                m = self._M(m.theta, m.theta_dot, sp, 0.0, 0.0, m.motor_velocity)
             try:   # zero-cost unless it raises (CPython 3.11)
                 u = ctrl(obs.t, m)
                 tau = u if type(u) is float else as_torque(u)
@@ -234,7 +234,8 @@ class ClosedLoop:
         else:                      # the run ended inside a period: at the end time
             t = st.t
             xd, xdd, xddd = (float(a[0]) for a in tw.task.setpoint(np.array([t])))
-        return Observation(t, self._M(thm, wm, xd, xdd, xddd), st.theta, st.theta_dot, st.mode)
+        return Observation(t, self._M(thm, wm, xd, xdd, xddd, st.motor_velocity), st.theta,
+                           st.theta_dot, st.mode)
 
     # -- the batch run -------------------------------------------------------------------------
     def run(self, progress=None, observer=None, sink=None) -> Result:
@@ -345,7 +346,8 @@ class ClosedLoop:
             signal_units=dict(zip(names, units)), tau_cmd=np.asarray(self._TCMD),
             status=status, message=message, wall_time_s=wall,
             derived=tw.plant.derived.as_dict(), plant=tw.plant,
-            controller_params=self.controller_params)
+            controller_params=self.controller_params, motor_angle=h.get("motor_angle"),
+            motor_velocity=h.get("motor_velocity"))
 
 
 ROW_FIELDS = ("t", "theta", "theta_dot", "theta_ref", "theta_ref_dot", "theta_meas", "tau_m",
@@ -356,8 +358,9 @@ def joined(parts: list) -> Result:
     """One Result of consecutive windows of a run (each window's final row is the next one's
     first: it is kept once); the last window's status, message and wall time."""
     last = parts[-1]
+    fields = ROW_FIELDS + (MOTOR_COLUMNS if last.motor_angle is not None else ())
     rows = {f: np.concatenate([getattr(p, f)[:-1] for p in parts[:-1]] + [getattr(last, f)])
-            for f in ROW_FIELDS}
+            for f in fields}
     return dataclasses.replace(
         last, **rows, t_control=np.concatenate([p.t_control for p in parts]),
         tau_cmd=np.concatenate([p.tau_cmd for p in parts]),

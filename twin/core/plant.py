@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from twin import resources
-from twin.core import inertia
+from twin.core import belt, inertia
 from twin.errors import ModelError, PlantError
 from twin.core.params import INERTIA_BODIES, MOTOR_SIDE, Derived, PlantParams
 from twin.core.wormgear import BACK, FWD, STUCK, WormGear, mesh_coefficients
@@ -162,12 +162,13 @@ def _edits(params: PlantParams, p: dict, base: dict, t: _Template) -> _Edits:
                   keep=keep)
 
 
-def _compile_fresh(path: str, e: _Edits, fused_only: bool = False):
+def _compile_fresh(path: str, e: _Edits, fused_only: bool = False, belt_args=None):
     """The MJCF compiled with the edits: (model as written, stepped model). The stepped one
     has MuJoCo's fusestatic, which merges every body without a joint into its parent (the
     motor side and the frame into the world, the A-axis parts into the gear; their inertias
     combine exactly): 3 bodies instead of 17, a third less per RK4 step, the same dynamics
-    (tested). ``fused_only``: only the stepped model."""
+    (tested). ``fused_only``: only the stepped model. ``belt_args`` = (J_1, N, k, c): the
+    compliant belt's hinge and tendon added (twin/core/belt.py)."""
     spec = _template(path).spec.copy()
     for body, inertia in e.inertias:
         spec.body(body).inertia = np.array(inertia)
@@ -181,6 +182,8 @@ def _compile_fresh(path: str, e: _Edits, fused_only: bool = False):
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
     else:
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+    if belt_args is not None:
+        belt.add_to_spec(spec, *belt_args)
     try:
         full = None if fused_only else spec.compile()
         spec.compiler.fusestatic = True
@@ -314,8 +317,13 @@ class Plant:
         base = model_defaults(self.path)
         self.values = p = _resolved(self.params, base)   # resolved parameter values (SI)
         edits = _edits(self.params, p, base, _template(self.path))
+        belt_args = None
+        if self.params.belt_stiffness is not None:    # a second DOF: a model of its own
+            fresh = True
+            belt_args = (sum(p[n] for n in belt.MOTOR_PARTS), p["i_b"] * p["i_wg"],
+                         self.params.belt_stiffness, self.params.belt_damping)
         if fresh:
-            self._full, self.model = _compile_fresh(self.path, edits)
+            self._full, self.model = _compile_fresh(self.path, edits, belt_args=belt_args)
         else:
             self._full, self.model = None, _reparameterised(self.path, edits, fused=True)
         self._edits = edits
@@ -326,6 +334,10 @@ class Plant:
         self._derive(J_w, J_g)
         self.M = self.gear.J_g + self.gear.A / self.derived.C0
         self._configure()
+        # the compliant belt: the motor's own DOF, and mode gains of its own (twin/core/belt.py)
+        self.belt = None if self.params.belt_stiffness is None else belt.BeltModel(self)
+        if self.belt is not None:
+            self.set_mode = self.belt.set_mode
         self.mode = -1
         self.set_mode(STUCK)
 
@@ -344,8 +356,9 @@ class Plant:
         self.i_motor = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
         self.i_load = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, LOAD)
         self.i_cut = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, CUTTING)
-        if m.nv != 1:
-            raise ModelError(f"the A-axis model must have exactly one DOF, it has {m.nv}")
+        nv = 1 if self.params.belt_stiffness is None else 2
+        if m.nv != nv:
+            raise ModelError(f"the A-axis model must have exactly {nv} DOF, it has {m.nv}")
 
     def _derive(self, J_w: float, J_g: float) -> None:
         """The worm gear and the derived values of docs/model.md (PlantError if unusable)."""
@@ -423,6 +436,8 @@ class Plant:
         mujoco.mj_resetData(m, d)
         d.qpos[self.qadr] = theta0
         d.qvel[self.dof] = theta_dot0
+        if self.belt is not None:           # the belt relaxed: the motor at i_b i_wg θ
+            self.belt.relax(theta0, theta_dot0)
         self.mode = -1
         self.set_mode(STUCK)
         mujoco.mj_forward(m, d)

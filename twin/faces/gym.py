@@ -157,7 +157,8 @@ class AAxisEnv(gym.Env):
         self._left = False
         info = self._info(obs)
         info["plant"] = dict(overrides or {})
-        return np.array(obs.measurement, dtype=np.float32), info
+        # the first five fields (the motor velocity is not in the observation space)
+        return np.array(obs.measurement[:5], dtype=np.float32), info
 
     def step(self, action):
         tau = self._action(action) * self.torque_scale
@@ -188,7 +189,7 @@ class AAxisEnv(gym.Env):
             info["status"] = LEFT_RANGE
             info["message"] = (f"θ = {obs.theta:.6g} rad left the range [{lo:.6g}, {hi:.6g}] "
                                f"rad at t = {obs.t:.4f} s")
-        return np.array(m, dtype=np.float32), float(reward), terminated, truncated, info
+        return np.array(m[:5], dtype=np.float32), float(reward), terminated, truncated, info
 
     @staticmethod
     def _action(action) -> float:
