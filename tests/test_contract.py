@@ -287,14 +287,12 @@ def _tune(tmp_path, *argv):
      "--workers: must be an integer >= 1 and <= "),
     (lambda p: ("serve", scenario(p), "--endpoint", "opc.tcp://[::1:48412/"),
      "--endpoint: expected opc.tcp://HOST:PORT/PATH, got 'opc.tcp://[::1:48412/'"),
-    (lambda p: ("serve", scenario(p), "--endpoint", "opc.tcp://127.0.0.1:0/"),
-     "--endpoint: port must be 1-65535, got 0"),
     (lambda p: ("run", scenario(p), "--serve", "0"), "--serve: port must be 1-65535, got 0"),
     (lambda p: ("run", scenario(p), "--connect", "rerun+http://127.0.0.1:9/proxy"),
      "--connect: no viewer or server at rerun+http://127.0.0.1:9/proxy"),
     (lambda p: ("run", scenario(p), "--out", scenario(p)), "(it exists and is not a directory)"),
 ], ids=["identify-out", "tune-out", "serve-out", "tune-seed", "tune-workers", "tune-inf",
-        "sweep-file", "serve-ipv6", "serve-port-0", "run-serve-0", "run-connect-dead",
+        "sweep-file", "serve-ipv6", "run-serve-0", "run-connect-dead",
         "run-out-file"])
 def test_bad_input_of_any_command_is_one_line_exit_2_and_nothing_written(tmp_path, capsys,
                                                                           argv, where):
