@@ -229,7 +229,8 @@ def test_scenarios_copy_into_an_unwritable_directory_is_one_error_line(tmp_path,
 # --- the repository points only inside itself ----------------------------------------------
 
 TEXT_SUFFIXES = (".py", ".md", ".toml", ".xml", ".cfg", ".txt")
-SKIP_DIRS = {".git", "runs", "build", "__pycache__", ".hypothesis", ".pytest_cache"}
+SKIP_DIRS = {".git", "runs", "build", "__pycache__", ".hypothesis", ".pytest_cache",
+             "node_modules"}   # node_modules: the interop test's packages, installed by .ci/run
 # pointers out of the repository: a sibling 'shared' folder, absolute paths of the machine's
 # work folder, a 'spec' folder (spelled in pieces so that this file does not match itself)
 OUTSIDE = re.compile("|".join([r"\.\./" + "shared", "/" + "work/", r"\bspec" + "/"]))

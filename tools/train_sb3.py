@@ -3,7 +3,7 @@
 Not part of the test suite, nor of the project's dependencies: run it from a separate virtual
 environment holding torch and stable-baselines3 (docs/gym.md says how), e.g.
 
-    PYTHONPATH=. nice -n 10 /work/venv-rl/bin/python tools/train_sb3.py --steps 20000
+    PYTHONPATH=. nice -n 10 .venv-rl/bin/python tools/train_sb3.py --steps 20000
 
 The task (TASK): x_d = 0.3 sin(πt) rad from rest at θ = 0, 4 s (400 control periods of
 0.01 s), the paper's plant, encoder and velocity estimate; the environment's reward (−|θ − x_d|

@@ -329,8 +329,12 @@ class Plant:
         self._edits = edits
         self.data = mujoco.MjData(self.model)
         self._index()
-        J_w, J_g = (_inertias_of(self.full_model, p["i_b"], edits.keep) if fresh else
-                    _inertias(self.path, edits, p["i_b"]))
+        try:
+            J_w, J_g = (_inertias_of(self.full_model, p["i_b"], edits.keep) if fresh else
+                        _inertias(self.path, edits, p["i_b"]))
+        except ArithmeticError as e:   # a ratio whose square overflows, say
+            raise PlantError(self._culprits(), f"the plant's derived values are not usable: "
+                             f"{type(e).__name__}: {e}") from None
         self._derive(J_w, J_g)
         self.M = self.gear.J_g + self.gear.A / self.derived.C0
         self._configure()
