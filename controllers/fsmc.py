@@ -195,7 +195,7 @@ class FSMC:
         if cls is FSMC and compiled is not False:
             from . import fsmc_fast
             if fsmc_fast.available():
-                cls = CompiledFSMC
+                cls = fsmc_fast.CompiledFSMC
             elif compiled:
                 raise ControllerConfigError("compiled", "needs numba (the 'fast' extra)")
         return super().__new__(cls)
@@ -399,51 +399,3 @@ class FSMC:
         """(s, f̂, ĝ, θ_p1, θ_p2, u) of the last call: the values the law used at that step."""
         return self._last
 
-
-def _state(i: int):
-    """A scalar of the law's state, kept in the compiled law's array."""
-    return property(lambda self: float(self._S[i]),
-                    lambda self, v: self._S.__setitem__(i, v))
-
-
-class CompiledFSMC(FSMC):
-    """FSMC with each call one compiled function (controllers.fsmc_fast, numba): the same
-    law, state and attributes; results equal to the numpy path's to 1e-12 (not bit for bit:
-    the 49-term sums are added in another order)."""
-
-    def __init__(self, *args, **kwargs):
-        from . import fsmc_fast as fast
-        self._fast = fast
-        self._S = np.zeros(fast.N_S)
-        super().__init__(*args, **kwargs)
-        (c, delta, dk, dt_, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
-         compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
-        self._K = np.array([c, delta, dk, dt_, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f,
-                            a_over_jg, inv_ib, self.M_f, self.M_g, self.eps,
-                            self.basis.inv_sigma, compensate, feed_forward, fuzzy_always,
-                            pi_always, integral_always], dtype=float)
-        cs1, cs2 = self.basis.scaled_centres
-        self._args = (self._K, self._S, self._theta, self._xi_raw, np.array(cs1),
-                      np.array(cs2))
-
-    theta_p1 = _state(0)
-    theta_p2 = _state(1)
-    integral_s = _state(2)
-    _nf_ub = _state(3)
-    _ng_ub = _state(4)
-    _g_lb = _state(5)
-    _xi_scale = _state(6)
-
-    @property
-    def _last(self) -> tuple[float, ...]:
-        f = self._fast
-        return tuple(self._S[f.L_S:f.L_U + 1].tolist())
-
-    @_last.setter
-    def _last(self, values) -> None:
-        f = self._fast
-        self._S[f.L_S:f.L_U + 1] = values
-
-    def __call__(self, t: float, m: Measurement) -> float:
-        theta, theta_dot, x_d, xd_dot, xd_ddot = m
-        return self._fast.law(theta, theta_dot, x_d, xd_dot, xd_ddot, *self._args)

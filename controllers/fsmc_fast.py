@@ -13,8 +13,13 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 
 import numpy as np
+
+from .base import Measurement
+from .fsmc import FSMC
+from .fuzzy import FuzzyBasis
 
 try:
     if os.environ.get("A_AXIS_NUMBA", "1") == "0":
@@ -23,11 +28,15 @@ try:
 except ImportError:
     numba = None
 
-# K: the constants of a controller (one array, one argument)
+# P, one float array (one argument; numba's cost per argument is what a call costs here):
+# K, the constants of a controller, then S, the scalar state and what the last call used
+# (internals()), then the centres of each input's sets in units of σ (N1 then N2 of them)
 (C, DELTA, DK, DT, DT_R1, DT_R2, DT_R3, M_P, MGD, KNOWN_F, A_OVER_JG, INV_IB, M_F, M_G, EPS,
- INV_SIGMA, COMPENSATE, FEED_FORWARD, FUZZY_ALWAYS, PI_ALWAYS, INTEGRAL_ALWAYS, N_K) = range(22)
-# S: the scalar state, then what the last call used (internals())
-TH1, TH2, INTEG, NF_UB, NG_UB, G_LB, SCALE, L_S, L_F, L_G, L_TH1, L_TH2, L_U, N_S = range(14)
+ INV_SIGMA, COMPENSATE, FEED_FORWARD, FUZZY_ALWAYS, PI_ALWAYS, INTEGRAL_ALWAYS, N1, N2,
+ N_K) = range(24)
+TH1, TH2, INTEG, NF_UB, NG_UB, G_LB, SCALE, L_S, L_F, L_G, L_TH1, L_TH2, L_U, N_S = \
+    range(N_K, N_K + 14)
+CENTRES = N_S
 ROUNDING = 1.0 + 1e-13    # as controllers.fsmc._ROUNDING
 
 
@@ -113,13 +122,17 @@ def _bound_weights(K, S, W, step_f, a_g):
     S[G_LB] = lb
 
 
-def _law(theta, theta_dot, x_d, xd_dot, xd_ddot, K, S, W, X, cs1, cs2):
-    """One call of the law: returns τ_m (Nm); S, W (θ_f; θ_g) and X (ξ/scale) updated."""
+def _law(theta, theta_dot, x_d, xd_dot, xd_ddot, P, WX):
+    """One call of the law: returns τ_m (Nm); P's state, WX's θ_f, θ_g (rows 0, 1) and ξ/scale
+    (row 2) updated."""
+    K = S = P
+    W, X = WX[:2], WX[2]
+    n1, n2 = int(P[N1]), int(P[N2])
+    cs1, cs2 = P[CENTRES:CENTRES + n1], P[CENTRES + n1:CENTRES + n1 + n2]
     c = K[C]
     e_dot = theta_dot - xd_dot
     s = c * (theta - x_d) + e_dot
     # memberships (controllers.fuzzy, the same operations)
-    n1, n2 = cs1.size, cs2.size
     inv_sigma = K[INV_SIGMA]
     mu1 = np.empty(n1)
     mu2 = np.empty(n2)
@@ -209,3 +222,60 @@ if numba is not None:
     law = numba.njit(cache=True)(_law)
 else:                                 # pragma: no cover - the class is never made then
     law = None
+
+
+def _state(name: str):
+    """A scalar of the law's state, kept in the compiled law's array (fsmc_fast.P)."""
+    i = globals()[name]
+    return property(lambda self: float(self._P[i]),
+                    lambda self, v: self._P.__setitem__(i, v))
+
+
+class CompiledFSMC(FSMC):
+    """FSMC with each call one compiled function (controllers.fsmc_fast, numba): the same
+    law, state and attributes; results equal to the numpy path's to 1e-12 (not bit for bit:
+    the 49-term sums are added in another order)."""
+
+    def __init__(self, *args, **kwargs):
+        fast = sys.modules[__name__]
+        basis = kwargs.get("basis") or FuzzyBasis.paper()
+        cs1, cs2 = basis.scaled_centres
+        self._fast = fast
+        self._P = np.zeros(fast.CENTRES + len(cs1) + len(cs2))
+        super().__init__(*args, **{**kwargs, "basis": basis})
+        n = self.basis.size
+        # θ_f, θ_g and ξ/scale as the rows of one array (the second argument of the law)
+        self._WX = np.empty((3, n))
+        self._WX[:2] = self._theta
+        self._theta = self._WX[:2]
+        self.theta_f, self.theta_g, self._xi_raw = self._WX[0], self._WX[1], self._WX[2]
+        (c, delta, dk, dt_, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f, a_over_jg, inv_ib,
+         compensate, feed_forward, fuzzy_always, pi_always, integral_always) = self._const
+        self._P[:fast.N_K] = (c, delta, dk, dt_, dt_r1, dt_r2, dt_r3, M_p, mgd, known_f,
+                              a_over_jg, inv_ib, self.M_f, self.M_g, self.eps,
+                              basis.inv_sigma, compensate, feed_forward, fuzzy_always,
+                              pi_always, integral_always, len(cs1), len(cs2))
+        self._P[fast.CENTRES:] = cs1 + cs2
+        self.reset()
+
+    theta_p1 = _state("TH1")
+    theta_p2 = _state("TH2")
+    integral_s = _state("INTEG")
+    _nf_ub = _state("NF_UB")
+    _ng_ub = _state("NG_UB")
+    _g_lb = _state("G_LB")
+    _xi_scale = _state("SCALE")
+
+    @property
+    def _last(self) -> tuple[float, ...]:
+        f = self._fast
+        return tuple(self._P[f.L_S:f.L_U + 1].tolist())
+
+    @_last.setter
+    def _last(self, values) -> None:
+        f = self._fast
+        self._P[f.L_S:f.L_U + 1] = values
+
+    def __call__(self, t: float, m: Measurement) -> float:
+        theta, theta_dot, x_d, xd_dot, xd_ddot = m
+        return self._fast.law(theta, theta_dot, x_d, xd_dot, xd_ddot, self._P, self._WX)

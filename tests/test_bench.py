@@ -35,9 +35,17 @@ PARTS = {
                  "realtime_factor_achieved"),
     "sweep_throughput": ("sweep_runs_per_second_1_worker", "sweep_runs_per_second_all_workers",
                          "sweep_startup_s_1_worker", "sweep_startup_s_all_workers",
-                         "sweep_run_duration_s"),
+                         "sweep_run_duration_s", "sweep_efficiency_1_worker",
+                         "sweep_efficiency_all_workers", "sweep_floor_runs_per_second_1_worker",
+                         "sweep_floor_runs_per_second_all_workers"),
+    "identify_ratio": ("identify_wall_time_s", "identify_bare_wall_time_s", "identify_ratio",
+                       "identify_log_s", "identify_max_rel_error"),
+    "peak_memory": ("memory_short_s", "memory_long_s", "memory_short_mb", "memory_long_mb",
+                    "memory_ratio"),
 }
+SKIPPED_IN_QUICK = ("sweep_throughput", "identify_ratio")
 COUNTS = {"n_steps": 2000, "recording_bytes": 1_234_567, "cli_repetitions": 7,
+          "identify_nfev": 31, "identify_njev": 17,
           "realtime_overruns": 3, "realtime_periods": 1000, "sweep_runs": 20,
           "sweep_workers_all": 2, "cpu_count": 2, "repetitions": 5}
 # a signed figure: its sign is printed
@@ -50,7 +58,8 @@ def synthetic(quick: bool = False) -> dict:
     r.update(COUNTS, quick=quick, integrator="mjINT_RK4", scenario="sine_fsmc.toml",
              python="3.11.9", mujoco="3.3.0", machine="x86_64")
     if quick:
-        r.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None)
+        r.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None,
+                 identify_ratio=None)
     return r
 
 
@@ -75,11 +84,19 @@ def test_report_shows_every_figure_with_its_unit():
     assert f"{r['sweep_runs_per_second_1_worker']:.1f} runs/s" in text
     assert f"{r['sweep_runs_per_second_all_workers']:.1f} runs/s" in text
     assert f"{r['sweep_workers_all']} workers" in text
+    assert f"{r['sweep_efficiency_all_workers']:.1%} of bare stepping on" in text
+    assert f"{r['sweep_floor_runs_per_second_all_workers']:.0f} runs/s" in text
+    assert f"= {r['identify_ratio']:.0f} × stepping the log once bare" in text
+    assert f"({r['identify_nfev']} residuals, {r['identify_njev']} Jacobians" in text
+    assert f"{r['memory_long_mb']:.0f} MB at {r['memory_long_s']:g} s against " \
+        f"{r['memory_short_mb']:.0f} MB at {r['memory_short_s']:g} s " \
+        f"({r['memory_ratio']:.2f} ×)" in text
 
 
 def test_quick_report_says_the_sweep_was_skipped():
     text = bench.report(synthetic(quick=True))
     assert "sweep throughput: skipped (--quick)" in text and "runs/s" not in text
+    assert "identify: skipped (--quick)" in text and "peak memory of a-axis run" in text
     assert text.startswith("a-axis bench (quick, best of 5;")
 
 
@@ -95,16 +112,19 @@ def test_measure_assembles_every_part_with_the_quick_settings(monkeypatch):
         monkeypatch.setattr(bench, part, stand_in(part))
     quick = bench.measure(quick=True)
     assert calls.pop("recording") == (2, 2) and calls.pop("realtime") == (2.0,)
-    assert set(calls) == set(PARTS) - {"recording", "realtime", "sweep_throughput"}
+    assert calls.pop("peak_memory") == (20.0,)
+    assert set(calls) == set(PARTS) - {"recording", "realtime", "peak_memory", *SKIPPED_IN_QUICK}
     assert all(args == (2,) for args in calls.values())
     assert quick["sweep_runs_per_second_1_worker"] is None and quick["quick"] is True
-    for key in (k for p, keys in PARTS.items() if p != "sweep_throughput" for k in keys):
+    assert quick["identify_ratio"] is None
+    for key in (k for p, keys in PARTS.items() if p not in SKIPPED_IN_QUICK for k in keys):
         assert quick[key] == synthetic()[key], key
     calls.clear()
     full = bench.measure(quick=False)
     assert calls["recording"] == (5, 7) and calls["realtime"] == (10.0,)
+    assert calls["peak_memory"] == (400.0,) and calls["identify_ratio"] == ()
     assert calls["sweep_throughput"] == (full["cpu_count"],) and full["repetitions"] == 5
-    for key in PARTS["sweep_throughput"]:
+    for key in (k for p in SKIPPED_IN_QUICK for k in PARTS[p]):
         assert full[key] == synthetic()[key], key
 
 
@@ -147,3 +167,12 @@ def test_recording_part_measures_its_figures(monkeypatch):
     # the recording of the 10 s run holds 2001 rows of 8 plant/scene entities and more
     assert figures["recording_bytes"] > 300_000 and figures["cli_repetitions"] == 1
     assert len(ran) == 2 and ran[1][-2] == "--rrd" and "run" in ran[0]
+
+
+def test_peak_memory_part_measures_its_figures():
+    figures = bench.peak_memory(2.0)
+    _finite_positive(figures, PARTS["peak_memory"])
+    assert (figures["memory_short_s"], figures["memory_long_s"]) == (2.0, 20.0)
+    # a Python process with numpy, MuJoCo and the twin: tens of MB, not kB or GB
+    assert 20 < figures["memory_short_mb"] < 2000 and 20 < figures["memory_long_mb"] < 2000
+    assert figures["memory_ratio"] == figures["memory_long_mb"] / figures["memory_short_mb"]

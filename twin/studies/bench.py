@@ -20,8 +20,10 @@
   and also to an .rrd, best wall time (run, batches, final flush) against the plain run.
 - real time: a ``--realtime 1`` run of that scenario (10 s; 2 s with --quick): lateness of
   its control periods (max, p99), overruns, the factor achieved.
-- sweep throughput (runs per wall s) of a small sweep of short runs on a LocalCluster with 1
-  worker and with one per core, cluster start-up excluded (reported apart); skipped in --quick.
+- at scale (twin/studies/bench_scale.py), each against bare stepping measured here: sweep
+  throughput and efficiency of 1 s runs on perturbed plants (1 worker, one per core; skipped
+  in --quick), identify of a 20 s log at 1 kHz (skipped in --quick), and the peak memory of
+  ``a-axis run`` at 400 s against 4000 s (20 s against 200 s with --quick).
 """
 
 from __future__ import annotations
@@ -35,10 +37,10 @@ import time
 from pathlib import Path
 
 from twin.resources import scenario_dir
+from twin.studies.bench_scale import (identify_ratio, peak_memory, report_lines,
+                                      sweep_throughput)
 
 FSMC_SINE = scenario_dir("paper") / "sine_fsmc.toml"
-SWEEP_RUNS = 20           # runs of the throughput sweep
-SWEEP_DURATION = 1.0      # s simulated per run
 
 
 def _best(fn, reps: int) -> float:
@@ -72,7 +74,7 @@ def closed_loop(reps: int) -> dict:
 
 PAPER = scenario_dir("paper")
 CONTROLLER_RUNS = ("sine_pid", "sine_tsmc_sign", "sine_tsmc_sat", "sine_fsmc",
-                   "sine_fsmc_worm_layer")
+                   "sine_fsmc_worm_layer", "sine_fsmc_robust")
 
 
 def bare_stepping(prep):
@@ -285,40 +287,6 @@ def realtime(duration: float) -> dict:
             "realtime_factor_achieved": m["realtime_factor_achieved"]}
 
 
-def sweep_throughput(workers_all: int) -> dict:
-    from twin.core.scenario import read_toml, to_toml
-    from twin.studies.sweep_dask import dask_client, execute
-    from twin.studies.sweep_file import load_sweep
-
-    out = {}
-    with tempfile.TemporaryDirectory(prefix="a-axis-bench-") as tmp:
-        base = read_toml(FSMC_SINE)
-        base["name"] = "bench_sweep_base"
-        base["sim"]["duration"] = SWEEP_DURATION
-        base["metrics"] = {"settle_time": 0.5}
-        Path(tmp, "base.toml").write_text(to_toml(base), encoding="utf-8")
-        Path(tmp, "sweep.toml").write_text(
-            f'name = "bench"\nbase = "base.toml"\nruns = {SWEEP_RUNS // 4}\nseed = 0\n'
-            '[vary]\n"controller.kind" = ["pid", "tsmc_sign", "tsmc_sat", "fsmc"]\n'
-            '"plant.mu" = {dist = "uniform", low = 0.10, high = 0.20}\n', encoding="utf-8")
-        sw = load_sweep(Path(tmp, "sweep.toml"))
-        tasks = {r: sw.scenario_raw(sw.values(r)) for r in range(sw.n_runs)}
-        for label, n in (("1_worker", 1), ("all_workers", workers_all)):
-            t0 = time.perf_counter()
-            with dask_client(None, n) as client:
-                t1 = time.perf_counter()
-                execute(client, {r: tasks[r] for r in list(tasks)[:n]}, lambda r, m: None)
-                t2 = time.perf_counter()   # warm-up done: every worker has imported the twin
-                execute(client, tasks, lambda r, m: None)
-                t3 = time.perf_counter()
-            out[f"sweep_runs_per_second_{label}"] = len(tasks) / (t3 - t2)
-            out[f"sweep_startup_s_{label}"] = (t1 - t0) + (t2 - t1)
-        out["sweep_runs"] = len(tasks)
-        out["sweep_run_duration_s"] = SWEEP_DURATION
-        out["sweep_workers_all"] = workers_all
-    return out
-
-
 def measure(quick: bool = False) -> dict:
     import mujoco
     reps = 2 if quick else 5
@@ -330,9 +298,12 @@ def measure(quick: bool = False) -> dict:
     res.update(streaming(reps))
     res.update(realtime(2.0 if quick else 10.0))
     if quick:
-        res.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None)
+        res.update(sweep_runs_per_second_1_worker=None, sweep_runs_per_second_all_workers=None,
+                   identify_ratio=None)
     else:
         res.update(sweep_throughput(os.cpu_count() or 1))
+        res.update(identify_ratio())
+    res.update(peak_memory(20.0 if quick else 400.0))
     res.update(cpu_count=os.cpu_count(), python=platform.python_version(),
                mujoco=mujoco.__version__, machine=platform.machine())
     return res
@@ -381,16 +352,7 @@ def report(r: dict) -> str:
           f"(max {r['realtime_lateness_max_s'] * 1e3:.2f} ms, "
           f"{r['realtime_overruns']} overruns)",
           f"  factor achieved        {r['realtime_factor_achieved']:10.4f} simulated s / wall s"]
-    if r.get("sweep_runs_per_second_1_worker") is None:
-        L.append("sweep throughput: skipped (--quick)")
-    else:
-        L += [f"sweep throughput ({r['sweep_runs']} runs of {r['sweep_run_duration_s']:g} s, "
-              "4 controllers, cluster start-up excluded):",
-              f"  1 worker               {r['sweep_runs_per_second_1_worker']:10.1f} runs/s "
-              f"(start-up {r['sweep_startup_s_1_worker']:.1f} s)",
-              f"  {r['sweep_workers_all']} workers              "
-              f"{r['sweep_runs_per_second_all_workers']:10.1f} runs/s "
-              f"(start-up {r['sweep_startup_s_all_workers']:.1f} s)"]
+    L += report_lines(r)
     return "\n".join(L)
 
 

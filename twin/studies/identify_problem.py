@@ -1,0 +1,245 @@
+"""Calibration, the least-squares problem: the fittable parameters, the log replayed window by
+window on the twin for one parameter vector, the residuals and their Jacobian, and the coarse
+copy of a fast log that gives the fit its starting point."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import optimize
+
+from twin.core.disturbances import NoDisturbance
+from twin.core.plant import Plant
+from twin.core.references import HoldReference
+from twin.core.scenario import Scenario, SensorConfig, SimConfig
+from twin.core.twin import Twin
+from twin.core.wormgear import EnergyCreatingMeshWarning
+from twin.errors import ScenarioError
+from twin.studies.identify_log import Grid, Log, control_grid
+from twin.studies.identify_windows import Window, make_windows
+
+
+@dataclass(frozen=True)
+class Fittable:
+    """A parameter the fit may move: its unit, typical size (for scaling and the identifiability
+    rule), bounds, and its finite-difference step relative to the typical size."""
+
+    unit: str
+    typical: float
+    lo: float
+    hi: float
+
+
+# Bounds keep eq. 1's inertias positive in both mesh modes (A + C·J_g > 0) everywhere in the
+# box; the typical sizes are the model's values (viscous: the model has 0, 1 Nm·s/rad is a
+# bearing's order). Other [plant] values are not fitted: only sums and products of them enter
+# eq. 1 (J_g0 + J_s + J_c + J_f, m·d), so they would be confounded with these four.
+FITTABLE = {
+    "mu": Fittable("-", 0.15, 1e-4, 0.5),
+    "J_s": Fittable("kg m²", 6.6, 0.01, 30.0),
+    "load_mass": Fittable("kg", 20.0, 0.0, 500.0),
+    "viscous": Fittable("Nm·s/rad", 1.0, 0.0, 1e3),
+}
+FD_REL = 1e-6             # finite-difference step of a parameter, relative to its typical size
+FD_THETA = 1e-6           # rad, of the windows' initial angles
+FD_OMEGA = 1e-5           # rad/s, of their initial speeds
+SOFT_L1_SCALE = 3.0       # noise levels at which the soft-L1 loss starts to discount a residual
+MAX_DT_PHYSICS = 0.005    # s: the twin's RK4 step (its default, 1e-6 rad open-loop fidelity)
+
+
+def _identify_scenario(base: Scenario, grid: Grid, periods: int) -> Scenario:
+    """The base scenario reduced to what replaying a log needs: its plant, the log's control
+    period, no sensors (the twin's true θ is compared), no task."""
+    n_sub = max(1, math.ceil(grid.dt / MAX_DT_PHYSICS - 1e-9))
+    dtp = grid.dt / n_sub
+    sim = SimConfig(duration=periods * grid.dt, dt_physics=dtp, dt_control=grid.dt,
+                    x0=(0.0, 0.0), seed=0)
+    return dataclasses.replace(base, sim=sim, reference=HoldReference(),
+                               sensors=SensorConfig(0.0, "ideal"),
+                               disturbance=NoDisturbance(), expect={})
+
+
+class Replay:
+    """The log replayed window by window on the twin, for one parameter vector at a time."""
+
+    def __init__(self, log: Log, grid: Grid, windows: list[Window], base: Scenario,
+                 names: tuple[str, ...]):
+        self.log, self.grid, self.windows, self.names = log, grid, windows, names
+        self.base = base
+        self.sc = _identify_scenario(base, grid, max(w.g1 - w.g0 for w in windows))
+        self.tau = grid.tau.tolist()
+        self.moving = [i for i, w in enumerate(windows) if not w.rest]
+        self._last_plant = None
+
+    def plant(self, values) -> Plant:
+        """The candidate's plant; the last one again for the same values (the replays of a
+        Jacobian's start-value columns share the residual's parameters)."""
+        key = tuple(float(v) for v in values)
+        if self._last_plant is not None and self._last_plant[0] == key:
+            return self._last_plant[1]
+        plant = self._make_plant(key)
+        self._last_plant = (key, plant)
+        return plant
+
+    def _make_plant(self, values) -> Plant:
+        p = dataclasses.replace(self.base.plant, **{n: float(v) for n, v in zip(self.names, values)})
+        try:
+            with warnings.catch_warnings():   # a candidate on the way may have a low μ
+                warnings.simplefilter("ignore", EnergyCreatingMeshWarning)
+                return Plant(p)
+        except ValueError as e:
+            raise ScenarioError("plant", f"the candidate plant is invalid ({e})",
+                                self.log.source) from None
+
+    def theta(self, values, theta0, omega0) -> np.ndarray:
+        """The twin's θ (rad) at every log row, each window from (theta0[w], omega0[w])."""
+        tw = Twin(self.sc, self.plant(values))
+        step, tau = tw.step, self.tau
+        grid, out = self.grid, np.empty(self.log.n)
+        dt, on_grid = grid.dt, grid.on_grid
+        for w, win in enumerate(self.windows):
+            obs = tw.reset((theta0[w], omega0[w]))
+            TH, W = [obs.theta], [obs.theta_dot]
+            push_th, push_w = TH.append, W.append
+            try:
+                for u in tau[win.g0:win.g1]:
+                    _, _, th, om, _ = step(u)
+                    push_th(th)
+                    push_w(om)
+            except RuntimeError:    # diverged, the twin stopped: hold its last state
+                pad = win.g1 - win.g0 + 1 - len(TH)
+                TH += [TH[-1]] * pad
+                W += [0.0] * pad
+            TH, W = np.asarray(TH), np.asarray(W)
+            k = grid.k[win.rows] - win.g0
+            s = grid.s[win.rows]
+            if on_grid:
+                out[win.rows] = TH[k]
+                continue
+            k1 = np.minimum(k + 1, len(TH) - 1)
+            # cubic Hermite between grid states (θ, θ̇·dt at both ends)
+            h00 = (1 + 2 * s) * (1 - s) ** 2
+            h10 = s * (1 - s) ** 2
+            h01 = s * s * (3 - 2 * s)
+            h11 = s * s * (s - 1)
+            out[win.rows] = h00 * TH[k] + h10 * dt * W[k] + h01 * TH[k1] + h11 * dt * W[k1]
+        return out
+
+
+class Problem:
+    """The least-squares problem of one log: unknowns x = (parameters, each window's θ₀, each
+    moving window's θ̇₀), residuals (twin θ − measured θ)/σ at every row."""
+
+    def __init__(self, log: Log, names: tuple[str, ...], base: Scenario, window_s: float,
+                 sigma: float, grid: Grid | None = None):
+        self.log, self.sigma = log, sigma
+        self.grid = grid if grid is not None else control_grid(log)
+        self.windows = make_windows(log, self.grid, window_s, sigma)
+        self.rp = Replay(log, self.grid, self.windows, base, names)
+        self.specs = [FITTABLE[n] for n in names]
+        self.P, self.nW, self.moving = len(names), len(self.windows), self.rp.moving
+        self.n_free = self.P + self.nW + len(self.moving)
+        extra = self.nW + len(self.moving)
+        self.lo = np.array([f.lo for f in self.specs] + [-np.inf] * extra)
+        self.hi = np.array([f.hi for f in self.specs] + [np.inf] * extra)
+        self.row_window = np.empty(log.n, dtype=int)
+        for w, win in enumerate(self.windows):
+            self.row_window[win.rows] = w
+        self._cache: dict = {}   # least_squares asks for r, then J, at the same x
+        self._jac_at = None      # (x's bytes, J) of the last Jacobian
+
+    def x0(self, params) -> np.ndarray:
+        w = self.windows
+        x = np.array(list(params) + [v.theta0 for v in w] + [w[i].omega0 for i in self.moving])
+        return np.clip(x, self.lo, self.hi)
+
+    def _unpack(self, x):
+        P, nW = self.P, self.nW
+        om0 = np.zeros(nW)
+        om0[self.moving] = x[P + nW:]
+        return x[:P], x[P:P + nW], om0
+
+    def _r(self, x) -> np.ndarray:
+        return (self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma
+
+    def resid(self, x) -> np.ndarray:
+        key = x.tobytes()
+        if key not in self._cache:
+            self._cache.clear()
+            self._cache[key] = self._r(x)
+        return self._cache[key]
+
+    def jac(self, x) -> np.ndarray:
+        """Forward differences; the windows' start values act on their own rows only, so all
+        θ₀ are perturbed in one replay and all θ̇₀ in another: parameters + 2 replays. The
+        last one is kept: least_squares ends on an x whose Jacobian it has asked for, which
+        the covariance then needs again."""
+        key = x.tobytes()
+        if self._jac_at is None or self._jac_at[0] != key:
+            self._jac_at = (key, self._jac(x))
+        return self._jac_at[1].copy()   # least_squares scales it in place for a robust loss
+
+    def _jac(self, x) -> np.ndarray:
+        r = self.resid(x)
+        n, P, nW, moving = self.log.n, self.P, self.nW, self.moving
+        J = np.zeros((n, len(x)))
+        for j, f in enumerate(self.specs):
+            h = FD_REL * f.typical
+            if x[j] + h > self.hi[j]:
+                h = -h
+            xp = x.copy()
+            xp[j] += h
+            J[:, j] = (self._r(xp) - r) / h
+        xp = x.copy()
+        xp[P:P + nW] += FD_THETA
+        J[np.arange(n), P + self.row_window] = (self._r(xp) - r) / FD_THETA
+        if moving:
+            xp = x.copy()
+            xp[P + nW:] += FD_OMEGA
+            d = (self._r(xp) - r) / FD_OMEGA
+            col = np.full(nW, -1)
+            col[moving] = P + nW + np.arange(len(moving))
+            c = col[self.row_window]
+            m = c >= 0
+            J[np.flatnonzero(m), c[m]] = d[m]
+        return J
+
+    def solve(self, x0, loss: str, tol: float, max_nfev: int):
+        return optimize.least_squares(self.resid, x0, jac=self.jac, bounds=(self.lo, self.hi),
+                                      method="trf", x_scale="jac", loss=loss,
+                                      f_scale=SOFT_L1_SCALE, xtol=tol, ftol=tol, gtol=1e-9,
+                                      max_nfev=max_nfev)
+
+
+def coarse_log(log: Log, grid: Grid) -> Log | None:
+    """For a uniform log faster than the twin's physics step: every m-th row, m periods
+    merged into one holding their mean torque (a torque change inside is averaged: only a
+    starting point); None when that would not be m >= 2 times cheaper."""
+    m = int(MAX_DT_PHYSICS / grid.dt + 1e-9)
+    if not grid.uniform or m < 2 or log.n < 40 * m:
+        return None
+    n = (log.n - 1) // m
+    idx = np.arange(n + 1) * m
+    tau = np.append(log.tau_m[:n * m].reshape(n, m).mean(axis=1), log.tau_m[n * m])
+    return Log(log.t[idx], tau, log.theta[idx],
+               None if log.theta_dot is None else log.theta_dot[idx], log.t_offset, log.source)
+
+
+def _carry_starts(src: Problem, xs: np.ndarray, dst: Problem, x0: np.ndarray) -> None:
+    """Copy the fitted start values of src's windows into x0 for dst's windows that start at
+    the same time in the same state (at rest or moving)."""
+    P = dst.P
+    starts = {round(w.g0 * src.grid.dt, 9): k for k, w in enumerate(src.windows)}
+    smov = {k: j for j, k in enumerate(src.moving)}
+    dmov = {k: j for j, k in enumerate(dst.moving)}
+    for k, w in enumerate(dst.windows):
+        ks = starts.get(round(w.g0 * dst.grid.dt, 9))
+        if ks is None or src.windows[ks].rest != w.rest:
+            continue
+        x0[P + k] = xs[P + ks]
+        if not w.rest:
+            x0[P + dst.nW + dmov[k]] = xs[P + src.nW + smov[ks]]
