@@ -33,7 +33,10 @@ them (tools/fsmc_study.py) builds ``FSMC(params, reading=Reading(...), ...)`` di
 
 Speed: the per-call path works on Python floats and preallocated arrays (no array is
 allocated per call; the only objects made are the floats, the membership tuple and the list
-of f̂, ĝ); its results are bit for bit those of the plain numpy formulation.
+of f̂, ĝ); its results are bit for bit those of the plain numpy formulation. With numba
+installed (the ``fast`` extra) ``FSMC(...)`` is a `controllers.fsmc_fast.CompiledFSMC`: each
+call one compiled function, equal to this path to 1e-12 (``compiled=False`` or
+``A_AXIS_NUMBA=0`` keeps this one).
 """
 from __future__ import annotations
 
