@@ -169,8 +169,8 @@ def _compile_fresh(path: str, e: _Edits, fused_only: bool = False):
     combine exactly): 3 bodies instead of 17, a third less per RK4 step, the same dynamics
     (tested). ``fused_only``: only the stepped model."""
     spec = _template(path).spec.copy()
-    for body, inertia in e.inertias:
-        spec.body(body).inertia = np.array(inertia)
+    for body, part in e.inertias:
+        spec.body(body).inertia = np.array(part)
     blk = spec.body(BLOCK)
     blk.mass, blk.inertia, blk.pos = e.block_mass, np.array(e.block_inertia), \
         np.array(e.block_pos)
