@@ -6,7 +6,6 @@ No MuJoCo here, so the same objects could drive the real machine. Build one with
 """
 from __future__ import annotations
 
-from functools import partial
 from typing import Any, Callable, Mapping
 
 from .base import ControllerConfigError, Controller, Measurement, NominalPlant, check_dt
@@ -19,17 +18,36 @@ from .smc import TSMC
 __all__ = ["Measurement", "NominalPlant", "ControllerConfigError", "Controller", "make", "KINDS", "VARIANTS",
            "PID", "TSMC", "FSMC", "OpenLoop", "FuzzyBasis"]
 
+def fsmc_class() -> type:
+    """The class ``make`` builds the FSMC kinds with: the compiled law
+    (controllers.fsmc_fast.CompiledFSMC) when numba is installed (the ``fast`` extra) and
+    A_AXIS_NUMBA is not 0, else FSMC (numpy). Decided at the first FSMC made: numba is only
+    imported then."""
+    global _FSMC_CLASS
+    if _FSMC_CLASS is None:
+        from . import fsmc_fast
+        _FSMC_CLASS = fsmc_fast.CompiledFSMC if fsmc_fast.available() else FSMC
+    return _FSMC_CLASS
+
+
+_FSMC_CLASS = None
+
+
+def _fsmc(params, **kw):
+    return fsmc_class()(params, **kw)
+
+
 _FACTORIES: dict[str, Callable[..., Controller]] = {
     "pid": PID,
     "tsmc_sign": lambda params, **kw: TSMC(params, saturation=False, **kw),
     "tsmc_sat": lambda params, **kw: TSMC(params, saturation=True, **kw),
-    "fsmc": FSMC,
+    "fsmc": _fsmc,
     "open_loop": OpenLoop,
 }
 # Named variants (controllers.fsmc.VARIANTS, docs/fsmc.md): a base kind with a structural
 # reading and preset parameters; the scenario's parameters override the presets.
 for _name in VARIANTS:
-    _FACTORIES[_name] = partial(FSMC.variant, _name)
+    _FACTORIES[_name] = lambda params, _n=_name, **kw: fsmc_class().variant(_n, params, **kw)
 KINDS: tuple[str, ...] = tuple(_FACTORIES)
 
 

@@ -34,9 +34,9 @@ them (tools/fsmc_study.py) builds ``FSMC(params, reading=Reading(...), ...)`` di
 Speed: the per-call path works on Python floats and preallocated arrays (no array is
 allocated per call; the only objects made are the floats, the membership tuple and the list
 of f̂, ĝ); its results are bit for bit those of the plain numpy formulation. With numba
-installed (the ``fast`` extra) ``FSMC(...)`` is a `controllers.fsmc_fast.CompiledFSMC`: each
-call one compiled function, equal to this path to 1e-12 (``compiled=False`` or
-``A_AXIS_NUMBA=0`` keeps this one).
+installed (the ``fast`` extra) ``controllers.make`` builds `controllers.fsmc_fast.CompiledFSMC`
+instead: each call one compiled function, equal to this class to 1e-12 (``A_AXIS_NUMBA=0``
+keeps this one).
 """
 from __future__ import annotations
 
@@ -192,20 +192,8 @@ class FSMC:
     signals = ("s", "f_hat", "g_hat", "theta_p1", "theta_p2", "u")
     units = ("rad/s", "rad/s²", "1/(kg m²)", "1/s", "1/s²", "Nm")
 
-    def __new__(cls, *args, compiled: bool | None = None, **kwargs):
-        """The compiled law (controllers.fsmc_fast, numba) when ``compiled`` is True, or None
-        and numba is installed; else this class, numpy."""
-        if cls is FSMC and compiled is not False:
-            from . import fsmc_fast
-            if fsmc_fast.available():
-                cls = fsmc_fast.CompiledFSMC
-            elif compiled:
-                raise ControllerConfigError("compiled", "needs numba (the 'fast' extra)")
-        return super().__new__(cls)
-
     def __init__(self, params: Mapping[str, Any] | None = None, *, nominal: NominalPlant,
-                 dt: float, basis: FuzzyBasis | None = None, reading: Reading = LITERAL,
-                 compiled: bool | None = None):
+                 dt: float, basis: FuzzyBasis | None = None, reading: Reading = LITERAL):
         if not isinstance(reading, Reading):
             raise TypeError(f"reading must be a Reading, got {type(reading).__name__}")
         p = parse_params(params, self.PARAMS, kind=self.kind)
@@ -275,8 +263,7 @@ class FSMC:
 
     @classmethod
     def variant(cls, name: str, params: Mapping[str, Any] | None = None, *,
-                nominal: NominalPlant, dt: float, basis: FuzzyBasis | None = None,
-                compiled: bool | None = None) -> "FSMC":
+                nominal: NominalPlant, dt: float, basis: FuzzyBasis | None = None) -> "FSMC":
         """The named variant `name` of VARIANTS; `params` override its presets."""
         if name not in VARIANTS:
             raise ControllerConfigError("kind", f"unknown FSMC variant {name!r} "
@@ -285,8 +272,7 @@ class FSMC:
         given = dict(params or {})
         if given.get("kind") == name:
             given.pop("kind")
-        ctl = cls({**v.params, **given}, nominal=nominal, dt=dt, basis=basis, reading=v.reading,
-                  compiled=compiled)
+        ctl = cls({**v.params, **given}, nominal=nominal, dt=dt, basis=basis, reading=v.reading)
         ctl.kind = name
         return ctl
 

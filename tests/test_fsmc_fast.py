@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import controllers
 from controllers import FSMC, fsmc_fast
 from twin.core.runner import nominal_plant, prepare, run
 from twin.core.scenario import load_scenario
@@ -21,11 +22,12 @@ RUNS = {"fsmc": "sine_fsmc", "fsmc_robust": "sine_fsmc_robust",
 
 def _controller(prep, kind, compiled):
     sc = prep.scenario
-    kw = dict(nominal=nominal_plant(prep.plant), dt=sc.sim.dt_control, compiled=compiled)
+    kw = dict(nominal=nominal_plant(prep.plant), dt=sc.sim.dt_control)
     params = dict(sc.controller.params)
+    cls = fsmc_fast.CompiledFSMC if compiled else FSMC
     if kind == "fsmc":
-        return FSMC(params, **kw)
-    return FSMC.variant(kind, params, **kw)
+        return cls(params, **kw)
+    return cls.variant(kind, params, **kw)
 
 
 @pytest.mark.parametrize("kind", RUNS)
@@ -33,7 +35,10 @@ def test_the_compiled_law_gives_the_numpy_results_to_1e_12(kind):
     sc = load_scenario(scenario_dir("paper") / f"{RUNS[kind]}.toml")
     slow = _controller(prepare(sc), kind, False)
     fast = _controller(prepare(sc), kind, True)
-    assert type(slow) is FSMC and type(fast) is not FSMC and fast.kind == slow.kind
+    assert type(slow) is FSMC and type(fast) is fsmc_fast.CompiledFSMC
+    assert fast.kind == slow.kind == kind
+    assert type(controllers.make(kind, {}, nominal=nominal_plant(prepare(sc).plant),
+                                 dt=0.01)) is fsmc_fast.CompiledFSMC
     a, b = run(prepare(sc, slow)), run(prepare(sc, fast))
     assert a.status == b.status == "ok"
     for name in ("theta", "theta_dot", "tau_m", "tau_cmd", "mode", "p_loss"):

@@ -37,8 +37,8 @@ import time
 from pathlib import Path
 
 from twin.resources import scenario_dir
-from twin.studies.bench_scale import (identify_ratio, peak_memory, report_lines,
-                                      sweep_throughput)
+from twin.studies.bench_scale import (bare_stepping, identify_ratio, peak_memory,  # noqa: F401
+                                      report_lines, sweep_throughput)
 
 FSMC_SINE = scenario_dir("paper") / "sine_fsmc.toml"
 
@@ -75,23 +75,6 @@ def closed_loop(reps: int) -> dict:
 PAPER = scenario_dir("paper")
 CONTROLLER_RUNS = ("sine_pid", "sine_tsmc_sign", "sine_tsmc_sat", "sine_fsmc",
                    "sine_fsmc_worm_layer", "sine_fsmc_robust")
-
-
-def bare_stepping(prep):
-    """A function stepping the run's compiled model bare: ``mujoco.mj_step(model, data, n)``
-    from x0, the same integrator, step and step count, on a data of its own (what the
-    overhead ratios divide by; tools/fsmc_percall.py times it on other clocks)."""
-    import mujoco
-    sim = prep.scenario.sim
-    model = prep.plant.model
-    data = mujoco.MjData(model)
-    model.opt.timestep = sim.dt_physics
-
-    def bare():
-        mujoco.mj_resetData(model, data)
-        data.qpos[prep.plant.qadr] = sim.x0[0]
-        mujoco.mj_step(model, data, sim.n_steps)
-    return bare
 
 
 def per_controller(reps: int) -> dict:

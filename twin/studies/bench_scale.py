@@ -34,11 +34,27 @@ IDENTIFY_LOG_S, IDENTIFY_DT = 20.0, 0.001
 TRUTH = {"mu": 0.13, "J_s": 7.5, "load_mass": 23.0, "viscous": 4.0}
 
 
+def bare_stepping(prep):
+    """A function stepping the run's compiled model bare: ``mujoco.mj_step(model, data, n)``
+    from x0, the same integrator, step and step count, on a data of its own (what the
+    overhead ratios divide by; tools/fsmc_percall.py times it on other clocks)."""
+    import mujoco
+    sim = prep.scenario.sim
+    model = prep.plant.model
+    data = mujoco.MjData(model)
+    model.opt.timestep = sim.dt_physics
+
+    def bare():
+        mujoco.mj_resetData(model, data)
+        data.qpos[prep.plant.qadr] = sim.x0[0]
+        mujoco.mj_step(model, data, sim.n_steps)
+    return bare
+
+
 def bare_rate(raw: dict, seconds: float = FLOOR_S) -> float:
     """(On a worker) runs of the scenario ``raw`` stepped bare per wall s."""
     from twin.core.runner import prepare
     from twin.core.scenario import from_dict
-    from twin.studies.bench import bare_stepping
     bare = bare_stepping(prepare(from_dict(raw)))
     bare()
     n, t0 = 0, time.perf_counter()
@@ -103,7 +119,6 @@ def _identify_log():
 
     from twin.core.runner import prepare, run
     from twin.core.scenario import from_dict
-    from twin.studies.bench import bare_stepping
     from twin.studies.excite import design
     from twin.studies.identify_log import Log
     raw = design(IDENTIFY_LOG_S)
