@@ -2,7 +2,8 @@
 model is the plant a fresh compile of its MJCF gives, field for field, and a run on it is the
 same run, bit for bit, over plants perturbed in every kind of parameter (friction, ratios,
 motor-side and gear-side inertias, the block's mass, arm and own inertia, gravity, the torque
-limit), built in an order that would expose a cached model being modified."""
+limit), built in an order that would expose a cached model being modified. (The first plant
+of a structure is compiled for it; the tests compare the ones after it.)"""
 
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ def assert_same_model(a: mujoco.MjModel, b: mujoco.MjModel) -> None:
 @pytest.mark.parametrize("overrides", PLANTS, ids=range(len(PLANTS)))
 def test_a_reparameterised_plant_is_a_fresh_compile(overrides):
     params = PlantParams(**overrides)
+    Plant(params)                    # the first plant of a structure is compiled for it
     new, fresh = Plant(params), Plant(params, fresh=True)
     assert_same_model(new.model, fresh.model)
     assert_same_model(new.full_model, fresh.full_model)
@@ -78,6 +80,7 @@ def test_runs_on_a_reparameterised_plant_equal_runs_on_a_fresh_compile(kind):
     results = []
     for overrides in PLANTS:
         sc = from_dict(_raw(overrides, kind))
+        Plant(sc.plant)                # the structure met once: prepare's plant reuses it
         new = prepare(sc)
         again = prepare(sc)            # a controller of its own, on a freshly compiled plant
         fresh = Prepared(sc, Plant(sc.plant, fresh=True), again.controller,

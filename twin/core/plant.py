@@ -248,6 +248,22 @@ def _reparameterised(path: str, e: _Edits, fused: bool) -> mujoco.MjModel:
     return m
 
 
+_SEEN: set = set()            # structures met once (a second plant of one is compiled for it)
+
+
+def _stepped_model(path: str, e: _Edits) -> mujoco.MjModel:
+    """The stepped model: re-parameterised from its structure's compiled model once the
+    structure is met again; the first plant of one (a search moving a gear-side inertia meets
+    a new one each time) compiled with its edits: no dearer, and it spares the copy."""
+    key = (path, _structure(e))
+    if key not in _SEEN:
+        if len(_SEEN) > 4096:
+            _SEEN.clear()
+        _SEEN.add(key)
+        return _compile_fresh(path, e, fused_only=True)[1]
+    return _reparameterised(path, e, fused=True)
+
+
 def _inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, float]:
     """(J_w, J_g) in kg m², read from the model as written."""
     return inertia.worm_side_inertia(full, i_b), \
@@ -317,7 +333,7 @@ class Plant:
         if fresh:
             self._full, self.model = _compile_fresh(self.path, edits)
         else:
-            self._full, self.model = None, _reparameterised(self.path, edits, fused=True)
+            self._full, self.model = None, _stepped_model(self.path, edits)
         self._edits = edits
         self.data = mujoco.MjData(self.model)
         self._index()
