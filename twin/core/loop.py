@@ -142,9 +142,9 @@ class ClosedLoop:
         if self._k >= self._window and self.twin.windowed:
             self.flush()      # a full window nobody took (a run driven by hand): drop it
         if self._decide(command):
-            self.twin.step(self._tau, tau_cut)
+            st = self.twin.step(self._tau, tau_cut)
             self._k += 1
-            self.obs = self._observe()
+            self.obs = self._observe(st)
         return self.obs
 
     def advance(self, n: int, command: float | None = None, tau_cut: float | None = None
@@ -218,11 +218,11 @@ class ClosedLoop:
         lim = self.torque_limit
         return lim if tau > lim else (-lim if tau < -lim else tau)
 
-    def _observe(self) -> Observation:
+    def _observe(self, st=None) -> Observation:
         """The observation at the control instant now (the encoder samples once per instant);
         at the end of a run whose duration ends inside a period, at the end time."""
         tw = self.twin
-        st = tw.observe()
+        st = tw.observe() if st is None else st       # the plant's state now
         if tw.status != "ok" and self.obs is not None:
             return self.obs._replace(t=st.t, theta=st.theta, theta_dot=st.theta_dot)
         thm, wm = self.encoder(st.theta, st.theta_dot)
