@@ -7,6 +7,7 @@ node-opcua comes from tests/interop/package-lock.json (``npm ci`` there; .ci/run
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import struct
@@ -27,8 +28,10 @@ NODE = shutil.which("node")
 @pytest.mark.skipif(NODE is None, reason="node (Node.js) is not installed: the node-opcua "
                                          "interoperability test needs it (CI has it)")
 def test_node_opcua_browses_reads_writes_and_steps_the_twin(tmp_path):
-    assert (INTEROP / "node_modules" / "node-opcua-client").is_dir(), \
-        "node-opcua is not installed: run `npm ci` in tests/interop (.ci/run does)"
+    installed = (INTEROP / "node_modules" / "node-opcua-client").is_dir()
+    if not installed and not os.environ.get("CI"):   # CI installs it (.ci/run): there, a failure
+        pytest.skip("node-opcua is not installed: `npm ci --prefix tests/interop` installs it")
+    assert installed, "node-opcua is not installed: run `npm ci` in tests/interop (.ci/run does)"
     (tmp_path / "pw").write_text("s3cret-ä\n", encoding="utf-8")
     proc = serve(str(SINE_PID), "--endpoint", "opc.tcp://127.0.0.1:0/a-axis/", "--out",
                  str(tmp_path / "out"), "--cert-dir", str(tmp_path / "pki"), "--user", "op",
