@@ -17,6 +17,7 @@ import math
 import mujoco
 
 from twin.core.wormgear import BACK, FWD, STUCK
+from twin.core.events import regula_falsi
 
 MAX_EVENTS = 16      # events one physics step may hold (a stop, a start, a switch, ...)
 RK4_LIMIT = 2.5      # |λ|·dt beyond which RK4 (stable to 2.78 on the imaginary axis) diverges
@@ -48,30 +49,8 @@ def check_step(plant, dt: float, source: str = "") -> None:
 
 
 def _root(f, f0: float, f1: float, h1: float, h0: float = 0.0) -> float:
-    """Regula falsi (Illinois) for f(h) = 0 on (h0, h1), f0 = f(h0) and f1 = f(h1) of opposite
-    signs (or f0 = 0: the root is h0)."""
-    if f0 == 0.0:
-        return h0
-    lo, flo, hi, fhi = h0, f0, h1, f1
-    h, side = h0 + (h1 - h0) * f0 / (f0 - f1), 0
-    for _ in range(40):
-        fh = f(h)
-        if fh == 0.0 or hi - lo <= 1e-15 * h1:
-            break
-        if (fh > 0.0) == (flo > 0.0):
-            lo, flo = h, fh
-            if side == -1:
-                fhi *= 0.5
-            side = -1
-        else:
-            hi, fhi = h, fh
-            if side == 1:
-                flo *= 0.5
-            side = 1
-        if abs(fh) <= 1e-14 * (abs(f0) + abs(f1)):
-            break
-        h = lo + (hi - lo) * flo / (flo - fhi)
-    return h
+    """Regula falsi on (h0, h1) (twin.core.events.regula_falsi, 40 iterations)."""
+    return regula_falsi(f, f0, f1, h1, h0, iterations=40)
 
 
 class BeltStepper:

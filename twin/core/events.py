@@ -18,12 +18,16 @@ from twin.core.wormgear import BACK, FWD, STUCK
 MAX_EVENTS = 8     # a step holds at most a few events
 
 
-def regula_falsi(f_of_h, f0: float, f1: float, h1: float) -> float:
-    """The root of f(h) = 0 on (0, h1), f0 = f(0) and f1 = f(h1) of opposite signs
-    (Illinois variant: the retained end's value is halved when one side repeats)."""
-    lo_, flo, hi_, fhi = 0.0, f0, h1, f1
-    h, side = h1 * f0 / (f0 - f1), 0
-    for _ in range(30):
+def regula_falsi(f_of_h, f0: float, f1: float, h1: float, h0: float = 0.0,
+                 iterations: int = 30) -> float:
+    """The root of f(h) = 0 on (h0, h1), f0 = f(h0) and f1 = f(h1) of opposite signs (f0 = 0:
+    the root is h0). Illinois variant: the retained end's value is halved when one side
+    repeats."""
+    if f0 == 0.0:
+        return h0
+    lo_, flo, hi_, fhi = h0, f0, h1, f1
+    h, side = h0 + (h1 - h0) * f0 / (f0 - f1), 0
+    for _ in range(iterations):
         fh = f_of_h(h)
         if fh == 0.0 or hi_ - lo_ <= 1e-15 * h1:
             break
