@@ -19,6 +19,7 @@ import dataclasses
 import math
 import numbers
 import time
+from math import isfinite
 from typing import NamedTuple
 
 import numpy as np
@@ -29,6 +30,7 @@ from twin.core.twin import Twin, per_row
 from twin.errors import ScenarioError
 
 CONTROLLER_FAILED = "controller_failed"   # Result.status when the controller broke
+_new = tuple.__new__
 
 
 class Observation(NamedTuple):
@@ -137,12 +139,13 @@ class ClosedLoop:
 
     def step(self, command: float | None = None, tau_cut: float | None = None) -> Observation:
         """One control period: the controller's torque (or ``command``, Nm) held over it."""
-        if self.done:
+        tw = self.twin
+        if self.failed is not None or tw.done:
             raise RuntimeError(f"the run is over ({self.status}): call reset()")
-        if self._k >= self._window and self.twin.windowed:
+        if self._k >= self._window and tw.windowed:
             self.flush()      # a full window nobody took (a run driven by hand): drop it
         if self._decide(command):
-            st = self.twin.step(self._tau, tau_cut)
+            st = tw.step(self._tau, tau_cut)
             self._k += 1
             self.obs = self._observe(st)
         return self.obs
@@ -182,14 +185,14 @@ class ClosedLoop:
     def _decide(self, command) -> bool:
         """The torque of the period starting now (``self._tau``); False if the run ended."""
         obs = self.obs
-        m = obs.measurement
+        m = obs[1]                     # the measurement
         if command is None:
             ctrl = self.controller
             sp = self.setpoint
             if sp is not None:
                 m = self._M(m.theta, m.theta_dot, sp, 0.0, 0.0, m.motor_velocity)
             try:   # zero-cost unless it raises (CPython 3.11)
-                u = ctrl(obs.t, m)
+                u = ctrl(obs[0], m)
                 tau = u if type(u) is float else as_torque(u)
                 if self._internals is not None:
                     row = self._internals()
@@ -207,11 +210,12 @@ class ClosedLoop:
                 self._SIG.append(self._nan_row)
         self.command = tau
         self._TCMD.append(tau)
-        if not math.isfinite(tau):
+        if not isfinite(tau):
             self.twin.end("diverged", f"controller returned {tau} at t = {obs.t:.4f} s")
             return False
-        self._THM.append(m.theta)
-        self._tau = self._saturate(tau)
+        self._THM.append(m[0])
+        lim = self.torque_limit        # saturation (as _saturate)
+        self._tau = lim if tau > lim else (-lim if tau < -lim else tau)
         return True
 
     def _saturate(self, tau: float) -> float:
@@ -223,19 +227,21 @@ class ClosedLoop:
         at the end of a run whose duration ends inside a period, at the end time."""
         tw = self.twin
         st = tw.observe() if st is None else st       # the plant's state now
+        t, theta, theta_dot, mode, motor_velocity = st
         if tw.status != "ok" and self.obs is not None:
-            return self.obs._replace(t=st.t, theta=st.theta, theta_dot=st.theta_dot)
-        thm, wm = self.encoder(st.theta, st.theta_dot)
+            return self.obs._replace(t=t, theta=theta, theta_dot=theta_dot)
+        thm, wm = self.encoder(theta, theta_dot)
         i, nsub = tw.steps_done, tw.n_sub
         if i % nsub == 0:          # a control instant
             k = i // nsub
             t = k * tw.dt_control
             xd, xdd, xddd = tw.reference(k)
         else:                      # the run ended inside a period: at the end time
-            t = st.t
             xd, xdd, xddd = (float(a[0]) for a in tw.task.setpoint(np.array([t])))
-        return Observation(t, self._M(thm, wm, xd, xdd, xddd, st.motor_velocity), st.theta,
-                           st.theta_dot, st.mode)
+        # tuple.__new__: the named tuples' own __new__ is a Python function, this runs every
+        # period
+        return _new(Observation, (t, _new(self._M, (thm, wm, xd, xdd, xddd, motor_velocity)),
+                                  theta, theta_dot, mode))
 
     # -- the batch run -------------------------------------------------------------------------
     def run(self, progress=None, observer=None, sink=None) -> Result:
@@ -267,14 +273,16 @@ class ClosedLoop:
         self.reset()
         stopped = False
         k = 0
-        while not self.done:
+        next_progress = 0 if progress is not None else -1   # the period to report after
+        while self.failed is None and not tw.done:
             seen = self.obs
             step()
             if self.failed is not None:
                 break
             k += 1
-            if progress is not None and (k - 1) % every == 0:
+            if k - 1 == next_progress:
                 progress((k - 1) / K)
+                next_progress += every
             if observer is not None:
                 SIG = self._SIG
                 if observer(tw, seen, self.command, SIG[-1] if self._internals and SIG

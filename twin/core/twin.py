@@ -33,6 +33,7 @@ WINDOW_PERIODS = 2000   # control periods a twin holds at most before flushing (
 THETA_MAX = 1e3     # rad: beyond this (or non-finite) the run has diverged
 OMEGA_MAX = 1e3     # rad/s
 
+_new = tuple.__new__
 _MUJOCO_SAID: list[str] = []   # MuJoCo's last warnings (its handler; see _hear_mujoco)
 
 
@@ -300,11 +301,12 @@ class Twin:
 
     def observe(self) -> PlantState:
         """The true state now."""
-        belt = self.plant.belt
-        if belt is None:
-            return PlantState(self.time, self._th, self._w, self.plant.mode)
-        return PlantState(self.time, self._th, self._w, self.plant.mode,
-                          self.plant.data.qvel.item(belt.dof))
+        plant = self.plant
+        belt = plant.belt
+        t = (self._i0 + self._i) * self.dt_physics
+        # tuple.__new__: PlantState's own __new__ is a Python function, this runs every period
+        return _new(PlantState, (t, self._th, self._w, plant.mode, None if belt is None else
+                                 plant.data.qvel.item(belt.dof)))
 
     def load_torque(self, theta, theta_dot, cut=0.0):
         """τ_lt = m g d cos θ + τ_cut − b θ̇ (Nm): the torque on the gear (vectorised)."""
