@@ -122,6 +122,39 @@ def _bound_weights(K, S, W, step_f, a_g):
     S[G_LB] = lb
 
 
+def _memberships(z, cs, mu):
+    """One input's memberships (controllers.fuzzy, the same operations) into ``mu``, for the
+    input z in units of σ and the sets' centres ``cs``; their sum."""
+    m = math.inf
+    for i in range(cs.size):
+        d = z - cs[i]
+        d *= d
+        mu[i] = d
+        if d < m:
+            m = d
+    total = 0.0
+    for i in range(cs.size):
+        mu[i] = math.exp(m - mu[i])
+        total += mu[i]
+    return total
+
+
+def _adapt_pi(K, S, s, th1, th2, integ, inside):
+    """The PI part's adaptation (θ_p1, θ_p2 projected on their ball) and the integral of s."""
+    a_p = K[DT_R3] * s
+    th1 += a_p * s
+    th2 += a_p * integ
+    n_p = math.hypot(th1, th2)
+    M_p = K[M_P]
+    if n_p > M_p:
+        th1 *= M_p / n_p
+        th2 *= M_p / n_p
+    S[TH1] = th1
+    S[TH2] = th2
+    if inside or K[INTEGRAL_ALWAYS] != 0.0:
+        S[INTEG] = integ + K[DT] * s
+
+
 def _law(theta, theta_dot, x_d, xd_dot, xd_ddot, P, WX):
     """One call of the law: returns τ_m (Nm); P's state, WX's θ_f, θ_g (rows 0, 1) and ξ/scale
     (row 2) updated."""
@@ -136,30 +169,8 @@ def _law(theta, theta_dot, x_d, xd_dot, xd_ddot, P, WX):
     inv_sigma = K[INV_SIGMA]
     mu1 = np.empty(n1)
     mu2 = np.empty(n2)
-    z = theta * inv_sigma
-    m = math.inf
-    for i in range(n1):
-        d = z - cs1[i]
-        d *= d
-        mu1[i] = d
-        if d < m:
-            m = d
-    s1 = 0.0
-    for i in range(n1):
-        mu1[i] = math.exp(m - mu1[i])
-        s1 += mu1[i]
-    z = theta_dot * inv_sigma
-    m = math.inf
-    for j in range(n2):
-        d = z - cs2[j]
-        d *= d
-        mu2[j] = d
-        if d < m:
-            m = d
-    s2 = 0.0
-    for j in range(n2):
-        mu2[j] = math.exp(m - mu2[j])
-        s2 += mu2[j]
+    s1 = _memberships(theta * inv_sigma, cs1, mu1)
+    s2 = _memberships(theta_dot * inv_sigma, cs2, mu2)
     scale = 1.0 / (s1 * s2)
     S[SCALE] = scale
     f_fuzzy = 0.0
@@ -198,18 +209,7 @@ def _law(theta, theta_dot, x_d, xd_dot, xd_ddot, P, WX):
             W[1, l] += r_g * X[l]
         _bound_weights(K, S, W, abs(a_f), a_g)
     if inside or K[PI_ALWAYS] != 0.0:
-        a_p = K[DT_R3] * s
-        th1 += a_p * s
-        th2 += a_p * integ
-        n_p = math.hypot(th1, th2)
-        M_p = K[M_P]
-        if n_p > M_p:
-            th1 *= M_p / n_p
-            th2 *= M_p / n_p
-        S[TH1] = th1
-        S[TH2] = th2
-        if inside or K[INTEGRAL_ALWAYS] != 0.0:
-            S[INTEG] = integ + K[DT] * s
+        _adapt_pi(K, S, s, th1, th2, integ, inside)
     if feed_forward:
         return (u + K[A_OVER_JG] * tau_l) * K[INV_IB]
     return u * K[INV_IB]
@@ -219,6 +219,8 @@ if numba is not None:
     _dot = numba.njit(cache=True)(_dot)
     _project_ball_floor = numba.njit(cache=True)(_project_ball_floor)
     _bound_weights = numba.njit(cache=True)(_bound_weights)
+    _memberships = numba.njit(cache=True)(_memberships)
+    _adapt_pi = numba.njit(cache=True)(_adapt_pi)
     law = numba.njit(cache=True)(_law)
 else:                                 # pragma: no cover - the class is never made then
     law = None
