@@ -259,13 +259,15 @@ def _inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, f
 
 @functools.lru_cache(maxsize=4)
 def _scratch_full(path: str):
-    """A model as written to set edits on and read inertias from, with its lock."""
-    return copy.copy(_template(path).full), threading.Lock()
+    """A model as written to set edits on and read inertias from, an MjData for it, and
+    their lock."""
+    m = copy.copy(_template(path).full)
+    return m, mujoco.MjData(m), threading.Lock()
 
 
 @functools.lru_cache(maxsize=64)
 def _worm_side(path: str, e: _Edits, i_b: float) -> float:
-    m, lock = _scratch_full(path)
+    m, _, lock = _scratch_full(path)
     with lock:
         _set_edits(m, e, False, path)
         return inertia.worm_side_inertia(m, i_b)
@@ -273,10 +275,15 @@ def _worm_side(path: str, e: _Edits, i_b: float) -> float:
 
 @functools.lru_cache(maxsize=64)
 def _gear_side(path: str, e: _Edits) -> float:
-    m, lock = _scratch_full(path)
+    m, d, lock = _scratch_full(path)
     with lock:
         _set_edits(m, e, False, path)
-        return _joint_inertia(m) if e.keep else inertia.gear_side_inertia(m)
+        if e.keep or (e.block_mass == 0.0 and not any(e.block_inertia)
+                      and not m.dof_armature.any()):
+            # the block massless (not kept) and no armature: the scratch model is already the
+            # copy inertia.gear_side_inertia would make, its mass matrix the same numbers
+            return _joint_inertia(m, d)
+        return inertia.gear_side_inertia(m)
 
 
 def _inertias(path: str, e: _Edits, i_b: float) -> tuple[float, float]:
@@ -291,11 +298,16 @@ def _inertias(path: str, e: _Edits, i_b: float) -> tuple[float, float]:
             _gear_side(path, replace(neutral, inertias=e.gear_side)))
 
 
-def _joint_inertia(m: mujoco.MjModel) -> float:
+def _joint_inertia(m: mujoco.MjModel, d: mujoco.MjData | None = None) -> float:
     """Joint-space inertia of the A-axis, block included (MuJoCo's mass matrix of the
-    model as written, which has no armature)."""
-    d = mujoco.MjData(m)
+    model as written, which has no armature), at qpos0; ``d`` an MjData of m to use (reset
+    first, as a new one starts)."""
+    if d is None:
+        d = mujoco.MjData(m)
+    else:
+        mujoco.mj_resetData(m, d)
     mujoco.mj_forward(m, d)
     full = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, full)
-    return float(full[0, 0])
+    j = _id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)
+    return float(full[m.jnt_dofadr[j], m.jnt_dofadr[j]])
