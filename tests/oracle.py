@@ -254,6 +254,91 @@ class OracleSolution:
         return theta, theta_dot, modes
 
 
+@dataclass(frozen=True)
+class _Axis:
+    """Eq. 1's constants for one solve, and its switching function and moving-mode rule."""
+
+    A: float
+    J_g: float
+    C: dict          # mode name -> its coefficient
+    mgd: float
+    b: float
+    tau_cut: float
+
+    def tau_l(self, theta):               # load torque at rest (θ̇ = 0 part of τ_lt)
+        return self.mgd * math.cos(theta) + self.tau_cut
+
+    def switching(self, theta, theta_dot, tau_b):  # S = J_g τ_b − A τ_lt, sign of T_g
+        return self.J_g * tau_b - self.A * (self.mgd * math.cos(theta) + self.tau_cut
+                                            - self.b * theta_dot)
+
+    def moving_mode(self, theta, theta_dot, tau_b):
+        s = self.switching(theta, theta_dot, tau_b)
+        if s == 0.0:
+            # On the switching surface: use where S goes next, dS/dt = A(mgd sin θ θ̇ + b θ̈),
+            # with θ̈ = τ_lt/J_g, the same in both modes there.
+            acc = (self.mgd * math.cos(theta) + self.tau_cut - self.b * theta_dot) / self.J_g
+            s = self.A * (self.mgd * math.sin(theta) * theta_dot + self.b * acc)
+        return "fwd" if s * theta_dot > 0 else "back"
+
+
+def _axis(params: dict) -> _Axis:
+    p = _params(params)
+    d = derived(**params)
+    A, J_g, c1, c2 = d["A"], d["J_g"], d["C1"], d["C2"]
+    for c in (c1, c2):
+        if not A + c * J_g > 0:
+            raise ValueError("oracle: A + C J_g must be > 0 (docs/model.md assumes it)")
+    return _Axis(A, J_g, {"fwd": c1, "back": c2}, float(p["m"]) * float(p["g"]) * float(p["d"]),
+                 float(p["b"]), float(p["tau_cut"]))
+
+
+def _integrate(ax: _Axis, mode: str, direction: int, tau_b: float, t: float, t_next: float,
+               th: float, thd: float, rtol: float, atol: float, max_step: float):
+    """One moving segment from (t, th, thd) towards t_next in ``mode``: solve_ivp's result,
+    ended by θ̇ reaching 0 or S crossing 0 (terminal events) or at t_next."""
+    mgd, tau_cut, b = ax.mgd, ax.tau_cut, ax.b
+    c = ax.C[mode]
+    inv_m = 1.0 / (ax.A + c * ax.J_g)
+
+    def rhs(_t, y):      # eq. 1
+        tau_lt = mgd * math.cos(y[0]) + tau_cut - b * y[1]
+        return [y[1], (tau_b + c * tau_lt) * inv_m]
+
+    # Event functions are signed so that they are >= 0 inside the segment and fire only
+    # going down: an event sitting exactly at the segment start (g = 0, then > 0) is not
+    # found again.
+    def ev_stop(_t, y):
+        return direction * y[1]
+    ev_stop.terminal, ev_stop.direction = True, -1
+
+    sgn = 1.0 if mode == "fwd" else -1.0   # fwd: S·dir > 0; back: S·dir <= 0
+
+    def ev_switch(_t, y):
+        return sgn * direction * ax.switching(y[0], y[1], tau_b)
+    ev_switch.terminal, ev_switch.direction = True, -1
+
+    res = solve_ivp(rhs, (t, t_next), [th, thd], method="DOP853", rtol=rtol, atol=atol,
+                    dense_output=True, events=(ev_stop, ev_switch), max_step=max_step)
+    if res.status < 0:
+        raise RuntimeError(f"oracle: solve_ivp failed: {res.message}")
+    # Guard against an event hidden inside one step (a grazing touch): at every interior
+    # step point the mode's own assumptions must still hold.
+    for y in res.y[:, 1:-1].T:
+        if ev_stop(0.0, y) < 0 or ev_switch(0.0, y) < -1e-9 * (1.0 + abs(ax.J_g * tau_b)):
+            raise RuntimeError(f"oracle: mode {mode!r} violated inside a step after t={t}")
+    return res
+
+
+def _first_event(res, t_next: float):
+    """(time, "stop" or "switch", state) of the event that ended a segment."""
+    t_ev, kind, y_ev = math.inf, None, None
+    for k, name in ((0, "stop"), (1, "switch")):
+        if len(res.t_events[k]) and res.t_events[k][0] < t_ev:
+            t_ev, kind, y_ev = float(res.t_events[k][0]), name, res.y_events[k][0]
+    return min(t_ev, t_next), kind, y_ev
+
+
 def solve(schedule, t_end: float, x0=(0.0, 0.0), *, t0: float = 0.0, rtol: float = 1e-11,
           atol: float = 1e-13, max_step: float = 0.02, max_segments: int = 100_000,
           **params) -> OracleSolution:
@@ -262,36 +347,13 @@ def solve(schedule, t_end: float, x0=(0.0, 0.0), *, t0: float = 0.0, rtol: float
     ``max_step`` bounds the solver step so that a sign change of an event function cannot
     hide inside one step (events are located between accepted steps)."""
     p = _params(params)
-    d = derived(**params)
-    A, J_g, c1, c2, i_b = d["A"], d["J_g"], d["C1"], d["C2"], d["i_b"]
-    for c in (c1, c2):
-        if not A + c * J_g > 0:
-            raise ValueError("oracle: A + C J_g must be > 0 (docs/model.md assumes it)")
-    mgd = float(p["m"]) * float(p["g"]) * float(p["d"])
-    b, tau_cut = float(p["b"]), float(p["tau_cut"])
-    C = {"fwd": c1, "back": c2}
-
-    times, taus = _schedule_arrays(schedule)
+    ax = _axis(params)
+    i_b = derived(**params)["i_b"]
+    times, _ = _schedule_arrays(schedule)
     t_end = float(t_end)
     if not t_end >= t0:
         raise ValueError("oracle: t_end must be >= t0")
     breaks = sorted({float(x) for x in times if t0 < x < t_end} | {t_end})
-
-    def tau_l(theta):                     # load torque at rest (θ̇ = 0 part of τ_lt)
-        return mgd * math.cos(theta) + tau_cut
-
-    def switching(theta, theta_dot, tau_b):  # S = J_g τ_b − A τ_lt, sign of T_g
-        return J_g * tau_b - A * (mgd * math.cos(theta) + tau_cut - b * theta_dot)
-
-    def moving_mode(theta, theta_dot, tau_b):
-        s = switching(theta, theta_dot, tau_b)
-        if s == 0.0:
-            # On the switching surface: use where S goes next, dS/dt = A(mgd sin θ θ̇ + b θ̈),
-            # with θ̈ = τ_lt/J_g, the same in both modes there.
-            acc = (mgd * math.cos(theta) + tau_cut - b * theta_dot) / J_g
-            s = A * (mgd * math.sin(theta) * theta_dot + b * acc)
-        return "fwd" if s * theta_dot > 0 else "back"
-
     segments: list[Segment] = []
     events: list[tuple[float, str]] = []
     t = float(t0)
@@ -305,7 +367,7 @@ def solve(schedule, t_end: float, x0=(0.0, 0.0), *, t0: float = 0.0, rtol: float
         tau_b = i_b * tau_m
         # --- the mode in effect just after t ---------------------------------------------
         if thd == 0.0:
-            mode, direction = rest_decision(tau_b, tau_l(th), **params)
+            mode, direction = rest_decision(tau_b, ax.tau_l(th), **params)
             if mode != "stuck" and t < t_end:
                 events.append((t, "start"))
         elif forced is not None and t < forced[1]:
@@ -313,7 +375,7 @@ def solve(schedule, t_end: float, x0=(0.0, 0.0), *, t0: float = 0.0, rtol: float
             # crossing says, rather than the sign of a round-off residue.
             mode, direction = forced[0], (1 if thd > 0 else -1)
         else:
-            mode, direction = moving_mode(th, thd, tau_b), (1 if thd > 0 else -1)
+            mode, direction = ax.moving_mode(th, thd, tau_b), (1 if thd > 0 else -1)
         forced = None
 
         if t >= t_end:   # closing zero-length segment: owns t_end itself
@@ -328,41 +390,9 @@ def solve(schedule, t_end: float, x0=(0.0, 0.0), *, t0: float = 0.0, rtol: float
                 events.append((t, "torque"))
             continue
 
-        c = C[mode]
-        inv_m = 1.0 / (A + c * J_g)
-
-        def rhs(_t, y, c=c, inv_m=inv_m, tau_b=tau_b):      # eq. 1
-            tau_lt = mgd * math.cos(y[0]) + tau_cut - b * y[1]
-            return [y[1], (tau_b + c * tau_lt) * inv_m]
-
-        # Event functions are signed so that they are >= 0 inside the segment and fire only
-        # going down: an event sitting exactly at the segment start (g = 0, then > 0) is not
-        # found again.
-        def ev_stop(_t, y, direction=direction):
-            return direction * y[1]
-        ev_stop.terminal, ev_stop.direction = True, -1
-
-        sgn = 1.0 if mode == "fwd" else -1.0   # fwd: S·dir > 0; back: S·dir <= 0
-
-        def ev_switch(_t, y, direction=direction, sgn=sgn, tau_b=tau_b):
-            return sgn * direction * switching(y[0], y[1], tau_b)
-        ev_switch.terminal, ev_switch.direction = True, -1
-
-        res = solve_ivp(rhs, (t, t_next), [th, thd], method="DOP853", rtol=rtol, atol=atol,
-                        dense_output=True, events=(ev_stop, ev_switch), max_step=max_step)
-        if res.status < 0:
-            raise RuntimeError(f"oracle: solve_ivp failed: {res.message}")
-        # Guard against an event hidden inside one step (a grazing touch): at every interior
-        # step point the mode's own assumptions must still hold.
-        for y in res.y[:, 1:-1].T:
-            if ev_stop(0.0, y) < 0 or ev_switch(0.0, y) < -1e-9 * (1.0 + abs(J_g * tau_b)):
-                raise RuntimeError(f"oracle: mode {mode!r} violated inside a step after t={t}")
+        res = _integrate(ax, mode, direction, tau_b, t, t_next, th, thd, rtol, atol, max_step)
         if res.status == 1:      # an event ended the segment
-            t_ev, kind, y_ev = math.inf, None, None
-            for k, name in ((0, "stop"), (1, "switch")):
-                if len(res.t_events[k]) and res.t_events[k][0] < t_ev:
-                    t_ev, kind, y_ev = float(res.t_events[k][0]), name, res.y_events[k][0]
-            t_ev = min(t_ev, t_next)
+            t_ev, kind, y_ev = _first_event(res, t_next)
             segments.append(Segment(t, t_ev, mode, tau_m, (th, thd),
                                     (float(y_ev[0]), float(y_ev[1])), res.sol))
             events.append((t_ev, kind))
