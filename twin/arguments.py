@@ -146,10 +146,12 @@ def _add_bench_identify_excite(sub) -> None:
                    help="design with this scenario's [plant] (default: the model)")
 
 def _add_frf(sub) -> None:
-    f = sub.add_parser("frf", help="frequency response, motor torque to motor velocity "
-                       "(docs/model.md, 'A compliant belt')")
-    f.add_argument("scenario", metavar="SCENARIO.toml", help="its [plant] and sim.dt_physics")
-    f.add_argument("--out", required=True, metavar="DIR", help="frf.csv, frf.json, frf.png")
+    f = sub.add_parser("frf", help="frequency response, motor torque to motor velocity, and "
+                       "the open loop of the scenario's controller (docs/model.md, 'Frequency "
+                       "response')")
+    f.add_argument("scenario", metavar="SCENARIO.toml",
+                   help="its [plant], [controller], [sensors] and [sim] periods")
+    f.add_argument("--out", required=True, metavar="DIR", help="frf.csv, frf.json, frf.png (with a controller: open_loop.csv)")
     _sets(f)
     f.add_argument("--speed", type=float, default=0.2,
                    help="rad/s, |θ̇| of the operating point (mode fwd; default 0.2)")
@@ -161,6 +163,8 @@ def _add_frf(sub) -> None:
                    help="periods run, the first dropped (default 4)")
     f.add_argument("--fmax", type=float, default=None,
                    help="Hz, highest line (default 3 f_r of the belt, or 500 Hz; < 1/(4 dt))")
+    f.add_argument("--plant-only", action="store_true",
+                   help="the plant alone: without the open loop of the scenario's controller")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,23 +21,16 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from twin.core.wormgear import FWD, MODE_NAMES
+from twin.studies.frf_excitation import Experiment, multisine, operating_speed
+
+__all__ = ["Experiment", "multisine", "operating_speed", "measure", "write", "main"]
 
 HOLD_HZ = 2.0          # Hz, bandwidth of the operating point's speed loop on the rigid drive
 F_MIN_HZ = 2.0         # the lowest line excited (below it the speed loop acts)
-
-
-@dataclass(frozen=True)
-class Experiment:
-    speed: float          # rad/s, |θ̇| of the operating point
-    amplitude: float      # Nm, RMS of the multisine
-    period: float         # s, one multisine period (the line spacing is 1/period)
-    periods: int          # periods run (the first is dropped)
-    f_max: float | None   # Hz, highest line (default: from the belt's resonance and dt)
 
 
 class _Holder:
@@ -67,18 +60,6 @@ class _Holder:
         wm = m.motor_velocity if m.motor_velocity is not None else self.ratio * m.theta_dot
         k = min(int(round(t / self.dt)), len(self.u) - 1)
         return hold + self.gain * (self.ratio * self.w0 - wm) + float(self.u[k])
-
-
-def multisine(lines: np.ndarray, period: float, dt: float, rms: float) -> np.ndarray:
-    """One period of Σ cos(2π f_k t + φ_k) over ``lines`` (Hz, multiples of 1/period) with
-    Schroeder phases φ_k = −π k(k−1)/K (a low crest factor), scaled to ``rms`` (Nm)."""
-    n = int(round(period / dt))
-    t = np.arange(n) * dt
-    K = len(lines)
-    k = np.arange(1, K + 1)
-    phases = -math.pi * k * (k - 1) / K
-    x = np.cos(2 * math.pi * lines[:, None] * t[None, :] + phases[:, None]).sum(axis=0)
-    return x * (rms / np.sqrt(np.mean(x ** 2)))
 
 
 def two_mass_response(f: np.ndarray, J_1: float, J_2: float, k: float, c: float) -> np.ndarray:
@@ -143,9 +124,7 @@ def measure(raw: dict, ex: Experiment, source: str | None = None) -> dict:
     plant, der = prep.plant, prep.plant.derived
     ratio = der.i_b * der.i_wg
     th0 = prep.scenario.sim.x0[0]
-    tau_l = der.mgd * math.cos(th0)
-    # fwd at constant speed: the motor lifts the load, θ̇ against the load torque's sign
-    w0 = -math.copysign(ex.speed, tau_l if tau_l != 0.0 else 1.0)
+    w0 = operating_speed(der, th0, ex.speed)
     belt = plant.belt.values if plant.belt is not None else None
     fr_formula = None
     if belt is not None:
@@ -199,10 +178,22 @@ def measure(raw: dict, ex: Experiment, source: str | None = None) -> dict:
     return out
 
 
-def bode_figure(m: dict, title: str):
+def bode_figure(m: dict, title: str, ol: dict | None = None, ol_info: dict | None = None):
+    """The plant's Bode plot; with an open loop measured (``ol``, its summary ``ol_info``)
+    beside it the open loops' Bode plot and the Nyquist plot (twin/studies/frf_loop.py)."""
     import matplotlib.pyplot as plt
     f, G = m["f"], m["G"]
-    fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    if ol is None:
+        fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    else:
+        from twin.studies.frf_loop import draw
+        fig = plt.figure(figsize=(18, 6.5))
+        grid = fig.add_gridspec(2, 3)
+        a1 = fig.add_subplot(grid[0, 0])
+        a2 = fig.add_subplot(grid[1, 0], sharex=a1)
+        b1 = fig.add_subplot(grid[0, 1])
+        draw(ol, ol_info, b1, fig.add_subplot(grid[1, 1], sharex=b1),
+             fig.add_subplot(grid[:, 2]))
     a1.semilogx(f, 20 * np.log10(np.abs(G)), label="twin (estimate)")
     a2.semilogx(f, np.degrees(np.angle(G)), label="twin (estimate)")
     if "formula" in m:
@@ -220,11 +211,15 @@ def bode_figure(m: dict, title: str):
     a1.legend()
     for ax in (a1, a2):
         ax.grid(True, which="both", alpha=0.3)
+    if ol is not None:
+        fig.tight_layout()
     return fig
 
 
-def write(m: dict, out, name: str) -> dict:
-    """frf.csv, frf.json and frf.png in ``out`` (each written whole or not at all)."""
+def write(m: dict, out, name: str, ol: dict | None = None) -> dict:
+    """frf.csv, frf.json and frf.png in ``out`` (each written whole or not at all); with the
+    controller's open loop ``ol`` (frf_loop.measure_loop) also open_loop.csv, frf.json's
+    ``open_loop`` and its panels in frf.png."""
     from pathlib import Path
 
     from twin.outputs.figures import save
@@ -237,10 +232,15 @@ def write(m: dict, out, name: str) -> dict:
                     f"{float(c)!r}")
     files = {"frf.csv": write_atomic(out / "frf.csv", "\n".join(rows) + "\n")}
     summary = {k: v for k, v in m.items() if k not in ("f", "G", "coherence", "formula")}
+    info = None
+    if ol is not None:
+        from twin.studies import frf_loop
+        info = summary["open_loop"] = frf_loop.summary(ol)
+        files["open_loop.csv"] = write_atomic(out / "open_loop.csv", frf_loop.csv_text(ol))
     files["frf.json"] = write_json(out / "frf.json", summary)
     title = (f"{name}: motor torque -> motor velocity, mode {m['mode']} at "
              f"{m['speed_rad_s']:+.3g} rad/s")
-    files["frf.png"] = save(bode_figure(m, title), out / "frf.png")
+    files["frf.png"] = save(bode_figure(m, title, ol, info), out / "frf.png")
     return files
 
 
@@ -274,12 +274,13 @@ def main(args) -> int:
     ex = Experiment(args.speed, args.amplitude, args.period, args.periods, args.fmax)
     try:
         m = measure(raw, ex, src)
+        ol = None if args.plant_only else measure_open_loop(raw, ex, src)
     except RuntimeError as e:
         import sys
         print(f"error: {e}", file=sys.stderr)
         return EXIT_DIVERGED
     try:
-        write(m, out, raw.get("name", Path(src).stem))
+        write(m, out, raw.get("name", Path(src).stem), ol)
     except OSError as e:
         return cannot_write(e, out)
     b = m["belt"]
@@ -291,4 +292,17 @@ def main(args) -> int:
         line += (f" (two-mass formula {b['resonance_formula_hz']:.1f} / "
                  f"{b['antiresonance_formula_hz']:.1f} Hz)")
     print(line)
+    if ol is not None:
+        from twin.studies.frf_loop import report_line, summary
+        print(report_line(summary(ol), out))
     return EXIT_OK
+
+
+def measure_open_loop(raw: dict, ex: Experiment, source: str) -> dict | None:
+    """The open loop of the scenario's controller (twin/studies/frf_loop.py); None when the
+    scenario has none (``[controller] kind = "open_loop"``, the default)."""
+    from twin.core.scenario import from_dict
+    from twin.studies.frf_loop import measure_loop
+    if from_dict(copy.deepcopy(raw), source).controller.kind == "open_loop":
+        return None
+    return measure_loop(raw, ex, source)
