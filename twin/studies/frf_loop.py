@@ -181,17 +181,17 @@ def _coherence(fs: float, n: int, idx: np.ndarray, x: np.ndarray, y: np.ndarray)
                             detrend=False)[1][idx]
 
 
-def cascade_loops(fs, n, idx, tau, L, names, rows) -> dict:
+def cascade_loops(fs, n, idx, d, Sdt, L, names, rows) -> dict:
     """The speed loop and the position loop of a cascade from its logged signals (module
     docstring); {} when the controller does not log them."""
     if not all(s in names for s in CASCADE_SIGNALS) or len(rows) == 0:
         return {}
     S = np.asarray(rows, dtype=float)
     w_ref, w_m = (S[:, names.index(s)] for s in CASCADE_SIGNALS[:2])
-    # from τ, the well excited signal: P_ω = S_τ,w_m/S_ττ, W = S_τ,w_ref/S_ττ (the position
-    # loop's path into the speed setpoint); L = C_PI·(P_ω − W), so L_ω = C_PI·P_ω = L·P_ω/(P_ω − W)
-    _, (Stw, Str) = _spectra(fs, n, idx, tau, w_m, w_ref)
-    L_w = L * Stw / (Stw - Str)
+    # referred to d, as L: P_ω = S_d,w_m/S_dτ and W = S_d,w_ref/S_dτ (the position loop's
+    # path into the speed setpoint); L = C_PI·(P_ω − W), so L_ω = C_PI·P_ω = L·P_ω/(P_ω − W)
+    _, (Sdw, Sdr) = _spectra(fs, n, idx, d, w_m, w_ref)
+    L_w = L * Sdw / (Sdw - Sdr)
     return {"speed": L_w, "position": (L - L_w) / (1.0 + L_w)}
 
 
@@ -213,7 +213,7 @@ def measure_loop(raw: dict, ex, source: str | None = None) -> dict:
                             f"control periods of {dt:g} s", source)
     f_top = 0.5 / dt if ex.f_max is None else min(ex.f_max, 0.5 / dt)
     k = np.arange(1, n // 2 + 1)
-    k = k[(k / ex.period < f_top) & (k < n / 2)]
+    k = k[(k / ex.period <= f_top) & (k < n / 2)]      # below the Nyquist frequency
     lines = k / ex.period
     d = np.tile(multisine(lines, ex.period, dt, ex.amplitude), ex.periods + 1)
     th0 = float(base.sim.x0[0])
@@ -230,16 +230,20 @@ def measure_loop(raw: dict, ex, source: str | None = None) -> dict:
     lim = loop.torque_limit
     tau = np.clip(np.asarray(r.tau_cmd, dtype=float), -lim, lim)
     K = n * ex.periods
-    tau, u = tau[n:K], np.asarray(breaker.u, dtype=float)[n:K]
+    tau, u, d = tau[n:K], np.asarray(breaker.u, dtype=float)[n:K], d[n:K]
     fs = 1.0 / dt
-    Stt, (Stu,) = _spectra(fs, n, k, tau, u)
-    L = -Stu / Stt
+    # referred to the injection d (uncorrelated with the sensors' noise, which enters u and
+    # τ alike): −S_du/S_dτ, the same as −S_τu/S_ττ on a noise-free loop
+    _, (Sdt, Sdu) = _spectra(fs, n, k, d, tau, u)
+    L = -Sdu / Sdt
     nsub = sc.sim.n_sub
     modes = r.mode[n * nsub:K * nsub]
     loops = {"plant_input": L}
-    loops.update(cascade_loops(fs, n, k, tau, L, breaker.signal_names,
+    loops.update(cascade_loops(fs, n, k, d, Sdt, L, breaker.signal_names,
                                breaker.rows[n:K]))
-    return {"f": lines, "loops": loops, "coherence": _coherence(fs, n, k, tau, u),
+    # how much of τ and of u repeats with d from one period to the next
+    coherence = np.minimum(_coherence(fs, n, k, d, tau), _coherence(fs, n, k, d, u))
+    return {"f": lines, "loops": loops, "coherence": coherence,
             "controller": sc.controller.kind, "speed_rad_s": w0, "dt_control_s": dt,
             "mode": MODE_NAMES[FWD], "mode_fraction": float(np.mean(modes == FWD)),
             "saturated_fraction": float(np.mean(np.abs(tau) >= lim)),
