@@ -173,16 +173,14 @@ def test_cascade_open_loop_matches_the_discrete_analytic_loop(cascade_loop):
     f = m["f"]
     assert f[0] == 2.0 and f[-1] == 248.0                  # 2 Hz lines below 1/(2 T)
     L, L_w, L_x = cascade_loops(f, T_LOOP, 30.7, 1.45, 0.569, "estimate")
-    # measured: ≤ 0.021 dB and 0.27° on the 122 of 124 lines with coherence ≥ 0.9 (the
-    # lowest, 2 Hz, carries the start transient: coherence 0.87; the top one, 248 Hz, hardly
-    # moves u: 0.70)
-    assert_matches(f, m["loops"]["plant_input"], L, m["coherence"], 0.03, 0.4)
+    # measured: ≤ 0.0003 dB and 0.004° on every line (coherence ≥ 0.9999997)
+    assert_matches(f, m["loops"]["plant_input"], L, m["coherence"], 0.001, 0.01)
     info = frf_loop.summary(m)["loops"]
     got = info["plant_input"]
     want = analytic_margins(lambda x: cascade_loops(x, T_LOOP, 30.7, 1.45, 0.569,
                                                     "estimate")[0], got)
     # measured (interpolated between the 2 Hz lines) against the root of the analytic loop:
-    # PM 54.69 against 54.79 deg at 9.41 Hz, GM 25.261 against 25.261 dB at 122.4 Hz
+    # PM 54.71 against 54.79 deg at 9.41 Hz, GM 25.2614 against 25.2614 dB at 122.40 Hz
     assert got["phase_margin_deg"] == pytest.approx(want["phase_margin_deg"], abs=0.3)
     assert got["gain_crossover_hz"] == pytest.approx(want["gain_crossover_hz"], rel=2e-3)
     assert got["gain_margin_db"] == pytest.approx(want["gain_margin_db"], abs=0.02)
@@ -194,18 +192,19 @@ def test_cascade_speed_and_position_loops_from_its_signals(cascade_loop):
     m = cascade_loop
     f = m["f"]
     _, L_w, L_x = cascade_loops(f, T_LOOP, 30.7, 1.45, 0.569, "estimate")
-    # measured from 4 Hz: speed ≤ 0.016 dB, 0.30° to 150 Hz; position ≤ 0.085 dB, 0.56° to
-    # 60 Hz (L − L_ω is a small difference above the band, where it is not checked)
-    for name, want, top, db, deg in (("speed", L_w, 150, 0.03, 0.6),
+    # measured: speed ≤ 0.013 dB, 0.15° to 150 Hz; position ≤ 0.085 dB, 0.55° to 60 Hz
+    # (w_ref alone drifts more than u: its leakage does not cancel; and L − L_ω is a small
+    # difference above the band, where it is not checked)
+    for name, want, top, db, deg in (("speed", L_w, 150, 0.03, 0.3),
                                      ("position", L_x, 60, 0.15, 1.0)):
-        sel = (f >= 4) & (f <= top)
+        sel = f <= top
         err = m["loops"][name][sel] / want[sel]
         assert np.max(np.abs(20 * np.log10(np.abs(err)))) <= db, name
         assert np.max(np.abs(np.degrees(np.angle(err)))) <= deg, name
     info = frf_loop.summary(m)["loops"]
-    # measured against analytic: speed PM 82.14 / 82.16 deg, GM 25.796 / 25.796 dB;
-    # position PM 61.14 / 61.22 deg, GM 29.13 / 29.06 dB
-    for name, j, deg, db in (("speed", 1, 0.1, 0.02), ("position", 2, 0.2, 0.15)):
+    # measured against analytic: speed PM 82.17 / 82.16 deg, GM 25.796 / 25.796 dB;
+    # position PM 61.03 / 61.22 deg, GM 29.15 / 29.06 dB (interpolated between lines)
+    for name, j, deg, db in (("speed", 1, 0.1, 0.02), ("position", 2, 0.3, 0.15)):
         got = info[name]
         want = analytic_margins(lambda x: cascade_loops(x, T_LOOP, 30.7, 1.45, 0.569,
                                                         "estimate")[j], got)
@@ -222,15 +221,12 @@ def test_pid_open_loop_with_viscous_friction_matches_the_analytic_loop():
     assert m["mode_fraction"] == 1.0
     f = m["f"]
     want = pid_loop(f, T_LOOP, kp, ki, kd, b, "ideal")
-    # measured: ≤ 0.11 dB, 1.33° (the lowest line, 2 Hz, with the start transient);
-    # ≤ 0.013 dB, 0.075° from 4 Hz on
-    assert_matches(f, m["loops"]["plant_input"], want, m["coherence"], 0.15, 2.0)
-    up = f >= 4
-    assert_matches(f[up], m["loops"]["plant_input"][up], want[up], m["coherence"][up], 0.02,
-                   0.15)
+    # measured: ≤ 0.011 dB, 0.16° (the PID's integral settles slowly: the start transient,
+    # not a parabola, is what the drift removal leaves)
+    assert_matches(f, m["loops"]["plant_input"], want, m["coherence"], 0.02, 0.25)
     got = frf_loop.summary(m)["loops"]["plant_input"]
     want = analytic_margins(lambda x: pid_loop(x, T_LOOP, kp, ki, kd, b, "ideal"), got)
-    # measured: 61.49 against 61.62 deg at 5.3 Hz: the phase interpolated between the lines
+    # measured: 61.52 against 61.62 deg at 5.4 Hz: the phase interpolated between the lines
     # at 4 and 6 Hz
     assert got["phase_margin_deg"] == pytest.approx(want["phase_margin_deg"], abs=0.3)
     assert got["gain_crossover_hz"] == pytest.approx(want["gain_crossover_hz"], rel=0.01)

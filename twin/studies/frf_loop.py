@@ -154,14 +154,19 @@ def loop_scenario(raw: dict, ex, x0: tuple[float, float]) -> dict:
 
 
 def drift_removed(y: np.ndarray, n: int) -> np.ndarray:
-    """``y`` less its linear drift, estimated from the mean change from one period (n
-    samples) to the next: a component periodic in n cancels there, so it is left untouched,
-    while the drift of the operating point (the load torque changing along the ramp, a
-    start transient) would leak into every line."""
+    """``y`` less its drift, a parabola c1·t + c2·t² found from the changes from one period
+    (n samples) to the next, y(t + n) − y(t) = c1·n + c2·(2 t n + n²), fitted by a line: a
+    component periodic in n cancels there, so it is left untouched, while the drift of the
+    operating point (the load torque, m g d cos θ along the ramp, a start transient) would
+    leak into the lowest lines."""
     if len(y) < 2 * n:
         return y
-    slope = float(np.mean(y[n:] - y[:-n])) / n
-    return y - slope * np.arange(len(y))
+    t = np.arange(len(y) - n, dtype=float)
+    beta, alpha = np.polyfit(t, y[n:] - y[:-n], 1)
+    c2 = beta / (2 * n)
+    c1 = (alpha - c2 * n * n) / n
+    t = np.arange(len(y), dtype=float)
+    return y - (c1 * t + c2 * t * t)
 
 
 def _spectra(fs: float, n: int, idx: np.ndarray, x: np.ndarray, *ys: np.ndarray):
