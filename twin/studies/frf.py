@@ -15,6 +15,11 @@ Outputs in DIR: ``frf.csv`` (frequency_hz, gain_db, phase_deg, coherence), ``frf
 (resonance_hz, antiresonance_hz, mode, the operating point, the fraction of rows in that mode,
 and with a belt the two-mass formula's values) and ``frf.png`` (Bode plot, the formula beside
 it). The gain is in dB of (rad/s)/Nm.
+
+With a controller in the scenario (``[controller]`` of a kind other than ``open_loop``) and
+without ``--plant-only``, the open loop of that controller is measured too
+(twin/studies/frf_loop.py): ``open_loop.csv``, frf.json's ``open_loop`` (margins, crossovers,
+which loop) and its Bode and Nyquist panels beside the plant's in frf.png.
 """
 
 from __future__ import annotations

@@ -1,31 +1,40 @@
 """a-axis frf with a controller: the open loop of the scenario's controller, measured.
 
 A drive's measuring function for its control loop, done on the twin: the scenario's own
-controller (built by the runner from its ``[controller]`` section, its sensors and control
+controller (built by the runner from its ``[controller]`` section, with its sensors and control
 period) closes the loop through :class:`twin.core.loop.ClosedLoop` about an operating point of
 constant velocity in mesh mode ``fwd`` (a ramp reference x_d = θ_s + ω0·t, ẋ_d = ω0, the
-motor lifting the load), and a periodic multisine d (one value per control period, Schroeder
-phases, a line every 1/period Hz up to the control rate's Nyquist frequency) is added at the
-plant input: τ_k = u_k + d_k, u_k the controller's output. Around the loop u = −L·τ, so
+motor lifting the load, centred on θ0 as the plant's experiment), and a periodic multisine d
+(one value per control period, Schroeder phases, a line every 1/period Hz below the control
+rate's Nyquist frequency) is added at the plant input: τ_k = u_k + d_k, u_k the controller's
+output (:class:`Breaker`). Around the loop u = −L·τ, so
 
-    L(e^{jωT}) = −S_τu / S_ττ          (L = C·P, the loop broken at the motor torque)
+    L(e^{jωT}) = −S_du / S_dτ   (= −S_τu / S_ττ on a noise-free loop;  L = C·P)
 
-estimated on the control-period sequences (scipy.signal.csd/welch, boxcar window over whole
-periods, the first period dropped), with the coherence of τ and u: every loop of the
-controller is broken there at once (``loop = "plant_input"``).
+on the control-period sequences (scipy.signal.csd, boxcar window over whole periods, the first
+period dropped). Referred to the injection d, the estimate is not biased by the sensors' noise
+(the encoder's quantisation enters u and τ alike, so −S_τu/S_ττ would lean towards −1). Each
+signal's drift (the load torque m g d cos θ changing along the ramp, a start transient) is
+removed first as a parabola fitted to its period-to-period changes, which a periodic component
+does not have (:func:`drift_removed`). The coherence is the lesser of d→τ and d→u: how much of
+each repeats with d. Every loop of the controller is broken at the motor torque at once
+(``loop = "plant_input"``).
 
-A controller that logs the signals ``w_ref``, ``w_m`` and ``tau_pi`` (the drive's cascade:
-speed setpoint, motor velocity, speed-PI torque) gives two more loops from the same run: the
-speed loop L_ω = C_PI·P_ω (position loop open), C_PI = S_e,τpi/S_e,e with e = w_ref − w_m
-and P_ω = S_τ,w_m/S_ττ, and the position loop with the speed loop closed,
-L_x = (L − L_ω)/(1 + L_ω) (the loop broken at the speed setpoint). They are derived from
-logged signals, not measured by an injection inside the controller (``derived = true``).
+A controller that logs the signals ``w_ref`` and ``w_m`` (the drive's cascade: speed setpoint,
+motor velocity) gives two more loops from the same run: with P_ω = S_d,w_m/S_dτ and
+W = S_d,w_ref/S_dτ, L = C_PI·(P_ω − W), so the speed loop (position loop open) is
+L_ω = C_PI·P_ω = L·P_ω/(P_ω − W), and the position loop broken at the speed setpoint with the
+speed loop closed is L_x = (L − L_ω)/(1 + L_ω), NaN (not determined) from the first line on
+where the difference L − L_ω is less than DIFFERENCE_MIN of |L| (above the position loop's
+band). They are
+derived from logged signals, not measured by an injection inside the controller
+(``derived = true``).
 
 Margins (:func:`margins`): gain crossovers where |L| passes 0 dB, phase crossovers where the
-unwrapped phase passes −180° (mod 360°), both interpolated linearly in log f between lines;
-the phase margin is the smallest 180° + ∠L at a gain crossover, the gain margin the smallest
-−20 log|L| > 0 at a phase crossover; None (with the reason) when there is no such crossing
-between the first and the last line.
+unwrapped phase passes −180° (mod 360°), both interpolated linearly in log f between lines
+(the lines of coherence below COHERENCE_MIN left out); the phase margin is the smallest
+180° + ∠L at a gain crossover, the gain margin the smallest −20 log|L| > 0 at a phase
+crossover; None (with the reason in ``notes``) when there is no such crossing in the band.
 """
 
 from __future__ import annotations
@@ -38,7 +47,8 @@ import numpy as np
 from twin.core.wormgear import FWD, MODE_NAMES
 
 CASCADE_SIGNALS = ("w_ref", "w_m")
-COHERENCE_MIN = 0.9    # lines below it (of tau and u) are left out of the margins
+COHERENCE_MIN = 0.9    # lines below it (d->tau or d->u) are left out of the margins
+DIFFERENCE_MIN = 0.05  # the position loop's path L - L_w below this part of |L|: undetermined
 
 
 class Breaker:
@@ -75,9 +85,14 @@ class Breaker:
 
 
 def phase_deg(L: np.ndarray) -> np.ndarray:
-    """The phase of L in degrees, unwrapped along the lines, the first in (−360°, 0°]."""
-    ph = np.degrees(np.unwrap(np.angle(L)))
-    return ph - 360.0 * math.ceil(ph[0] / 360.0) if len(ph) else ph
+    """The phase of L in degrees, unwrapped along the lines (NaN lines skipped), the first
+    in (−360°, 0°]."""
+    ph = np.full(len(L), np.nan)
+    ok = np.isfinite(L)
+    if ok.any():
+        p = np.degrees(np.unwrap(np.angle(L[ok])))
+        ph[ok] = p - 360.0 * math.ceil(p[0] / 360.0)
+    return ph
 
 
 def _crossing(x0: float, x1: float, level: float) -> float:
@@ -86,16 +101,18 @@ def _crossing(x0: float, x1: float, level: float) -> float:
 
 def margins(f: np.ndarray, L: np.ndarray, coherence: np.ndarray | None = None) -> dict:
     """Gain and phase margins of a measured open loop (lines ``f`` Hz, values ``L``); lines
-    whose ``coherence`` is below COHERENCE_MIN are left out (the crossings interpolated
-    between the lines kept)."""
+    whose ``coherence`` is below COHERENCE_MIN, or whose L is NaN, are left out (the
+    crossings interpolated between the lines kept)."""
     notes = []
+    keep = np.isfinite(L)
     if coherence is not None:
-        keep = np.asarray(coherence) >= COHERENCE_MIN
-        if not keep.all():
-            notes.append(f"{int((~keep).sum())} of {len(f)} lines left out (coherence < "
-                         f"{COHERENCE_MIN:g}): " + ", ".join(f"{x:g}" for x in f[~keep][:12])
-                         + (" ..." if (~keep).sum() > 12 else "") + " Hz")
-        f, L = f[keep], L[keep]
+        keep &= np.asarray(coherence) >= COHERENCE_MIN
+    if not keep.all():
+        notes.append(f"{int((~keep).sum())} of {len(f)} lines left out (coherence < "
+                     f"{COHERENCE_MIN:g}, or not determined): "
+                     + ", ".join(f"{x:g}" for x in f[~keep][:12])
+                     + (" ..." if (~keep).sum() > 12 else "") + " Hz")
+    f, L = f[keep], L[keep]
     if len(f) < 2:
         notes.append(f"fewer than 2 lines with coherence >= {COHERENCE_MIN:g}: no margins")
         return {"gain_crossovers": [], "phase_crossovers": [], "phase_margin_deg": None,
@@ -197,7 +214,13 @@ def cascade_loops(fs, n, idx, d, Sdt, L, names, rows) -> dict:
     # path into the speed setpoint); L = C_PI·(P_ω − W), so L_ω = C_PI·P_ω = L·P_ω/(P_ω − W)
     _, (Sdw, Sdr) = _spectra(fs, n, idx, d, w_m, w_ref)
     L_w = L * Sdw / (Sdw - Sdr)
-    return {"speed": L_w, "position": (L - L_w) / (1.0 + L_w)}
+    # L − L_ω, the position loop's path, is a difference of two estimates: from the first
+    # line where it is a small part of L on (above the position loop's band) it is not
+    # determined (NaN)
+    path = L - L_w
+    ok = np.cumprod(np.abs(path) >= DIFFERENCE_MIN * np.abs(L)).astype(bool)
+    L_x = np.where(ok, path / (1.0 + L_w), np.nan)
+    return {"speed": L_w, "position": L_x}
 
 
 def measure_loop(raw: dict, ex, source: str | None = None) -> dict:
@@ -257,11 +280,12 @@ def measure_loop(raw: dict, ex, source: str | None = None) -> dict:
 
 LOOP_TEXT = {
     "plant_input": "every loop of the controller broken at the motor torque: "
-                   "L = -S_tau_u/S_tau_tau, tau = u + d (measured)",
+                   "L = -S_d_u/S_d_tau with tau = u + d, d the multisine injected (measured)",
     "speed": "the speed loop, position loop open: L_w = C_PI P_w = L P_w/(P_w - W) from the "
              "logged w_m and w_ref (derived from the same run)",
     "position": "the position loop broken at the speed setpoint, speed loop closed: "
-                "(L - L_w)/(1 + L_w) (derived from the same run)",
+                "(L - L_w)/(1 + L_w) (derived from the same run; NaN from the first line on "
+                f"where |L - L_w| < {DIFFERENCE_MIN:g} |L|)",
 }
 
 
