@@ -151,7 +151,8 @@ def _add_frf(sub) -> None:
                        "response')")
     f.add_argument("scenario", metavar="SCENARIO.toml",
                    help="its [plant], [controller], [sensors] and [sim] periods")
-    f.add_argument("--out", required=True, metavar="DIR", help="frf.csv, frf.json, frf.png (with a controller: open_loop.csv)")
+    f.add_argument("--out", required=True, metavar="DIR",
+                   help="frf.csv, frf.json, frf.png (with a controller: open_loop.csv)")
     _sets(f)
     f.add_argument("--speed", type=float, default=0.2,
                    help="rad/s, |θ̇| of the operating point (mode fwd; default 0.2)")

@@ -132,11 +132,11 @@ def margins(f: np.ndarray, L: np.ndarray, coherence: np.ndarray | None = None) -
         s0, s1 = ph[j] + 180.0, ph[j + 1] + 180.0
         lo, hi = min(s0, s1), max(s0, s1)
         level = 360.0 * math.ceil(lo / 360.0)
-        if level <= hi and s0 != s1 and not (level == s1):
+        if level <= hi and s0 != s1 and level != s1:
             t = _crossing(s0, s1, level)
-            gain_x_db = g[j] + t * (g[j + 1] - g[j])
+            g_at = g[j] + t * (g[j + 1] - g[j])
             phase_x.append({"frequency_hz": float(math.exp(lf[j] + t * (lf[j + 1] - lf[j]))),
-                            "gain_margin_db": float(-gain_x_db)})
+                            "gain_margin_db": float(-g_at)})
     out = {"gain_crossovers": gain_x, "phase_crossovers": phase_x,
            "phase_margin_deg": None, "gain_crossover_hz": None,
            "gain_margin_db": None, "phase_crossover_hz": None, "notes": notes}
