@@ -367,6 +367,12 @@ def report_line(info: dict, out) -> str:
             f"{m['gain_margin_db']:.1f} dB at {m['phase_crossover_hz']:.1f} Hz"
         pm = "none in band" if m["phase_margin_deg"] is None else \
             f"{m['phase_margin_deg']:.1f} deg at {m['gain_crossover_hz']:.1f} Hz"
+        if not m["gain_crossovers"] and not m["phase_crossovers"] and any(
+                n.startswith("fewer than 2 lines") for n in m["notes"]):
+            parts.append(f"{name}{' (derived)' if m['derived'] else ''}: not measured "
+                         f"(coherence < {COHERENCE_MIN:g} on nearly every line: raise "
+                         "--amplitude or --periods)")
+            continue
         parts.append(f"{name}{' (derived)' if m['derived'] else ''}: gain margin {gm}, "
                      f"phase margin {pm}")
     sat = info["saturated_fraction"]
