@@ -9,9 +9,10 @@ initial angle, and its initial speed when it starts moving, are fitted with the 
 starts inside a stuck phase starts at rest (θ̇₀ = 0, not fitted). ``scipy.optimize.
 least_squares`` (trust-region reflective, bounds; plain least squares, then a soft-L1 loss
 at 3 noise levels) does the fit, for a fast log after a first fit on a coarse copy; 95 %
-intervals come from the Jacobian at the optimum scaled by the residual variance, and a
-parameter whose interval is wider than :data:`IDENTIFIABLE_REL` of its size is reported as
-not identifiable by this log rather than with a number.
+intervals come from a sandwich covariance that holds for correlated residuals (quantisation)
+and the robust loss (:mod:`twin.studies.identify_cov`), and a parameter whose interval is
+wider than :data:`IDENTIFIABLE_REL` of its size is reported as not identifiable by this log
+rather than with a number.
 """
 
 from __future__ import annotations
@@ -26,9 +27,11 @@ from scipy import stats
 from twin.core.plant import model_defaults
 from twin.core.scenario import Scenario
 from twin.errors import ScenarioError
+from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, rest_runs,
+                                       sandwich)
 from twin.studies.identify_log import Grid, Log
-from twin.studies.identify_problem import (FITTABLE, Fittable, Problem, coarse_log,  # noqa: F401
-                                           _carry_starts)
+from twin.studies.identify_problem import (FITTABLE, SOFT_L1_SCALE, Fittable,  # noqa: F401
+                                           Problem, coarse_log, _carry_starts)
 from twin.studies.identify_windows import Window, make_windows, noise_level  # noqa: F401
 
 DEFAULT_FIT = tuple(FITTABLE)
@@ -43,6 +46,7 @@ class Identification:
     names: tuple[str, ...]
     value: dict            # name -> fitted value (also for the not identifiable ones)
     ci95: dict             # name -> (lo, hi)
+    half_jacobian: dict    # name -> the 95 % half-width s²(JᵀJ)⁻¹ alone would give (white noise)
     identifiable: dict     # name -> bool
     base: dict             # name -> the value the fit started from (--base)
     rms_residual_rad: float
@@ -53,6 +57,7 @@ class Identification:
     log: Log
     theta_fit: np.ndarray  # rad, the twin's θ at the log's times, fitted
     base_plant: dict       # the --base [plant] overrides
+    encoder_step: float | None   # rad, the log's quantisation step (None: not on a grid)
     wall_s: float
     nfev: int
     njev: int
@@ -77,7 +82,9 @@ class Identification:
         return {"params": params, "rms_residual_rad": float(self.rms_residual_rad),
                 "n_samples": int(self.n_samples), "noise_rad": float(self.noise_rad),
                 "n_windows": len(self.windows), "dt_control_s": float(self.grid.dt),
-                "uniform_log": bool(self.grid.uniform), "wall_time_s": float(self.wall_s),
+                "uniform_log": bool(self.grid.uniform),
+                "encoder_step_rad": None if self.encoder_step is None else float(self.encoder_step),
+                "wall_time_s": float(self.wall_s),
                 "nfev": int(self.nfev), "njev": int(self.njev), "status": self.status}
 
 
@@ -140,43 +147,27 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     J = jac(x)
     dof = max(log.n - len(x), 1)
     s2 = float(r @ r) / dof              # residual variance (in units of the noise estimate²)
-    cov = _covariance(J) * s2
+    naive = covariance(J) * s2           # white noise: the Jacobian alone
+    fit = prob.theta(x)
+    step = encoder_step(meas)
+    quant = None if step is None else Quantiser(
+        step, math.sqrt(max(s2 * sigma ** 2 - step ** 2 / 12, 0.0)), fit, sigma)
+    cov = sandwich(J, r, P, prob.blocks(), SOFT_L1_SCALE, labels=rest_runs(fit),
+                   quantiser=quant)
     tq = float(stats.t.ppf(0.975, dof))
-    value, ci, ident, basev = {}, {}, {}, {}
+    value, ci, ident, basev, half_j = {}, {}, {}, {}, {}
     for j, n in enumerate(names):
         v = float(x[j])
-        half = tq * math.sqrt(cov[j, j]) if math.isfinite(cov[j, j]) else math.inf
+        ok = math.isfinite(cov[j, j]) and math.isfinite(naive[j, j])
+        half = tq * math.sqrt(cov[j, j]) if ok else math.inf
+        half_j[n] = tq * math.sqrt(naive[j, j]) if ok else math.inf
         value[n], ci[n] = v, (v - half, v + half)
         ident[n] = half < IDENTIFIABLE_REL * max(abs(v), specs[j].typical)
         basev[n] = start[j]
-    fit = r * sigma + meas
     return Identification(
-        names=names, value=value, ci95=ci, identifiable=ident, base=basev,
+        names=names, value=value, ci95=ci, half_jacobian=half_j, identifiable=ident, base=basev,
         rms_residual_rad=float(np.sqrt(np.mean((fit - meas) ** 2))), n_samples=log.n,
         noise_rad=sigma, windows=windows, grid=grid, log=log, theta_fit=fit,
-        base_plant=base.plant.overrides(), wall_s=time.perf_counter() - t_wall,
+        base_plant=base.plant.overrides(), encoder_step=step, wall_s=time.perf_counter() - t_wall,
         nfev=int(nfev), njev=int(njev), status=res.message)
 
-
-def _covariance(J: np.ndarray) -> np.ndarray:
-    """(JᵀJ)⁻¹ by the SVD of the column-normalised Jacobian; a direction the data do not see
-    (a singular value below 1e-10 of the largest) gives an infinite variance to every
-    parameter it involves, instead of a huge finite number."""
-    norms = np.linalg.norm(J, axis=0)
-    n = J.shape[1]
-    cov = np.full((n, n), np.inf)
-    ok = norms > 0
-    if not np.any(ok):
-        return cov
-    Jn = J[:, ok] / norms[ok]
-    _, S, Vt = np.linalg.svd(Jn, full_matrices=False)
-    small = S < 1e-10 * S[0]
-    inv = np.where(small, 0.0, 1.0 / np.where(small, 1.0, S) ** 2)
-    c = (Vt.T * inv) @ Vt / np.outer(norms[ok], norms[ok])
-    blind = np.any(np.abs(Vt[small]) > 1e-6, axis=0) if np.any(small) else np.zeros(ok.sum(), bool)
-    d = np.diag(c).copy()
-    d[blind] = np.inf
-    idx = np.flatnonzero(ok)
-    cov[np.ix_(idx, idx)] = c
-    cov[idx, idx] = d
-    return cov

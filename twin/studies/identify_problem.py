@@ -158,11 +158,23 @@ class Problem:
         x = np.array(list(params) + [v.theta0 for v in w] + [w[i].omega0 for i in self.moving])
         return np.clip(x, self.lo, self.hi)
 
+    def blocks(self) -> list[tuple[slice, list[int]]]:
+        """Per window: its rows and the columns of its start values in x (the covariance's
+        independent blocks, twin.studies.identify_cov.sandwich)."""
+        mov = {k: j for j, k in enumerate(self.moving)}
+        P, nW = self.P, self.nW
+        return [(w.rows, [P + k] + ([P + nW + mov[k]] if k in mov else []))
+                for k, w in enumerate(self.windows)]
+
     def _unpack(self, x):
         P, nW = self.P, self.nW
         om0 = np.zeros(nW)
         om0[self.moving] = x[P + nW:]
         return x[:P], x[P:P + nW], om0
+
+    def theta(self, x) -> np.ndarray:
+        """The twin's θ (rad) at every row for the unknowns x."""
+        return self.rp.theta(*self._unpack(x))
 
     def _r(self, x) -> np.ndarray:
         return (self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma
