@@ -312,3 +312,86 @@ def test_a_bad_base_or_window_is_exit_2(tmp_path, capsys, args, words):
 def test_excite_rejects_a_duration_too_short(tmp_path, capsys):
     assert cli.main(["excite", "--duration", "0.5", "--out", str(tmp_path / "e.toml")]) == 2
     assert "--duration" in capsys.readouterr().err
+
+
+def test_the_sandwich_covariance_matches_the_true_one_of_a_regression_with_ar1_noise():
+    # y = X β + e with AR(1) errors (ρ = 0.8) in 8 independent blocks (the windows), each with
+    # an offset of its own (the nuisance column): the true covariance of β̂ is
+    # (X̃ᵀX̃)⁻¹ X̃ᵀ Σ X̃ (X̃ᵀX̃)⁻¹ (X̃ the regressors less their block means, Σ the AR(1) one),
+    # about 9× the white-noise formula's; the sandwich's mean over draws is within 15 % (a
+    # kernel estimate of a persistent series is biased low, and more so from residuals)
+    from scipy.signal import lfilter
+    from twin.studies.identify_cov import covariance, sandwich
+    rng = np.random.default_rng(0)
+    nb, T, rho, P = 6, 1000, 0.8, 2
+    n = nb * T
+    t = np.arange(n) / n
+    X = np.column_stack([np.sin(7 * t), t ** 2])
+    J = np.zeros((n, P + nb))
+    J[:, :P] = X
+    blocks = []
+    for b in range(nb):
+        rows = slice(b * T, (b + 1) * T)
+        J[rows, P + b] = 1.0
+        blocks.append((rows, [P + b]))
+    lag = np.abs(np.subtract.outer(np.arange(T), np.arange(T)))
+    sigma_block = rho ** lag / (1 - rho ** 2)
+    Xt = X.copy()
+    for rows, _ in blocks:
+        Xt[rows] -= Xt[rows].mean(axis=0)
+    Binv = np.linalg.inv(Xt.T @ Xt)
+    meat = sum(Xt[rows].T @ sigma_block @ Xt[rows] for rows, _ in blocks)
+    true = Binv @ meat @ Binv
+    est, white = np.zeros((P, P)), np.zeros((P, P))
+    draws = 40
+    for _ in range(draws):
+        e = np.concatenate([lfilter([1.0], [1.0, -rho], rng.normal(size=T + 100))[100:]
+                            for _ in range(nb)])
+        coef, *_ = np.linalg.lstsq(J, e, rcond=None)
+        r = e - J @ coef
+        est += sandwich(J, r, P, blocks) / draws
+        white += (covariance(J) * (r @ r) / (n - J.shape[1]))[:P, :P] / draws
+    ratio = np.diag(est) / np.diag(true)
+    assert np.all((0.8 < ratio) & (ratio < 1.1)), ratio
+    assert np.all(np.diag(true) / np.diag(white) > 5)       # what the Jacobian alone says
+
+
+def test_the_quantisation_model_matches_rounding_over_the_encoders_zero():
+    # Var over the encoder's zero u of Σ a_i e_i, e_i = Q round((θ_i + u)/Q) − u − θ_i, by
+    # direct rounding against the model's Fourier series (rows at rest share θ, others not)
+    from twin.studies.identify_cov import Quantiser
+    rng = np.random.default_rng(1)
+    Qs = 1e-3
+    theta = np.r_[np.full(30, 0.01234), np.cumsum(rng.uniform(0, 3e-4, 200)), np.full(20, 0.2)]
+    a = rng.normal(size=(len(theta), 2))
+    u = (np.arange(4000) + 0.5) / 4000 * Qs
+    e = np.round((theta[None, :] + u[:, None]) / Qs) * Qs - u[:, None] - theta[None, :]
+    s = e @ a
+    mc = s.T @ s / len(u)
+    model = Quantiser(Qs, 0.0, theta, 1.0).meat(a)
+    assert np.allclose(model, mc, rtol=0.03, atol=0.03 * np.abs(mc).max())
+    # with white noise of a step before quantising, the errors are white: (σ_n² + Q²/12)·aᵀa
+    dith = Quantiser(Qs, Qs, theta, 1.0).meat(a)
+    assert np.allclose(dith, (Qs ** 2 + Qs ** 2 / 12) * a.T @ a, rtol=1e-9)
+
+
+def test_a_pure_quantisation_log_has_intervals_that_hold_the_truth(tmp_path, experiment):
+    # no noise at all: the encoder's error is constant while the axis rests and a sawtooth of
+    # its angle otherwise; the Jacobian-alone intervals miss (2 of 4 here), these hold
+    dt = 0.005
+    sched = schedule_on(experiment, dt)
+    t = np.arange(round(6.0 / dt) + 1) * dt
+    th, _ = oracle_theta(sched, t, TRUTH)
+    log = write_log(tmp_path / "log.csv", t, oracle.torque_at(sched, t + 1e-12),
+                    np.round(th / Q) * Q)
+    got, _ = run_identify(tmp_path, log)
+    check_recovered(got)
+    assert got["encoder_step_rad"] == pytest.approx(Q, rel=1e-6)
+
+
+def test_fitting_the_belt_on_a_rigid_base_is_exit_2(tmp_path, capsys):
+    log = write_log(tmp_path / "log.csv", np.arange(50) * 0.01, np.zeros(50), np.zeros(50))
+    assert cli.main(["identify", str(log), "--fit", "mu,belt_stiffness",
+                     "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "belt_stiffness needs a compliant plant" in err

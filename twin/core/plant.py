@@ -168,13 +168,17 @@ class Plant:
             m.actuator_gear[self.i_cut, 0], m.dof_damping[self.dof] = self._gains[mode]
         self.mode = mode
 
-    def reset(self, theta0: float, theta_dot0: float) -> None:
+    def reset(self, theta0: float, theta_dot0: float, motor=None) -> None:
+        """At rest of the mesh's mode logic, from (θ, θ̇); a compliant plant's motor at
+        ``motor`` = (φ_m, φ̇_m), default where the belt is relaxed."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[self.qadr] = theta0
         d.qvel[self.dof] = theta_dot0
         if self.belt is not None:           # the belt relaxed: the motor at i_b i_wg θ
             self.belt.relax(theta0, theta_dot0)
+            if motor is not None:
+                d.qpos[self.belt.qadr], d.qvel[self.belt.dof] = motor
         self.mode = -1
         self.set_mode(STUCK)
         mujoco.mj_forward(m, d)

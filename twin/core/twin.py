@@ -129,12 +129,20 @@ class Twin:
 
     # -- the interface -------------------------------------------------------------------------
     def reset(self, x0=None) -> PlantState:
-        """Start again at t = 0 from ``x0`` = (θ rad, θ̇ rad/s), default the scenario's."""
-        th0, w0 = (self.scenario.sim.x0 if x0 is None else x0)
-        th0, w0 = float(th0), float(w0)
+        """Start again at t = 0 from ``x0`` = (θ rad, θ̇ rad/s), default the scenario's, the
+        belt relaxed; on a compliant plant x0 may also be (θ, θ̇, φ_m rad, φ̇_m rad/s), the
+        motor's angle and speed (the belt's twist φ_m − i_b i_wg θ)."""
+        x0 = self.scenario.sim.x0 if x0 is None else x0
+        motor = None
+        if len(x0) == 4:
+            if self.plant.belt is None:
+                raise ValueError("a motor angle and speed in x0 need a compliant plant "
+                                 "([plant] belt_stiffness)")
+            motor = (float(x0[2]), float(x0[3]))
+        th0, w0 = float(x0[0]), float(x0[1])
         plant = self.plant
         plant.model.opt.timestep = self.dt_physics
-        plant.reset(th0, w0)
+        plant.reset(th0, w0, motor)
         if self._i0 or self._k0:
             self._window(0, 0)
         N = self._N

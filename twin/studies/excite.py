@@ -47,6 +47,11 @@ MOVES = (
     (-10.0, "fast", "zero", None),
 )
 RANGE_MARGIN_DEG = 5.0     # the check: the axis stays this far inside [−120°, +30°]
+BELT_CHIRP_NM = 4.0       # Nm, amplitude of the chirp on a fast move behind a belt (45 + 4 < 50)
+BELT_CHIRP_LO_HZ = 20.0   # its band: from here to BELT_CHIRP_OVER × the belt's resonance
+BELT_CHIRP_OVER = 1.5
+BELT_SAMPLES = 8          # log (and schedule) samples per period of the resonance, at least
+BELT_STEP = 0.3           # the simulation's step: at most this over the belt's fastest rate
 PERTURB = ({}, {"mu": 0.8}, {"mu": 1.2}, {"J_s": 0.8}, {"J_s": 1.2}, {"load_mass": 0.8},
            {"load_mass": 1.2}, {"viscous": 5.0})
 
@@ -167,6 +172,10 @@ def design(duration: float = 20.0, theta0: float = 0.0, plant: Plant | None = No
         if zero:                             # then self-locked with no torque
             sched.append([_grid(t + hold / 2), 0.0])
         t = _grid(t + hold)
+    sim = {"duration": float(duration), "dt_physics": DT, "dt_control": DT,
+           "x0": [float(theta0), 0.0]}
+    if plant.belt is not None:      # behind a belt: its resonance too
+        sched, sim = _belt_chirps(sched, plant, sim)
     return {
         "name": "excite",
         "description": f"Identification experiment ({duration:g} s, a-axis excite): "
@@ -174,13 +183,44 @@ def design(duration: float = 20.0, theta0: float = 0.0, plant: Plant | None = No
                        f"{FAST_NM:g} Nm, slow just outside the self-locking band) on both sides "
                        "of -90 deg, with self-locked holds between them; log t, tau_m, theta "
                        "and fit with a-axis identify",
-        "sim": {"duration": float(duration), "dt_physics": DT, "dt_control": DT,
-                "x0": [float(theta0), 0.0]},
+        "sim": sim,
         "reference": {"kind": "hold"},
         "controller": {"kind": "open_loop", "torque": sched},
         "sensors": {"velocity": "ideal"},
         "expect": {"status": "ok"},
     }
+
+
+def belt_resonance(plant: Plant) -> float:
+    """The belt's highest resonance (Hz) over the moving mesh modes."""
+    b, g, der = plant.belt.values, plant.gear, plant.derived
+    return max(b.frequencies(C, g.J_g, der.i_b)[0] for C in (g.C1, g.C2))
+
+
+def _belt_chirps(sched: list, plant: Plant, sim: dict) -> tuple[list, dict]:
+    """On every fast move's acceleration and braking (the axis moving: the belt's resonance
+    shows in θ), a linear chirp of BELT_CHIRP_NM from BELT_CHIRP_LO_HZ to BELT_CHIRP_OVER ×
+    the resonance, on a grid of DT/n with at least BELT_SAMPLES samples per resonance
+    period; the simulation's step resolves the belt. Returns (schedule, sim)."""
+    from twin.core.belt_step import fastest_rate
+    f_r = belt_resonance(plant)
+    n = max(1, math.ceil(DT * BELT_SAMPLES * f_r - 1e-9))
+    dt = DT / n
+    n_sub = max(1, math.ceil(dt * fastest_rate(plant) / BELT_STEP - 1e-9))
+    f_hi = BELT_CHIRP_OVER * f_r
+    out = []
+    for (t0, tau), nxt in zip(sched, sched[1:] + [[sim["duration"], 0.0]]):
+        span = nxt[0] - t0
+        if abs(tau) != FAST_NM or span < 0.05:
+            out.append([t0, tau])
+            continue
+        k = np.arange(round(span / dt))
+        tk = k * dt
+        phase = 2 * math.pi * (BELT_CHIRP_LO_HZ * tk + (f_hi - BELT_CHIRP_LO_HZ) * tk ** 2
+                               / (2 * span))
+        out += [[round(t0 + a, 9), round(tau + BELT_CHIRP_NM * math.sin(p), 4)]
+                for a, p in zip(tk.tolist(), phase.tolist())]
+    return out, {**sim, "dt_physics": dt / n_sub, "dt_control": dt}
 
 
 def _grid(t: float) -> float:

@@ -30,11 +30,12 @@ from twin.errors import ScenarioError
 from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, rest_runs,
                                        sandwich)
 from twin.studies.identify_log import Grid, Log
-from twin.studies.identify_problem import (FITTABLE, SOFT_L1_SCALE, Fittable,  # noqa: F401
+from twin.studies.identify_problem import (BELT_PARAMS, FITTABLE, SOFT_L1_SCALE,  # noqa: F401
+                                           Fittable,
                                            Problem, coarse_log, _carry_starts)
 from twin.studies.identify_windows import Window, make_windows, noise_level  # noqa: F401
 
-DEFAULT_FIT = tuple(FITTABLE)
+DEFAULT_FIT = tuple(n for n in FITTABLE if n not in BELT_PARAMS)   # + the belt's on a belt base
 WINDOW_S = 1.0            # s, default window length
 IDENTIFIABLE_REL = 0.2    # a 95 % half-width above this fraction of max(|value|, typical): not identifiable
 
@@ -109,6 +110,10 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     names = tuple(names)
     base = base if base is not None else Scenario("identify")
     src = log.source
+    belt = [n for n in names if n in BELT_PARAMS]
+    if belt and base.plant.belt_stiffness is None:
+        raise ScenarioError("--fit", f"{belt[0]} needs a compliant plant: the base is rigid "
+                            "(give --base a scenario with [plant] belt_stiffness)", src)
     sigma = noise_level(log.theta)
     prob = Problem(log, names, base, window_s, sigma)
     grid, windows = prob.grid, prob.windows
@@ -125,7 +130,8 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     params = start
     # A fast log is first fitted on a coarse copy of itself (m times cheaper per replay) to
     # get near the optimum, where the full-rate fit then needs only a few iterations.
-    clog = coarse_log(log, grid)
+    # (not behind a belt: a coarse period's mean torque would average its excitation away)
+    clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
     if clog is not None:
         cp = Problem(clog, names, base, window_s, sigma)
         if clog.n > cp.n_free:

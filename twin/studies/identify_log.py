@@ -19,14 +19,15 @@ import numpy as np
 from twin.errors import ScenarioError
 
 REQUIRED = ("t", "tau_m", "theta")
-OPTIONAL = ("theta_dot",)
+OPTIONAL = ("theta_dot", "motor_angle", "motor_velocity")
 UNIFORM_TOL = 1e-6      # relative spread of the sample periods below which a log is uniform
 MAX_SUBDIVIDE = 20      # a non-uniform log's grid: at most this many steps per median period
 JITTER_SUBDIVIDE = 10   # a jittered log's grid: at least this many steps per median period
 # what a log of this axis can hold: beyond the twin's own bounds (|θ| < 1e3 rad diverges) a
 # row is a unit mistake or garbage, and the fit would only overflow
 LIMITS = {"t": (math.inf, "s"), "tau_m": (1e6, "Nm"), "theta": (1e3, "rad"),
-          "theta_dot": (1e3, "rad/s")}
+          "theta_dot": (1e3, "rad/s"), "motor_angle": (1e6, "rad"),
+          "motor_velocity": (1e6, "rad/s")}
 MAX_SPAN_S = 1e6        # s: the longest log (t from its first row; 11.6 days)
 # a plain decimal number (Python's float() also takes "1_0" for 10, which no CSV means)
 NUMBER = re.compile(r"^\s*[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\s*$")
@@ -43,6 +44,8 @@ class Log:
     theta_dot: np.ndarray | None   # rad/s, if logged
     t_offset: float          # s
     source: str
+    motor_angle: np.ndarray | None = None     # rad, motor shaft φ_m (a compliant drive's encoder)
+    motor_velocity: np.ndarray | None = None  # rad/s, φ̇_m
 
     @property
     def n(self) -> int:
@@ -99,8 +102,10 @@ def read_log(path: str | Path) -> Log:
         k = int(bad[0])
         raise ScenarioError(f"line {k + 3}", f"time does not increase (t = {t[k + 1]:.9g} s "
                             f"after {t[k]:.9g} s)", src)
-    return Log(t - t[0], cols["tau_m"].copy(), cols["theta"].copy(),
-               cols["theta_dot"].copy() if "theta_dot" in cols else None, float(t[0]), src)
+    def opt(c):
+        return cols[c].copy() if c in cols else None
+    return Log(t - t[0], cols["tau_m"].copy(), cols["theta"].copy(), opt("theta_dot"),
+               float(t[0]), src, opt("motor_angle"), opt("motor_velocity"))
 
 
 def _number(text: str, c: str, where: str, src: str) -> float:

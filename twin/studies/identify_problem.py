@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import optimize
 
+from twin.core import belt_step
 from twin.core.disturbances import NoDisturbance
 from twin.core.loop import ClosedLoop
 from twin.core.plant import Plant
@@ -44,18 +45,28 @@ FITTABLE = {
     "J_s": Fittable("kg m²", 6.6, 0.01, 30.0),
     "load_mass": Fittable("kg", 20.0, 0.0, 500.0),
     "viscous": Fittable("Nm·s/rad", 1.0, 0.0, 1e3),
+    # a compliant base only ([plant] belt_stiffness set): the belt on the motor shaft
+    "belt_stiffness": Fittable("Nm/rad", 1e4, 1e2, 1e6),
+    "belt_damping": Fittable("Nm·s/rad", 1.0, 0.0, 100.0),
 }
+BELT_PARAMS = ("belt_stiffness", "belt_damping")
 FD_REL = 1e-6             # finite-difference step of a parameter, relative to its typical size
 FD_THETA = 1e-6           # rad, of the windows' initial angles
 FD_OMEGA = 1e-5           # rad/s, of their initial speeds
 SOFT_L1_SCALE = 3.0       # noise levels at which the soft-L1 loss starts to discount a residual
 MAX_DT_PHYSICS = 0.005    # s: the twin's RK4 step (its default, 1e-6 rad open-loop fidelity)
+BELT_STEP = 0.3           # behind a belt the step is at most this over its fastest rate (~1e-8 rad)
 
 
-def _identify_scenario(base: Scenario, grid: Grid, periods: int) -> Scenario:
+def _identify_scenario(base: Scenario, grid: Grid, periods: int,
+                       plant: Plant | None = None) -> Scenario:
     """The base scenario reduced to what replaying a log needs: its plant, the log's control
-    period, no sensors (the twin's true θ is compared), no task."""
-    n_sub = max(1, math.ceil(grid.dt / MAX_DT_PHYSICS - 1e-9))
+    period, no sensors (the twin's true θ is compared), no task. Behind a belt (``plant``
+    compliant) the physics step also resolves the belt: at most BELT_STEP / its fastest rate."""
+    top = MAX_DT_PHYSICS
+    if plant is not None and plant.belt is not None:
+        top = min(top, BELT_STEP / belt_step.fastest_rate(plant))
+    n_sub = max(1, math.ceil(grid.dt / top - 1e-9))
     dtp = grid.dt / n_sub
     sim = SimConfig(duration=periods * grid.dt, dt_physics=dtp, dt_control=grid.dt,
                     x0=(0.0, 0.0), seed=0)
@@ -71,7 +82,8 @@ class Replay:
                  names: tuple[str, ...]):
         self.log, self.grid, self.windows, self.names = log, grid, windows, names
         self.base = base
-        self.sc = _identify_scenario(base, grid, max(w.g1 - w.g0 for w in windows))
+        self.periods = max(w.g1 - w.g0 for w in windows)
+        self.sc = _identify_scenario(base, grid, self.periods)
         self.tau = grid.tau.tolist()
         self.moving = [i for i, w in enumerate(windows) if not w.rest]
         self._last_plant = None
@@ -96,14 +108,32 @@ class Replay:
             raise ScenarioError("plant", f"the candidate plant is invalid ({e})",
                                 self.log.source) from None
 
+    def start(self, plant: Plant, win: Window, theta0: float, omega0: float) -> tuple:
+        """A window's start state: (θ₀, θ̇₀); behind a belt also the motor's (φ_m, φ̇_m): the
+        log's motor_angle and motor_velocity if it has them, else the belt wound
+        quasi-statically to the torque held over the period before the window (φ_m =
+        N θ₀ + τ/k, φ̇_m = N θ̇₀; relaxed before the first)."""
+        if plant.belt is None:
+            return theta0, omega0
+        log, t0 = self.log, win.g0 * self.grid.dt
+        if log.motor_angle is not None and log.motor_velocity is not None:
+            return (theta0, omega0, float(np.interp(t0, log.t, log.motor_angle)),
+                    float(np.interp(t0, log.t, log.motor_velocity)))
+        v = plant.belt.values
+        tau = self.tau[win.g0 - 1] if win.g0 > 0 else 0.0
+        return theta0, omega0, v.ratio * theta0 + tau / v.k, v.ratio * omega0
+
     def theta(self, values, theta0, omega0) -> np.ndarray:
         """The twin's θ (rad) at every log row, each window from (theta0[w], omega0[w])."""
-        loop = ClosedLoop(Twin(self.sc, self.plant(values)))
+        plant = self.plant(values)
+        sc = self.sc if plant.belt is None else _identify_scenario(self.base, self.grid,
+                                                                    self.periods, plant)
+        loop = ClosedLoop(Twin(sc, plant))
         step, tau = loop.step, self.tau
         grid, out = self.grid, np.empty(self.log.n)
         dt, on_grid = grid.dt, grid.on_grid
         for w, win in enumerate(self.windows):
-            obs = loop.reset((theta0[w], omega0[w]))
+            obs = loop.reset(self.start(plant, win, theta0[w], omega0[w]))
             TH, W = [obs.theta], [obs.theta_dot]
             push_th, push_w = TH.append, W.append
             try:
@@ -238,8 +268,10 @@ def coarse_log(log: Log, grid: Grid) -> Log | None:
     n = (log.n - 1) // m
     idx = np.arange(n + 1) * m
     tau = np.append(log.tau_m[:n * m].reshape(n, m).mean(axis=1), log.tau_m[n * m])
-    return Log(log.t[idx], tau, log.theta[idx],
-               None if log.theta_dot is None else log.theta_dot[idx], log.t_offset, log.source)
+    def sub(a):
+        return None if a is None else a[idx]
+    return Log(log.t[idx], tau, log.theta[idx], sub(log.theta_dot), log.t_offset, log.source,
+               sub(log.motor_angle), sub(log.motor_velocity))
 
 
 def _carry_starts(src: Problem, xs: np.ndarray, dst: Problem, x0: np.ndarray) -> None:
