@@ -63,8 +63,10 @@ def report_md(ident: Identification) -> str:
             f"- identifiable: the 95 % half-width is below {IDENTIFIABLE_REL:.0%} of "
             "max(|value|, typical size); otherwise the log does not excite the parameter and "
             "it is left at its base value in plant.toml",
-            "- the intervals assume white measurement noise and the twin's model structure; "
-            "correlated errors (unmodelled friction, encoder eccentricity) make them too narrow",
+            "- the intervals are a sandwich covariance (per-window HAC, and the encoder's "
+            "quantisation model on a quantised log: docs/identify.md); they assume the twin's "
+            "model structure: a model error (unmodelled friction, a torque offset) biases the "
+            "values whatever the interval",
             *([f"- **note**: {misfit_note(ident)}"] if misfit_note(ident) else []),
             "", "![fit](fit.png)", ""]
     return "\n".join(out)
