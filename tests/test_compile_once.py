@@ -62,7 +62,7 @@ def test_a_reparameterised_plant_is_a_fresh_compile(overrides):
     assert_same_model(new.model, fresh.model)
     assert_same_model(new.full_model, fresh.full_model)
     assert new.derived == fresh.derived
-    assert new.M == fresh.M and new._gains == fresh._gains
+    assert new.M == fresh.M and new.mode_gains == fresh.mode_gains
 
 
 def _raw(plant: dict, kind: str) -> dict:

@@ -384,7 +384,7 @@ def test_a_study_that_cannot_be_written_is_one_line_exit_1(tmp_path, capsys, mon
 
     def full(*a, **k):
         raise sqlalchemy.exc.OperationalError("INSERT", {}, Exception("database or disk is full"))
-    monkeypatch.setattr(tune_mod, "_sweep_api", lambda: (None, lambda *a: contextlib.nullcontext(
+    monkeypatch.setattr(tune_mod, "sweep_api", lambda: (None, lambda *a: contextlib.nullcontext(
         None), None))
     monkeypatch.setattr(tune_mod, "open_study", full)
     rc, _, err = cli(capsys, *_tune(tmp_path))

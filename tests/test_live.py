@@ -31,9 +31,9 @@ pytest.importorskip("rerun")
 pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")
 
 try:
-    from tests.test_recording import Recording, _csv_column
+    from tests.test_recording import Recording, csv_column
 except ImportError:  # run from inside tests/
-    from test_recording import Recording, _csv_column
+    from test_recording import Recording, csv_column
 
 from twin.outputs import recording  # noqa: E402
 
@@ -133,13 +133,13 @@ def test_a_streamed_run_reaches_rerun_with_the_numbers_of_its_file_and_csv(
     _same_series(live, file)
     # and both hold the run's own numbers, as timeseries.csv has them
     csv = out / "timeseries.csv"
-    t_csv = _csv_column(csv, "t")
+    t_csv = csv_column(csv, "t")
     for path, attrs in PLANT_SERIES_ATTRS.items():
         t, v = live.temporal(path, "Scalars:scalars")
         np.testing.assert_array_equal(t, np.rint(t_csv * 1e9).astype(np.int64))
         for k, attr in enumerate(attrs):
             if attr == "error":
-                want = _csv_column(csv, "theta") - _csv_column(csv, "theta_ref")
+                want = csv_column(csv, "theta") - csv_column(csv, "theta_ref")
                 np.testing.assert_allclose(v[:, k], want, rtol=0, atol=1e-12)
             elif attr == "mode":
                 modes = {"stuck": 0, "fwd": 1, "back": 2}
@@ -148,12 +148,12 @@ def test_a_streamed_run_reaches_rerun_with_the_numbers_of_its_file_and_csv(
                     want = [modes[r["mode"]] for r in csv_mod.DictReader(f)]
                 np.testing.assert_array_equal(v[:, k], want)
             else:
-                np.testing.assert_array_equal(v[:, k], _csv_column(csv, attr))
+                np.testing.assert_array_equal(v[:, k], csv_column(csv, attr))
     assert len(t_csv) == 601
     # controller signals at the control instants: the csv holds them held over each period
     t, v = live.temporal("controller/estimates", "Scalars:scalars")
     rows = np.searchsorted(np.rint(t_csv * 1e9).astype(np.int64), t)
-    np.testing.assert_array_equal(v[:, 0], _csv_column(csv, "ctrl_s")[rows])
+    np.testing.assert_array_equal(v[:, 0], csv_column(csv, "ctrl_s")[rows])
     # the live stream came with the default layout (a blueprint) and the scene
     assert live.static("world/a_axis")
     assert len(live.reader.blueprints()) >= 1
@@ -303,13 +303,13 @@ def test_sigint_ends_a_run_cleanly_with_complete_outputs(tmp_path, sig):
     assert "interrupted" in stderr
     met = json.loads((out / "metrics.json").read_text())
     assert met["status"] == "interrupted"
-    t = _csv_column(out / "timeseries.csv", "t")
+    t = csv_column(out / "timeseries.csv", "t")
     assert 0.5 <= t[-1] <= 5.0           # stopped after the 0.5 s seen, long before the end
     dt = _scenario(1.0).sim
     n_sub = dt.n_sub
     assert (len(t) - 1) % n_sub == 0     # whole control periods
     np.testing.assert_allclose(np.diff(t), dt.dt_physics, rtol=1e-9)
-    theta = _csv_column(out / "timeseries.csv", "theta")
+    theta = csv_column(out / "timeseries.csv", "theta")
     assert np.isfinite(theta).all()
     got = Recording(rrd)
     tr, v = got.temporal("signals/position", "Scalars:scalars")
@@ -396,7 +396,7 @@ def test_serve_keeps_serving_after_the_run_for_a_late_viewer(tmp_path):
     assert run.returncode == 0, err
     late = Recording(tmp_path / "late.rrd")
     _same_series(late, Recording(rrd))
-    t = _csv_column(out / "timeseries.csv", "theta")
+    t = csv_column(out / "timeseries.csv", "theta")
     np.testing.assert_array_equal(late.temporal("signals/position", "Scalars:scalars")[1][:, 0],
                                   t)
 

@@ -341,7 +341,7 @@ def test_an_error_inside_writing_rrd_leaves_no_recording(fsmc_run, tmp_path):
 
 # ------------------------------------------------------------------ time series
 
-def _csv_column(path, name):
+def csv_column(path, name):
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     return np.array([float(r[name]) for r in rows])
@@ -368,7 +368,7 @@ def test_theta_and_tau_m_series_equal_the_run_exactly(fsmc_run, rec):
     for attr in ("theta", "tau_m"):
         t, v = _series(rec, attr)
         np.testing.assert_array_equal(v, getattr(result, attr))
-        np.testing.assert_array_equal(v, _csv_column(csv_path, attr))   # written file
+        np.testing.assert_array_equal(v, csv_column(csv_path, attr))   # written file
         np.testing.assert_array_equal(t, _ns(result.t))
     _, v = rec.temporal("signals/position", "Scalars:scalars")     # θ, θ_ref, θ_meas together
     np.testing.assert_array_equal(

@@ -78,7 +78,7 @@ def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
         real(fd, bytes(data[:len(data) // 2]))
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(sweep_results, "_write", filling)
+    monkeypatch.setattr(sweep_results, "write_fd", filling)
     assert sweep(f, out, "--scheduler", dask_scheduler) == 1
     err = error_lines(capsys.readouterr().err)
     assert len(err) == 1, err
@@ -90,7 +90,7 @@ def test_a_full_disk_mid_row_stops_at_a_complete_line_and_resume_finishes(
     assert not temporaries(out)
     assert not (out / "summary.md").exists()
 
-    monkeypatch.setattr(sweep_results, "_write", real)
+    monkeypatch.setattr(sweep_results, "write_fd", real)
     assert sweep(f, out, "--scheduler", dask_scheduler, "--resume") == 0
     assert rows(out / "results.csv") == rows(whole[1] / "results.csv")
 

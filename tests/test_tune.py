@@ -272,7 +272,7 @@ def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, 
     su = tune_mod.setup(str(sc), "kp,kd", trials=8, seed=2)
     out = tmp_path / "i"
     opt, study = tune_mod.open_study(su, out, resume=False)
-    load_sweep, dask_client, run_one = tune_mod._sweep_api()
+    load_sweep, dask_client, run_one = tune_mod.sweep_api()
 
     class Stop(tune_mod.Progress):
         def update(self, best):

@@ -101,7 +101,8 @@ def deferred():
     """Hold SIGINT/SIGTERM while the block runs (a set of outputs being renamed into place);
     one that came is raised as KeyboardInterrupt when the block is over."""
     stop = Stop()
-    with _handlers(lambda signum, frame: stop._event.set()):
+    # request() without a signal number: a second signal does not raise here either
+    with _handlers(lambda signum, frame: stop.request()):
         yield
     if stop.requested:
         raise KeyboardInterrupt

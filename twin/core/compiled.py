@@ -29,7 +29,7 @@ def model_defaults(path: str = str(MODEL_XML)) -> dict:
     if not Path(path).is_file():
         raise ModelError(f"model file not found: {path}")
     m = mujoco.MjModel.from_xml_path(path)
-    lo, hi = m.actuator_ctrlrange[_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)]
+    lo, hi = m.actuator_ctrlrange[object_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)]
     vals = {
         "mu": inertia.model_numeric(m, "mu_s"),
         "alpha_deg": inertia.model_numeric(m, "alpha_deg"),
@@ -43,7 +43,7 @@ def model_defaults(path: str = str(MODEL_XML)) -> dict:
         "gravity": float(np.linalg.norm(m.opt.gravity)),
         "torque_limit": float(max(abs(lo), abs(hi))),
         "joint_range": tuple(float(x) for x in
-                             m.jnt_range[_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]),
+                             m.jnt_range[object_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]),
     }
     for name, body in INERTIA_BODIES.items():
         vals[name] = (inertia.spin_inertia(m, body) if name in MOTOR_SIDE
@@ -51,20 +51,23 @@ def model_defaults(path: str = str(MODEL_XML)) -> dict:
     return vals
 
 
-def _id(m, kind, name) -> int:
+def object_id(m, kind, name) -> int:
+    """The id of the object of ``kind`` (an mjtObj) named ``name`` in model ``m`` (ModelError
+    if it has none)."""
     i = mujoco.mj_name2id(m, kind, name)
     if i < 0:
         raise ModelError(f"the model has no {kind.name[6:].lower()} named {name!r}")
     return i
 
 
-def _check_finite(**values: float) -> None:
+def check_finite(**values: float) -> None:
+    """ValueError naming the first of ``values`` (name = value) that is not finite."""
     for name, v in values.items():
         if not math.isfinite(v):
             raise ValueError(f"{name} = {v}")
 
 
-def _resolved(params: PlantParams, base: dict) -> dict:
+def resolved_values(params: PlantParams, base: dict) -> dict:
     """Every parameter's value (SI): the override, else the MJCF's."""
     return {k: (getattr(params, k) if getattr(params, k) is not None else base[k])
             for k in base if k != "joint_range"}
@@ -74,8 +77,8 @@ GEAR_SIDE = frozenset(body for name, body in INERTIA_BODIES.items() if name not 
 
 
 @dataclass(frozen=True)
-class _Template:
-    """One MJCF parsed and compiled once (the joint's soft limit off, see _edits): the spec's
+class Template:
+    """One MJCF parsed and compiled once (the joint's soft limit off, see edits_of): the spec's
     inertias and block as written, and the block's lever geometry at qpos0."""
     spec: mujoco.MjSpec
     full: mujoco.MjModel
@@ -87,7 +90,8 @@ class _Template:
 
 
 @functools.lru_cache(maxsize=8)
-def _template(path: str) -> _Template:
+def template(path: str) -> Template:
+    """The MJCF at ``path`` parsed and compiled once (cached): see Template."""
     if not Path(path).is_file():
         raise ModelError(f"model file not found: {path}")
     try:
@@ -101,12 +105,12 @@ def _template(path: str) -> _Template:
         raise ModelError(f"{path}: {e}") from e
     d = mujoco.MjData(full)
     mujoco.mj_kinematics(full, d)
-    j = _id(full, mujoco.mjtObj.mjOBJ_JOINT, JOINT)
-    r = d.site_xpos[_id(full, mujoco.mjtObj.mjOBJ_SITE, "load_site")] - d.xanchor[j]
+    j = object_id(full, mujoco.mjtObj.mjOBJ_JOINT, JOINT)
+    r = d.site_xpos[object_id(full, mujoco.mjtObj.mjOBJ_SITE, "load_site")] - d.xanchor[j]
     ax = d.xaxis[j]
-    parent = full.body_parentid[_id(full, mujoco.mjtObj.mjOBJ_BODY, BLOCK)]
+    parent = full.body_parentid[object_id(full, mujoco.mjtObj.mjOBJ_BODY, BLOCK)]
     blk = spec.body(BLOCK)
-    return _Template(spec=spec, full=full,
+    return Template(spec=spec, full=full,
                      inertia0={b: np.array(spec.body(b).inertia)
                                for b in INERTIA_BODIES.values()},
                      block_inertia0=np.array(blk.inertia), block_pos0=np.array(blk.pos),
@@ -115,7 +119,7 @@ def _template(path: str) -> _Template:
 
 
 @dataclass(frozen=True)
-class _Edits:
+class Edits:
     """What a plant's parameters change in the MJCF: the fields MuJoCo holds (hashable)."""
     inertias: tuple           # (body, diaginertia) of the overridden parts (kg m²)
     block_mass: float         # kg (0 unless the block's own inertia is kept)
@@ -131,7 +135,10 @@ class _Edits:
         return tuple(e for e in self.inertias if e[0] in GEAR_SIDE)
 
 
-def _edits(params: PlantParams, p: dict, base: dict, t: _Template) -> _Edits:
+def edits_of(params: PlantParams, p: dict, base: dict, t: Template) -> Edits:
+    """What ``params`` change in the MJCF of template ``t``: the parts' inertias scaled from
+    the values as written, the block's mass, inertia and place (``p`` the resolved values,
+    ``base`` the MJCF's own)."""
     inertias = tuple((body, tuple(t.inertia0[body] * (p[name] / base[name])))
                      for name, body in INERTIA_BODIES.items()
                      if getattr(params, name) is not None)
@@ -140,20 +147,20 @@ def _edits(params: PlantParams, p: dict, base: dict, t: _Template) -> _Edits:
     pos = t.block_pos0
     if params.load_arm is not None and p["load_arm"] != base["load_arm"]:
         pos = pos + t.arm_R.T @ (t.arm_r_perp * (p["load_arm"] / base["load_arm"] - 1.0))
-    return _Edits(inertias=inertias, block_mass=p["load_mass"] if keep else 0.0,
-                  block_inertia=tuple(t.block_inertia0 * (scale_m if keep else 0.0)),
-                  block_pos=tuple(pos), gravity=p["gravity"], torque_limit=p["torque_limit"],
-                  keep=keep)
+    return Edits(inertias=inertias, block_mass=p["load_mass"] if keep else 0.0,
+                 block_inertia=tuple(t.block_inertia0 * (scale_m if keep else 0.0)),
+                 block_pos=tuple(pos), gravity=p["gravity"], torque_limit=p["torque_limit"],
+                 keep=keep)
 
 
-def _compile_fresh(path: str, e: _Edits, fused_only: bool = False, belt_args=None):
+def compile_fresh(path: str, e: Edits, fused_only: bool = False, belt_args=None):
     """The MJCF compiled with the edits: (model as written, stepped model). The stepped one
     has MuJoCo's fusestatic, which merges every body without a joint into its parent (the
     motor side and the frame into the world, the A-axis parts into the gear; their inertias
     combine exactly): 3 bodies instead of 17, a third less per RK4 step, the same dynamics
     (tested). ``fused_only``: only the stepped model. ``belt_args`` = (J_1, N, k, c): the
     compliant belt's hinge and tendon added (twin/core/belt.py)."""
-    spec = _template(path).spec.copy()
+    spec = template(path).spec.copy()
     for body, part in e.inertias:
         spec.body(body).inertia = np.array(part)
     blk = spec.body(BLOCK)
@@ -176,7 +183,7 @@ def _compile_fresh(path: str, e: _Edits, fused_only: bool = False, belt_args=Non
         raise ModelError(f"{path}: {err}") from err
 
 
-def _structure(e: _Edits) -> tuple:
+def _structure(e: Edits) -> tuple:
     """What of the edits changes what fusestatic builds (they need a compile): the gear-side
     inertias, and the block's place while it is massless (then it is fused into the gear;
     a block with mass stays a body of its own, its fields set like any other's)."""
@@ -187,36 +194,36 @@ def _structure(e: _Edits) -> tuple:
 def _fused_base(path: str, structure: tuple) -> mujoco.MjModel:
     """The stepped model compiled once per structure (never modified)."""
     gear_side, fused_block_at = structure
-    t = _template(path)
+    t = template(path)
     block = (1.0, tuple(t.block_inertia0), tuple(t.block_pos0)) if fused_block_at is None \
         else (0.0, (0.0, 0.0, 0.0), fused_block_at)
-    return _compile_fresh(path, _Edits(gear_side, *block, 0.0, 0.0, False), fused_only=True)[1]
+    return compile_fresh(path, Edits(gear_side, *block, 0.0, 0.0, False), fused_only=True)[1]
 
 
 @functools.lru_cache(maxsize=8)
 def _scratch(path: str, fused: bool, block_apart: bool):
     """An MjData for mj_setConst on models of one shape (an MjData costs as much as a model's
     copy), with the lock that keeps two threads from sharing it at once."""
-    t = _template(path)
+    t = template(path)
     base = _fused_base(path, ((), None if block_apart else tuple(t.block_pos0))) if fused \
         else t.full
     return mujoco.MjData(base), threading.Lock()
 
 
-def _set_edits(m: mujoco.MjModel, e: _Edits, fused: bool, path: str) -> None:
+def _set_edits(m: mujoco.MjModel, e: Edits, fused: bool, path: str) -> None:
     """The edits set on a compiled model, then MuJoCo's constants recomputed (mj_setConst,
     and the two statistics the compiler adds): the fields a fresh compile gives."""
-    body = functools.partial(_id, m, mujoco.mjtObj.mjOBJ_BODY)
+    body = functools.partial(object_id, m, mujoco.mjtObj.mjOBJ_BODY)
     if not fused:          # fused, the parts are in the world or compiled into the A-axis body
         given = dict(e.inertias)
-        for name, inertia0 in _template(path).inertia0.items():
+        for name, inertia0 in template(path).inertia0.items():
             m.body_inertia[body(name)] = given.get(name, inertia0)
     if not fused or e.block_mass > 0:   # a massless block is fused into the gear
         b = body(BLOCK)
         m.body_mass[b], m.body_inertia[b], m.body_pos[b] = e.block_mass, e.block_inertia, \
             e.block_pos
     m.opt.gravity[:] = (0.0, 0.0, -e.gravity)
-    i = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
+    i = object_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
     m.actuator_ctrllimited[i] = e.torque_limit > 0
     if e.torque_limit > 0:
         m.actuator_ctrlrange[i] = (-e.torque_limit, e.torque_limit)
@@ -227,10 +234,10 @@ def _set_edits(m: mujoco.MjModel, e: _Edits, fused: bool, path: str) -> None:
     m.stat.meaninertia = sum(float(x) for x in m.dof_M0) / m.nv
 
 
-def _reparameterised(path: str, e: _Edits, fused: bool) -> mujoco.MjModel:
+def reparameterised(path: str, e: Edits, fused: bool) -> mujoco.MjModel:
     """A copy of the once-compiled model with the edits set on it: the model a fresh compile
     gives, field for field."""
-    m = copy.copy(_fused_base(path, _structure(e)) if fused else _template(path).full)
+    m = copy.copy(_fused_base(path, _structure(e)) if fused else template(path).full)
     _set_edits(m, e, fused, path)
     return m
 
@@ -238,7 +245,7 @@ def _reparameterised(path: str, e: _Edits, fused: bool) -> mujoco.MjModel:
 _SEEN: set = set()            # structures met once (a second plant of one is compiled for it)
 
 
-def _stepped_model(path: str, e: _Edits) -> mujoco.MjModel:
+def stepped_model(path: str, e: Edits) -> mujoco.MjModel:
     """The stepped model: re-parameterised from its structure's compiled model once the
     structure is met again; the first plant of one (a search moving a gear-side inertia meets
     a new one each time) compiled with its edits: no dearer, and it spares the copy."""
@@ -247,11 +254,11 @@ def _stepped_model(path: str, e: _Edits) -> mujoco.MjModel:
         if len(_SEEN) > 4096:
             _SEEN.clear()
         _SEEN.add(key)
-        return _compile_fresh(path, e, fused_only=True)[1]
-    return _reparameterised(path, e, fused=True)
+        return compile_fresh(path, e, fused_only=True)[1]
+    return reparameterised(path, e, fused=True)
 
 
-def _inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, float]:
+def inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, float]:
     """(J_w, J_g) in kg m², read from the model as written."""
     return inertia.worm_side_inertia(full, i_b), \
         (_joint_inertia(full) if keep else inertia.gear_side_inertia(full))
@@ -260,11 +267,11 @@ def _inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, f
 @functools.lru_cache(maxsize=4)
 def _scratch_full(path: str):
     """A model as written to set edits on and read inertias from, with its lock."""
-    return copy.copy(_template(path).full), threading.Lock()
+    return copy.copy(template(path).full), threading.Lock()
 
 
 @functools.lru_cache(maxsize=64)
-def _worm_side(path: str, e: _Edits, i_b: float) -> float:
+def _worm_side(path: str, e: Edits, i_b: float) -> float:
     m, lock = _scratch_full(path)
     with lock:
         _set_edits(m, e, False, path)
@@ -272,20 +279,20 @@ def _worm_side(path: str, e: _Edits, i_b: float) -> float:
 
 
 @functools.lru_cache(maxsize=64)
-def _gear_side(path: str, e: _Edits) -> float:
+def _gear_side(path: str, e: Edits) -> float:
     m, lock = _scratch_full(path)
     with lock:
         _set_edits(m, e, False, path)
         return _joint_inertia(m) if e.keep else inertia.gear_side_inertia(m)
 
 
-def _inertias(path: str, e: _Edits, i_b: float) -> tuple[float, float]:
+def model_inertias(path: str, e: Edits, i_b: float) -> tuple[float, float]:
     """(J_w, J_g) of a re-parameterised plant, each once per set of the inertias it is made
     of (the motor side; the gear side, and the block while its inertia is kept)."""
     neutral = replace(e, gravity=0.0, torque_limit=0.0)
     if not e.keep:                      # the block is not part of J_g: nothing of it matters
         neutral = replace(neutral, block_mass=0.0, block_inertia=(0.0, 0.0, 0.0),
-                          block_pos=tuple(_template(path).block_pos0))
+                          block_pos=tuple(template(path).block_pos0))
     motor = tuple(x for x in e.inertias if x[0] not in GEAR_SIDE)
     return (_worm_side(path, replace(neutral, inertias=motor), i_b),
             _gear_side(path, replace(neutral, inertias=e.gear_side)))

@@ -29,9 +29,9 @@ from twin.core.params import Derived, PlantParams
 from twin.core.wormgear import BACK, FWD, STUCK, WormGear, mesh_coefficients
 # the plant's API also names MODEL_XML, MODEL_DIR and model_defaults (twin.core.compiled's)
 from twin.core.compiled import (  # noqa: F401
-    MODEL_XML, JOINT, MOTOR, LOAD, CUTTING, _check_finite,
-    _compile_fresh, _edits, _id, _inertias, _inertias_of, _reparameterised,
-    _resolved, _stepped_model, _template, model_defaults, MODEL_DIR)
+    MODEL_XML, JOINT, MOTOR, LOAD, CUTTING, check_finite,
+    compile_fresh, edits_of, object_id, model_inertias, inertias_of, reparameterised,
+    resolved_values, stepped_model, template, model_defaults, MODEL_DIR)
 
 
 class Plant:
@@ -39,7 +39,7 @@ class Plant:
 
     The MJCF is compiled once per path and per set of gear-side inertias (the parts MuJoCo
     fuses into the A-axis body); every other parameter is set on a copy of that compiled
-    model (:func:`_reparameterised`), which gives the very model a fresh compile does (tested
+    model (:func:`reparameterised`), which gives the very model a fresh compile does (tested
     field by field and run by run). ``fresh=True`` compiles this plant's own MJCF instead.
     """
 
@@ -48,23 +48,23 @@ class Plant:
         self.params = params or PlantParams()
         self.path = str(path)
         base = model_defaults(self.path)
-        self.values = p = _resolved(self.params, base)   # resolved parameter values (SI)
-        edits = _edits(self.params, p, base, _template(self.path))
+        self.values = p = resolved_values(self.params, base)   # resolved parameter values (SI)
+        edits = edits_of(self.params, p, base, template(self.path))
         belt_args = None
         if self.params.belt_stiffness is not None:    # a second DOF: a model of its own
             fresh = True
             belt_args = (sum(p[n] for n in belt.MOTOR_PARTS), p["i_b"] * p["i_wg"],
                          self.params.belt_stiffness, self.params.belt_damping)
         if fresh:
-            self._full, self.model = _compile_fresh(self.path, edits, belt_args=belt_args)
+            self._full, self.model = compile_fresh(self.path, edits, belt_args=belt_args)
         else:
-            self._full, self.model = None, _stepped_model(self.path, edits)
+            self._full, self.model = None, stepped_model(self.path, edits)
         self._edits = edits
         self.data = mujoco.MjData(self.model)
         self._index()
         try:
-            J_w, J_g = (_inertias_of(self.full_model, p["i_b"], edits.keep) if fresh else
-                        _inertias(self.path, edits, p["i_b"]))
+            J_w, J_g = (inertias_of(self.full_model, p["i_b"], edits.keep) if fresh else
+                        model_inertias(self.path, edits, p["i_b"]))
         except ArithmeticError as e:   # a ratio whose square overflows, say
             raise PlantError(self._culprits(), f"the plant's derived values are not usable: "
                              f"{type(e).__name__}: {e}") from None
@@ -83,16 +83,16 @@ class Plant:
         """The model as written: every part its own body (the twin reads the inertias from it,
         recordings draw it); built on first use."""
         return self._full if self._full is not None else \
-            _reparameterised(self.path, self._edits, fused=False)
+            reparameterised(self.path, self._edits, fused=False)
 
     def _index(self) -> None:
         """Indices, looked up once (never by name in the loop)."""
         m = self.model
-        self.dof = m.jnt_dofadr[_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]
-        self.qadr = m.jnt_qposadr[_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]
-        self.i_motor = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
-        self.i_load = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, LOAD)
-        self.i_cut = _id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, CUTTING)
+        self.dof = m.jnt_dofadr[object_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]
+        self.qadr = m.jnt_qposadr[object_id(m, mujoco.mjtObj.mjOBJ_JOINT, JOINT)]
+        self.i_motor = object_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, MOTOR)
+        self.i_load = object_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, LOAD)
+        self.i_cut = object_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, CUTTING)
         nv = 1 if self.params.belt_stiffness is None else 2
         if m.nv != nv:
             raise ModelError(f"the A-axis model must have exactly {nv} DOF, it has {m.nv}")
@@ -104,9 +104,9 @@ class Plant:
             c1, c2, c0 = mesh_coefficients(p["alpha_deg"], p["lambda_deg"], p["r_w"], p["r_g"],
                                            p["mu"], self.params.mesh, p["i_wg"])
             A = J_w * p["i_wg"]
-            _check_finite(J_w=J_w, J_g=J_g, A=A, C1=c1, C2=c2, C0=c0)
+            check_finite(J_w=J_w, J_g=J_g, A=A, C1=c1, C2=c2, C0=c0)
             self.gear = WormGear(A=A, J_g=J_g, C1=c1, C2=c2, C0=c0, i_wg=p["i_wg"])
-            _check_finite(g1=self.gear.g1, g2=self.gear.g2, M=J_g + A / c0,
+            check_finite(g1=self.gear.g1, g2=self.gear.g2, M=J_g + A / c0,
                           m_g_d=p["load_mass"] * p["gravity"] * p["load_arm"])
         except (ArithmeticError, ValueError) as e:
             # values that pass their own range checks but break eq. 1 together (a friction
@@ -136,7 +136,7 @@ class Plant:
             int(off.mjDSBL_GRAVITY) | int(off.mjDSBL_CONSTRAINT)
         self._gains = self._mode_gains()
         try:
-            _check_finite(**{f"{('stuck', 'fwd', 'back')[mode]} gain {j}": g
+            check_finite(**{f"{('stuck', 'fwd', 'back')[mode]} gain {j}": g
                              for mode, gains in self._gains.items() for j, g in enumerate(gains)})
         except ValueError as e:
             raise PlantError(self._culprits(), f"the mesh's transmission gains are not "
@@ -178,6 +178,12 @@ class Plant:
         self.mode = -1
         self.set_mode(STUCK)
         mujoco.mj_forward(m, d)
+
+    @property
+    def mode_gains(self) -> dict[int, tuple[float, float, float, float]]:
+        """Per mesh mode (STUCK, FWD, BACK): the (motor gear, load bias, cutting gear, damping)
+        set_mode writes into the model (a copy)."""
+        return dict(self._gains)
 
     @property
     def joint_range(self) -> tuple[float, float]:

@@ -270,12 +270,12 @@ def cli_run(sc, prep, out, rrd, writing_rrd, sinks: Sinks, realtime, progress,
                              lambda r, p: _closing(rrd_file, rec, serve, p), extra)
     code = write_outputs(sc, result, out, rrd, writing_rrd, extra)
     if rec is not None:
-        from twin.outputs.recording import FLUSH_TIMEOUT_S, _disconnect
+        from twin.outputs.recording import FLUSH_TIMEOUT_S, disconnect
         with contextlib.suppress(Exception):   # an unreachable viewer: nothing to do
             rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         if serve is not None:
             serve()
-        _disconnect(rec, FLUSH_TIMEOUT_S)
+        disconnect(rec, FLUSH_TIMEOUT_S)
     return code
 
 
@@ -315,10 +315,10 @@ def live_run(scenario, controller=None, *, spawn: bool = False, connect: str | N
         if rrd_file is not None:
             rrd_file.close(rec)
         else:
-            from twin.outputs.recording import FLUSH_TIMEOUT_S, _disconnect
+            from twin.outputs.recording import FLUSH_TIMEOUT_S, disconnect
             with contextlib.suppress(Exception):
                 rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-            _disconnect(rec, FLUSH_TIMEOUT_S)
+            disconnect(rec, FLUSH_TIMEOUT_S)
     elif sinks.rrd is not None:
         from twin.outputs.recording import write_rrd
         write_rrd(result, sinks.rrd, recording_id=recording_id)

@@ -77,7 +77,7 @@ class AxisServer:
         self.torque_limit = self.loop.torque_limit     # Nm (inf: unlimited)
         self.sink, self.on_reset = sink, on_reset
         self.write_error: OSError | None = None    # the sink could not take a window
-        self._stop: asyncio.Event | None = None    # serve_until's stop
+        self._stop: asyncio.Event | None = None    # start()'s stop (serve_until's)
         self._window = self.twin.window_periods if self.twin.windowed else 0
         self.setpoint_range = tuple(self.twin.plant.joint_range)
         self.space = Space(Limits(self.setpoint_range, self.torque_limit), self._apply,
@@ -187,8 +187,11 @@ class AxisServer:
         return {"clock": "realtime", **self.pacer.metrics()}
 
     # -- OPC UA --------------------------------------------------------------------------------
-    async def start(self) -> None:
-        """Bind the endpoint (an OSError if it cannot be)."""
+    async def start(self, stop: asyncio.Event | None = None) -> None:
+        """Bind the endpoint (an OSError if it cannot be). ``stop``, if given, is set by the
+        server when the run cannot go on (its sink could not take a window): the event
+        whoever serves it waits on (serve_until's)."""
+        self._stop = stop
         from twin.faces.opcua_security import PasswordUsers
         self._go, self._halt, self._stepping = asyncio.Event(), asyncio.Event(), asyncio.Lock()
         server = Server(user_manager=PasswordUsers(self.auth.user, self.auth.password)
@@ -334,8 +337,7 @@ async def _wait_any(events, seconds: float) -> None:
 async def serve_until(server: AxisServer, stop: asyncio.Event, on_ready=None) -> None:
     """Start the server, run it (paced, in real time) until ``stop`` is set, then close it.
     A Step(n) running when ``stop`` is set ends within one slice (SLICE_S)."""
-    server._stop = stop
-    await server.start()
+    await server.start(stop)
     try:
         if on_ready is not None:
             on_ready()

@@ -350,7 +350,7 @@ class RrdFile:
         try:
             with contextlib.suppress(Exception):   # rerun: RuntimeError (timeout, gRPC)
                 rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-            if not _disconnect(rec, FLUSH_TIMEOUT_S):      # ends the stream: the footer
+            if not disconnect(rec, FLUSH_TIMEOUT_S):      # ends the stream: the footer
                 raise OSError(errno.ETIMEDOUT, "the recording was not finished within "
                               f"{FLUSH_TIMEOUT_S:g} s", str(self.path))
             data = self.stream.read(flush=False)
@@ -378,9 +378,12 @@ class RrdFile:
                 os.unlink(self.tmp)
 
 
-def _disconnect(rec: rr.RecordingStream, timeout: float) -> bool:
-    """``rec.disconnect()`` (flushes and closes every sink), waited for at most ``timeout``
-    s (in a thread of its own: rerun's disconnect has no timeout); whether it finished."""
+def disconnect(rec: rr.RecordingStream, timeout: float) -> bool:
+    """End the recording stream ``rec``: ``rec.disconnect()`` (flushes and closes every sink:
+    a file gets its footer, a viewer the end of the stream), waited for at most ``timeout`` s
+    in a thread of its own (rerun's disconnect has no timeout, and an unreachable viewer can
+    hold it). Returns whether it finished within ``timeout``; if not, the thread (a daemon)
+    is left to end on its own."""
     import threading
     th = threading.Thread(target=rec.disconnect, name="rerun-disconnect", daemon=True)
     th.start()

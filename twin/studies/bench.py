@@ -198,7 +198,7 @@ def streaming(reps: int) -> dict:
     import socket
 
     from twin.faces.live import LiveRun, Sinks, open_recording, plots_of
-    from twin.outputs.recording import FLUSH_TIMEOUT_S, _disconnect, blueprint, layout
+    from twin.outputs.recording import FLUSH_TIMEOUT_S, disconnect, blueprint, layout
     from twin.core.runner import prepare, run
     from twin.core.scenario import load_scenario
 
@@ -226,7 +226,7 @@ def streaming(reps: int) -> dict:
                     rrd_file.close(rec)
                     wall += time.perf_counter() - t
                 else:
-                    _disconnect(rec, FLUSH_TIMEOUT_S)
+                    disconnect(rec, FLUSH_TIMEOUT_S)
                 return wall
 
             def plain_run():

@@ -35,7 +35,7 @@ STATUSES = ("ok", "diverged", CONTROLLER_FAILED, "error")   # a run's, then a fa
 # (distributed's exceptions, as "<type>: <message>"): not results, so --resume reruns them.
 CLUSTER_ERRORS = ("FutureCancelledError:", "CancelledError:", "KilledWorker:",
                   "CommClosedError:")
-_write = os.write   # the one call that appends a row (a test makes it fail like a full disk)
+write_fd = os.write   # the one call that appends a row (a test makes it fail like a full disk)
 
 
 def columns(sw: Sweep) -> list[str]:
@@ -163,7 +163,7 @@ class ResultsFile:
         view = memoryview(data)
         try:
             while view:                       # one write() for a whole line in practice
-                view = view[_write(self._fd, view):]
+                view = view[write_fd(self._fd, view):]
             os.fsync(self._fd)
         except OSError as e:
             with contextlib.suppress(OSError):

@@ -36,7 +36,7 @@ STUDY_FILE = "study.db"
 
 
 # -- the sweep functions tuning uses: one place, since twin/studies/sweep.py may move -------------------
-def _sweep_api():
+def sweep_api():
     """(load_sweep, dask_client, run_one) of the sweeps (their public functions)."""
     from twin.studies.sweep_dask import dask_client, run_one
     from twin.studies.sweep_file import load_sweep
@@ -317,7 +317,7 @@ def main(args) -> int:
     _optuna()                                   # missing: bad input, before anything runs
     if args.resume:
         _check_study_file(out / STUDY_FILE, su.source)
-    _, dask_client, run_one = _sweep_api()
+    _, dask_client, run_one = sweep_api()
     t0 = time.perf_counter()
     study = None
     try:
