@@ -18,6 +18,10 @@ IN_FLIGHT_PER_THREAD = 4   # tasks queued per worker thread: keeps workers busy,
 MIN_IN_FLIGHT = 16
 TASK_TARGET_S = 0.25       # s of running a task aims at: Dask's ~ms per task a small part of it
 MAX_BATCH = 256            # runs per task at most
+# s: how long Dask may take to connect to --scheduler (the TCP connection and its handshake);
+# an address where nothing listens refuses the connection at once and is an error at once
+CONNECT_TIMEOUT_S = 10.0
+DEFAULT_SCHEDULER_PORT = 8786   # Dask's, for an address without a port
 
 
 class ClusterFailure(TwinError, RuntimeError):
@@ -68,20 +72,30 @@ def _quiet_distributed():
         logging.disable(old)
 
 
-def _check_address(scheduler: str, source) -> None:
+def _check_address(scheduler: str, source) -> tuple[str, int]:
     """A scheduler address Dask can reach from other processes (tcp:// or tls://, host and
-    port), checked before any Client is made."""
+    port), checked before any Client is made: (host, port)."""
     from distributed.comm import parse_address, parse_host_port
     try:
         proto, loc = parse_address(scheduler, strict=True)
         if proto not in ("tcp", "tls"):
             raise ValueError(f"protocol {proto!r} (expected tcp:// or tls://)")
-        host, _ = parse_host_port(loc)
+        host, port = parse_host_port(loc, DEFAULT_SCHEDULER_PORT)
         if not host:
             raise ValueError("no host")
     except (ValueError, TypeError) as e:
         raise ScenarioError("--scheduler", f"not a Dask scheduler's address {scheduler!r} "
                             f"(e.g. tcp://host:8786): {e}", source) from None
+    return host, int(port)
+
+
+def _connectable(host: str, port: int) -> None:
+    """Open and close a TCP connection to (host, port) within CONNECT_TIMEOUT_S (OSError if
+    none can be had): distributed's Client retries a refused connection until its timeout,
+    so an address where nothing listens would cost the whole timeout to find out."""
+    import socket
+    with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
+        pass
 
 
 @contextlib.contextmanager
@@ -92,9 +106,10 @@ def dask_client(scheduler: str | None = None, workers: int | None = None,
     from distributed import Client, LocalCluster
     with _quiet_distributed():
         if scheduler is not None:
-            _check_address(scheduler, source)
+            host, port = _check_address(scheduler, source)
             try:
-                client = Client(scheduler, timeout="10s")
+                _connectable(host, port)
+                client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
             except (OSError, TimeoutError, ValueError, TypeError) as e:
                 # the half-made Client is finalised now, here: collected later inside another
                 # thread's start, its close() waits on the loop this thread holds (a hang)
