@@ -1,7 +1,8 @@
 """``a-axis serve`` as a user runs it (a subprocess, stopped by a signal): the run written when
 it stops, also in the middle of a long Step(n) and promptly; the real-time clock started by a
 client's Start(); the bound port in the banner; bad options refused in one line with exit 2
-before anything is bound or written. Every wait has a timeout."""
+before anything is bound or written (by serve's main in this process; a port in use, by the
+subprocess). Every wait has a timeout."""
 
 from __future__ import annotations
 
@@ -20,7 +21,9 @@ asyncua = pytest.importorskip("asyncua")
 from asyncua import Client, ua                          # noqa: E402
 
 from opcua_support import (ROOT, START_TIMEOUT, TIMEOUT, Axis, cli_env,  # noqa: E402
-                           endpoint, run, serve, serve_refused, stop, url_of, wait_ready)
+                           endpoint, run, serve, serve_args, serve_refused, stop, url_of,
+                           wait_ready)
+from twin.cli import main                                # noqa: E402
 from twin.core.runner import simulate                    # noqa: E402
 
 SINE_PID = ROOT / "scenarios" / "paper" / "sine_pid.toml"
@@ -158,16 +161,39 @@ def test_serve_realtime_starts_the_clock_on_start_and_reports_lateness(tmp_path)
     (["--cert", str(SINE_PID)], "--cert and --key go together"),
     (["--cert", str(SINE_PID), "--key", str(SINE_PID)], "not a DER or PEM"),
 ])
-def test_serve_refuses_bad_options_before_binding_anything(args, what, tmp_path):
+def test_serve_refuses_bad_options_before_binding_anything(args, what, tmp_path, capsys,
+                                                          monkeypatch):
+    """In this process (``a-axis serve``'s own main, the code the console script runs): the
+    options are refused before anything is bound; a refusal that did not come would serve
+    on, and the alarm ends the test. The refusal of a subprocess, exit status and stderr:
+    test_serve_on_a_port_in_use_is_one_error_line."""
     args = [str(tmp_path / "pw.bin") if a == "BINARY" else a for a in args]
     (tmp_path / "pw.bin").write_bytes(bytes(range(256)))
+    monkeypatch.delenv("A_AXIS_OPCUA_PASSWORD", raising=False)    # as cli_env() for a process
     out = tmp_path / "out"
     if "--out" not in args:
         args += ["--out", str(out)]
-    rc, lines = serve_refused(str(SINE_PID), *args)
+    argv = serve_args(str(SINE_PID), *args)[3:]         # after `python -m twin.cli`
+    with refused_within(START_TIMEOUT):
+        rc = main(argv)
+    lines = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert len(lines) == 1 and lines[0].startswith("error:") and what in lines[0], lines
     assert not out.exists()
+
+
+@contextlib.contextmanager
+def refused_within(seconds: float):
+    """TimeoutError in this (the main) thread if the block runs longer than ``seconds``."""
+    def late(signum, frame):
+        raise TimeoutError(f"not refused within {seconds:g} s: serving?")
+    old = signal.signal(signal.SIGALRM, late)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
 
 
 def test_importing_twin_does_not_import_asyncua():
