@@ -1,5 +1,6 @@
 """The twin as a user installs it: a wheel built from this tree carries the MJCF and the
-scenarios, and runs from any directory with the source tree off the path; ``a-axis scenarios``
+scenarios, and runs from any directory with the source tree off the path (``a-axis
+reproduce`` too: the suite's one run of it, its outputs checked in full); ``a-axis scenarios``
 lists and copies the shipped files.
 
 The wheel test builds with ``--no-build-isolation`` (the build backend, setuptools, comes with
@@ -132,17 +133,38 @@ def test_installed_twin_runs_from_an_empty_directory(installed, tmp_path):
 
 
 def test_installed_reproduce_writes_runs_reproduce_in_the_current_directory(installed, tmp_path):
+    """The suite's one ``a-axis reproduce`` (its outputs, docs/formats.md, checked here in
+    full): from the wheel, the paper's scenarios shipped in it, the outputs under the working
+    directory. 2.5 s runs: the tables' numbers are measured on t >= 2 s; each paper
+    scenario's [expect] at its full length is tests/test_scenarios.py's."""
     _, target, env = installed
     script = target / "bin" / "a-axis"          # the console script pip wrote
     rep = _run([str(script), "reproduce", "--set", "sim.duration=2.5"], tmp_path, env)
-    assert rep.returncode == 0, rep.stderr[-3000:]
+    assert rep.returncode == 0, rep.stderr[-3000:]   # 0: every run's [expect] held, too
     out = tmp_path / "runs" / "reproduce"
     rows = list(csv.DictReader(l for l in (out / "table5.csv").open() if not l.startswith("#")))
     paper = {p.stem for p in (ROOT / "scenarios" / "paper").glob("*.toml")}
     assert {r["scenario"] for r in rows} == paper
-    assert (out / "table5.md").is_file() and (out / "figures" / "comparison.png").is_file()
+    md = (out / "table5.md").read_text()
+    for label in ("PID", "TSMC (sign)", "TSMC (saturation)", "FSMC (PI)"):
+        assert f"| {label} |" in md
+    assert "2.462e-04" in md and "6.757e-05" in md          # the paper's figures beside
+    assert "max |θ − x_d|" in md                              # the definition used
+    # the table's twin numbers are the runs' own metrics.json numbers
+    by = {r["scenario"]: r for r in rows}
+    for name in ("sine_tsmc_sat", "sine_fsmc", "step_pid"):
+        met = json.loads((out / "runs" / name / "metrics.json").read_text())
+        assert float(by[name]["twin_disp"]) == met["max_abs_error"]
+    # a figure per run and the comparison
+    figs = {p.name for p in (out / "figures").glob("*.png")}
+    assert figs == {"comparison.png"} | {f"{p.name}.png" for p in (out / "runs").iterdir()}
     # a recording per run (machine and idealised), each beside the run's own outputs
-    assert {p.stem for p in (out / "rrd").glob("*.rrd")} == {p.name for p in (out / "runs").iterdir()}
+    runs = {p.name for p in (out / "runs").iterdir()}
+    assert {p.stem for p in (out / "rrd").glob("*.rrd")} == runs
+    sine = {p.stem for p in (ROOT / "scenarios" / "paper").glob("*.toml")
+            if tomllib.loads(p.read_text())["reference"]["kind"] == "sine"}
+    assert runs == paper | {f"{name}-ideal" for name in sine} and sine
+    assert "Ranking check" in rep.stdout and md in rep.stdout   # the table, printed
 
 
 def test_installed_scenarios_copy_out_and_run(installed, tmp_path):
