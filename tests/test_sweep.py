@@ -57,13 +57,15 @@ def sweep(path, out, *extra) -> int:
     return cli.main(["sweep", str(path), "--out", str(out), *extra])
 
 
-def test_two_workers_give_the_same_rows_as_one(tmp_path):
+def test_two_workers_give_the_same_rows_as_one(tmp_path, dask_scheduler):
     base_file(tmp_path)
     f = sweep_file(tmp_path, 'runs = 4\nseed = 3\n[vary]\n'
                    '"controller.kind" = ["pid", "tsmc_sat", "fsmc"]\n'
                    '"plant.mu" = {dist = "uniform", low = 0.10, high = 0.20}\n'
                    '"plant.load_mass" = [15.0, 25.0]\n')
-    assert sweep(f, tmp_path / "w1", "--workers", "1") == 0
+    # one worker of one thread: the session's cluster (conftest); two: a LocalCluster of
+    # this sweep's own (--workers, the path that starts and closes one)
+    assert sweep(f, tmp_path / "w1", "--scheduler", dask_scheduler) == 0
     assert sweep(f, tmp_path / "w2", "--workers", "2") == 0
     r1, r2 = rows(tmp_path / "w1" / "results.csv"), rows(tmp_path / "w2" / "results.csv")
     assert r1 == r2

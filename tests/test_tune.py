@@ -352,11 +352,11 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys, dask_
 
 
 def test_outputs_that_cannot_be_written_exit_1_and_resume_writes_them(tmp_path, capsys,
-                                                                      monkeypatch):
-    from twin.studies import tune_report
+                                                                      monkeypatch,
+                                                                      dask_scheduler):
     sc = scenario_file(tmp_path)
     out = tmp_path / "full"
-    argv = ("--params", "kp", "--trials", "3", "--workers", "1")
+    argv = ("--params", "kp", "--trials", "3", "--workers", "1", "--scheduler", dask_scheduler)
     from twin.outputs.output_set import OutputSet
     real = OutputSet.write
 
