@@ -5,11 +5,14 @@ controller give what the twin gives for the same scenario."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 import re
 import subprocess
 import sys
+import types
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
@@ -21,6 +24,7 @@ fmpy = pytest.importorskip("fmpy")
 pytest.importorskip("pythonfmu")
 from fmpy.validation import validate_fmu                # noqa: E402
 
+from twin.cli import main                                      # noqa: E402
 from twin.core.runner import simulate                          # noqa: E402
 from twin.core.scenario import load_scenario, to_toml          # noqa: E402
 from twin.core.twin import Twin                                # noqa: E402
@@ -31,9 +35,14 @@ SCHEDULE = [(0.0, 0.0), (0.1, 30.0), (0.3, -10.0), (0.84, -2.0), (1.0, -30.0)]  
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
-def cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True,
-                          text=True, env=ENV, cwd=cwd, timeout=300)
+def cli(*args):
+    """``a-axis ARGS`` in this process (the console script's main): its exit status and what
+    it wrote on stdout and stderr, as a finished process's. The FMUs it builds run in fresh
+    interpreters below (test_the_fmu_runs_on_its_packaged_twin_in_a_fresh_python, ...)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def steps(schedule, name, t_end):
