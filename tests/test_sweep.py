@@ -53,8 +53,11 @@ def rows(path: Path, drop_timing=True) -> list[dict]:
     return out
 
 
-def sweep(path, out, *extra) -> int:
-    return cli.main(["sweep", str(path), "--out", str(out), *extra])
+def sweep(path, out, *extra, figures=False) -> int:
+    """``a-axis sweep`` in this process; without the summary's figures (--no-figures, ~1 s
+    of drawing each) unless ``figures``: the tests that look at them ask for them."""
+    return cli.main(["sweep", str(path), "--out", str(out), *extra,
+                     *(() if figures else ("--no-figures",))])
 
 
 def test_two_workers_give_the_same_rows_as_one(tmp_path, dask_scheduler):
@@ -66,7 +69,7 @@ def test_two_workers_give_the_same_rows_as_one(tmp_path, dask_scheduler):
     # one worker of one thread: the session's cluster (conftest); two: a LocalCluster of
     # this sweep's own (--workers, the path that starts and closes one)
     assert sweep(f, tmp_path / "w1", "--scheduler", dask_scheduler) == 0
-    assert sweep(f, tmp_path / "w2", "--workers", "2") == 0
+    assert sweep(f, tmp_path / "w2", "--workers", "2", figures=True) == 0
     r1, r2 = rows(tmp_path / "w1" / "results.csv"), rows(tmp_path / "w2" / "results.csv")
     assert r1 == r2
     assert [int(r["run"]) for r in r1] == list(range(24))
@@ -81,6 +84,14 @@ def test_two_workers_give_the_same_rows_as_one(tmp_path, dask_scheduler):
     assert "| max_abs_error | rad |" in summary
     assert (tmp_path / "w2" / "figures" / "box_metrics.png").stat().st_size > 0
     assert (tmp_path / "w2" / "figures" / "scatter_plant_mu.png").stat().st_size > 0
+    assert "![Distribution of each metric per controller](figures/box_metrics.png)" in summary
+    # --no-figures (w1): the same summary but for its figures, and no figures/ folder
+    plain = (tmp_path / "w1" / "summary.md").read_text()
+    assert not (tmp_path / "w1" / "figures").exists() and "figures/" not in plain
+    assert "Not drawn (`--no-figures`)." in plain
+    def tables(text):             # from the parameters to the figures (no timing in them)
+        return text.split("## Controller parameters")[1].split("## Figures")[0]
+    assert tables(plain) == tables(summary)
 
 
 def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path, dask_scheduler):

@@ -98,6 +98,9 @@ def _add_sweep(sub) -> None:
     s.add_argument("--scheduler", help="address of a running Dask scheduler")
     s.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
     s.add_argument("--out", help="output directory (default runs/sweeps/<name>/)")
+    s.add_argument("--no-figures", action="store_true",
+                   help="summary.md without figures/ (drawing them takes ~1 s, more than a "
+                        "small sweep's runs)")
     s.add_argument("--resume", action="store_true", help="run only the rows not yet in results.csv")
 
 def _add_tune(sub) -> None:

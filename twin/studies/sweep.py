@@ -34,10 +34,10 @@ EXIT_STOPPED = 1
 
 
 def run_sweep(sw: Sweep, out: Path, *, workers=None, scheduler=None, resume=False,
-              progress_stream=None, client=None) -> dict:
+              progress_stream=None, client=None, figures=True) -> dict:
     """Run (the rest of) a sweep into ``out``; returns counts. ScenarioError on bad input,
     raised before anything is written; ClusterFailure or OSError stop it with every row
-    written complete."""
+    written complete. ``figures``: the summary's figures/ too."""
     out = Path(out)
     meta_path, csv_path = out / "sweep.json", out / "results.csv"
     results = ResultsFile(sw, csv_path)
@@ -95,7 +95,7 @@ def run_sweep(sw: Sweep, out: Path, *, workers=None, scheduler=None, resume=Fals
             results.close()
             prog.close()
         wall = time.perf_counter() - t0
-    groups = write_summary(sw, csv_path, out, wall_time_s=wall, ran=ran)
+    groups = write_summary(sw, csv_path, out, wall_time_s=wall, ran=ran, figures=figures)
     failed = sum(g.failures for g in groups.values())
     return {"runs": len(results.done), "ran": ran, "failed": failed, "wall_time_s": wall}
 
@@ -115,7 +115,7 @@ def main(args) -> int:
         print(f"note: replacing {csv_path} (use --resume to keep its rows)", file=sys.stderr)
     try:
         res = run_sweep(sw, out, workers=args.workers, scheduler=args.scheduler,
-                        resume=args.resume)
+                        resume=args.resume, figures=not args.no_figures)
     except KeyboardInterrupt:     # run_sweep said what is kept
         return EXIT_INTERRUPTED
     except ClusterFailure as e:

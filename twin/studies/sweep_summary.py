@@ -103,23 +103,26 @@ def _g(v: float) -> str:
 
 
 def write_summary(sw: Sweep, csv_path: Path, out: Path, wall_time_s: float | None = None,
-                  ran: int | None = None) -> dict[str, Group]:
-    """summary.md and figures/*.png from results.csv (read once, row by row), replacing the
-    folder's old summary and figures as one set; returns the rows gathered per controller."""
+                  ran: int | None = None, figures: bool = True) -> dict[str, Group]:
+    """summary.md and figures/*.png (unless not ``figures``) from results.csv (read once, row
+    by row), replacing the folder's old summary and figures as one set; returns the rows
+    gathered per controller."""
     with OutputSet(out, SUMMARY) as outputs:
-        groups = _summary(sw, csv_path, outputs, wall_time_s, ran)
+        groups = _summary(sw, csv_path, outputs, wall_time_s, ran, figures)
         outputs.commit()
     return groups
 
 
-def _summary(sw: Sweep, csv_path: Path, outputs, wall_time_s, ran) -> dict[str, Group]:
+def _summary(sw: Sweep, csv_path: Path, outputs, wall_time_s, ran,
+             figures=True) -> dict[str, Group]:
     from twin.outputs.figures import sweep_figures
     from twin.studies.reproduce import robustness_claim
     groups = collect(sw, iter_rows(csv_path))
     n_rows = sum(g.runs for g in groups.values())
     units = {**UNITS, **{k: key_unit(k) for k in sw.keys}}
     figs = sweep_figures(sw.name, {k: {c: g.column(c) for c in g.ok} for k, g in groups.items()},
-                         MAIN_METRICS, numeric_keys(sw), units, outputs.path("figures"))
+                         MAIN_METRICS, numeric_keys(sw), units, outputs.path("figures")) \
+        if figures else []
     L = [f"# Sweep {sw.name}", ""]
     if sw.description:
         L += [sw.description, ""]
@@ -151,7 +154,7 @@ def _summary(sw: Sweep, csv_path: Path, outputs, wall_time_s, ran) -> dict[str, 
     L += robustness_claim({k: {m: stats(g.finite(m)) for m in MAIN_METRICS}
                            for k, g in groups.items()},
                           {k: g.failures for k, g in groups.items()})
-    L += ["## Figures", ""]
+    L += ["## Figures", ""] + ([] if figures else ["Not drawn (`--no-figures`).", ""])
     for title, rel in figs:
         L += [f"### {title}", "", f"![{title}]({rel})", ""]
     outputs.write("summary.md", "\n".join(L).rstrip() + "\n")
