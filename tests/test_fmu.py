@@ -321,7 +321,8 @@ def test_a_c_master_runs_the_fmu_with_libpython_preloaded(built, tmp_path):
             "50", "0.01"]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     alone = subprocess.run(args, capture_output=True, text=True, env=env, timeout=120)
-    assert alone.returncode != 0 and "undefined symbol" in alone.stderr   # no libpython of its own
+    # dlopen refused (the host's exit 2): the FMU's library has no libpython of its own
+    assert alone.returncode == 2 and "undefined symbol" in alone.stderr
     env.update(LD_PRELOAD=str(lib), PYTHONPATH=os.pathsep.join(
         p for p in sys.path if p.endswith("site-packages")))
     r = subprocess.run(args, capture_output=True, text=True, env=env, timeout=120)
@@ -620,7 +621,7 @@ def test_the_fmu_runs_in_a_python_with_only_numpy_and_mujoco(built, minimal_pyth
     # and the environment lacks them (not merely unimported)
     missing = subprocess.run([str(minimal_python), "-c", "import tomli_w"], capture_output=True,
                              text=True, env=env, timeout=60)
-    assert missing.returncode != 0 and "No module named 'tomli_w'" in missing.stderr
+    assert missing.returncode == 1 and "No module named 'tomli_w'" in missing.stderr
 
 
 def test_a_host_without_mujoco_is_told_so_in_the_fmus_log(built, minimal_python, tmp_path):
