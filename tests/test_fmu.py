@@ -5,11 +5,14 @@ controller give what the twin gives for the same scenario."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 import re
 import subprocess
 import sys
+import types
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
@@ -21,6 +24,7 @@ fmpy = pytest.importorskip("fmpy")
 pytest.importorskip("pythonfmu")
 from fmpy.validation import validate_fmu                # noqa: E402
 
+from twin.cli import main                                      # noqa: E402
 from twin.core.runner import simulate                          # noqa: E402
 from twin.core.scenario import load_scenario, to_toml          # noqa: E402
 from twin.core.twin import Twin                                # noqa: E402
@@ -31,9 +35,14 @@ SCHEDULE = [(0.0, 0.0), (0.1, 30.0), (0.3, -10.0), (0.84, -2.0), (1.0, -30.0)]  
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
-def cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True,
-                          text=True, env=ENV, cwd=cwd, timeout=300)
+def cli(*args):
+    """``a-axis ARGS`` in this process (the console script's main): its exit status and what
+    it wrote on stdout and stderr, as a finished process's. The FMUs it builds run in fresh
+    interpreters below (test_the_fmu_runs_on_its_packaged_twin_in_a_fresh_python, ...)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def steps(schedule, name, t_end):
@@ -312,7 +321,8 @@ def test_a_c_master_runs_the_fmu_with_libpython_preloaded(built, tmp_path):
             "50", "0.01"]
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     alone = subprocess.run(args, capture_output=True, text=True, env=env, timeout=120)
-    assert alone.returncode != 0 and "undefined symbol" in alone.stderr   # no libpython of its own
+    # dlopen refused (the host's exit 2): the FMU's library has no libpython of its own
+    assert alone.returncode == 2 and "undefined symbol" in alone.stderr
     env.update(LD_PRELOAD=str(lib), PYTHONPATH=os.pathsep.join(
         p for p in sys.path if p.endswith("site-packages")))
     r = subprocess.run(args, capture_output=True, text=True, env=env, timeout=120)
@@ -611,7 +621,7 @@ def test_the_fmu_runs_in_a_python_with_only_numpy_and_mujoco(built, minimal_pyth
     # and the environment lacks them (not merely unimported)
     missing = subprocess.run([str(minimal_python), "-c", "import tomli_w"], capture_output=True,
                              text=True, env=env, timeout=60)
-    assert missing.returncode != 0 and "No module named 'tomli_w'" in missing.stderr
+    assert missing.returncode == 1 and "No module named 'tomli_w'" in missing.stderr
 
 
 def test_a_host_without_mujoco_is_told_so_in_the_fmus_log(built, minimal_python, tmp_path):

@@ -272,7 +272,7 @@ def test_interrupted_trials_are_kept_and_the_ones_in_flight_run_again(tmp_path, 
     su = tune_mod.setup(str(sc), "kp,kd", trials=8, seed=2)
     out = tmp_path / "i"
     opt, study = tune_mod.open_study(su, out, resume=False)
-    load_sweep, dask_client, run_one = tune_mod._sweep_api()
+    load_sweep, dask_client, run_one = tune_mod.sweep_api()
 
     class Stop(tune_mod.Progress):
         def update(self, best):
@@ -352,11 +352,11 @@ def test_ctrl_c_keeps_the_trials_done_and_resume_goes_on(tmp_path, capsys, dask_
 
 
 def test_outputs_that_cannot_be_written_exit_1_and_resume_writes_them(tmp_path, capsys,
-                                                                      monkeypatch):
-    from twin.studies import tune_report
+                                                                      monkeypatch,
+                                                                      dask_scheduler):
     sc = scenario_file(tmp_path)
     out = tmp_path / "full"
-    argv = ("--params", "kp", "--trials", "3", "--workers", "1")
+    argv = ("--params", "kp", "--trials", "3", "--workers", "1", "--scheduler", dask_scheduler)
     from twin.outputs.output_set import OutputSet
     real = OutputSet.write
 
