@@ -263,8 +263,10 @@ IN_TREE = re.compile(r"(?<![\w/.])((?:docs|twin|controllers|tests|scenarios|mode
 
 def _text_files():
     for here, dirs, files in os.walk(ROOT):
-        # not into outputs, caches or virtual environments (.ci/run makes one in the tree)
-        dirs[:] = sorted(d for d in dirs if d not in SKIP_DIRS and not d.startswith(".venv"))
+        # not into outputs, caches or virtual environments (.ci/run makes one in the tree),
+        # nor pip's egg-info (generated, and stale after a file of the tree is removed)
+        dirs[:] = sorted(d for d in dirs if d not in SKIP_DIRS and not d.startswith(".venv")
+                         and not d.endswith(".egg-info"))
         for name in sorted(files):
             p = Path(here, name)
             if p.suffix in TEXT_SUFFIXES:
