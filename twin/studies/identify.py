@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from twin.core.plant import model_defaults
+from twin.core.plant import Plant, model_defaults
 from twin.core.scenario import Scenario
 from twin.errors import ScenarioError
 from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, rest_runs,
@@ -37,6 +37,7 @@ from twin.studies.identify_windows import Window, make_windows, noise_level  # n
 
 DEFAULT_FIT = tuple(n for n in FITTABLE if n not in BELT_PARAMS)   # + the belt's on a belt base
 WINDOW_S = 1.0            # s, default window length
+BELT_WINDOW_PERIODS = 20  # behind a belt the default window: this many periods of its resonance
 IDENTIFIABLE_REL = 0.2    # a 95 % half-width above this fraction of max(|value|, typical): not identifiable
 
 
@@ -103,9 +104,21 @@ def parse_fit(text: str | None, source: str | None = None) -> tuple[str, ...]:
     return names
 
 
+def default_window(base: Scenario) -> float:
+    """The default window (s): WINDOW_S; behind a belt BELT_WINDOW_PERIODS periods of its
+    fastest resonance (0.09 s at 1e4 Nm/rad): over a longer window a few % of error in the
+    resonance drifts its ringing's phase by whole cycles and the cost in k has local minima
+    (docs/identify.md)."""
+    if base.plant.belt_stiffness is None:
+        return WINDOW_S
+    from twin.core.belt_step import fastest_rate
+    return min(WINDOW_S, BELT_WINDOW_PERIODS * 2 * math.pi / fastest_rate(Plant(base.plant)))
+
+
 def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
-             window_s: float = WINDOW_S) -> Identification:
-    """Fit ``names`` (see :data:`FITTABLE`) to the log, the rest of the plant from ``base``."""
+             window_s: float | None = None) -> Identification:
+    """Fit ``names`` (see :data:`FITTABLE`) to the log, the rest of the plant from ``base``;
+    windows of ``window_s`` (None: :func:`default_window`)."""
     t_wall = time.perf_counter()
     names = tuple(names)
     base = base if base is not None else Scenario("identify")
@@ -114,8 +127,12 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     if belt and base.plant.belt_stiffness is None:
         raise ScenarioError("--fit", f"{belt[0]} needs a compliant plant: the base is rigid "
                             "(give --base a scenario with [plant] belt_stiffness)", src)
+    window_s = default_window(base) if window_s is None else window_s
     sigma = noise_level(log.theta)
-    prob = Problem(log, names, base, window_s, sigma)
+    # behind a belt with the motor encoder logged, its angle is a second residual channel
+    sigma_m = (noise_level(log.motor_angle) if base.plant.belt_stiffness is not None
+               and log.motor_angle is not None and log.motor_velocity is not None else None)
+    prob = Problem(log, names, base, window_s, sigma, sigma_motor=sigma_m)
     grid, windows = prob.grid, prob.windows
     if log.n <= prob.n_free:
         raise ScenarioError("rows", f"{log.n} samples for {prob.n_free} unknowns ({len(names)} "
@@ -151,15 +168,17 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     x = res.x
     r = resid(x)
     J = jac(x)
-    dof = max(log.n - len(x), 1)
+    dof = max(len(r) - len(x), 1)
     s2 = float(r @ r) / dof              # residual variance (in units of the noise estimate²)
     naive = covariance(J) * s2           # white noise: the Jacobian alone
     fit = prob.theta(x)
     step = encoder_step(meas)
-    quant = None if step is None else Quantiser(
+    quant = None if step is None or prob.motor else Quantiser(
         step, math.sqrt(max(s2 * sigma ** 2 - step ** 2 / 12, 0.0)), fit, sigma)
-    cov = sandwich(J, r, P, prob.blocks(), SOFT_L1_SCALE, labels=rest_runs(fit),
-                   quantiser=quant)
+    labels = rest_runs(fit)
+    if prob.motor:     # the motor channel's rows: each its own (its noise is white)
+        labels = np.r_[labels, labels[-1] + 1 + np.arange(log.n)]
+    cov = sandwich(J, r, P, prob.blocks(), SOFT_L1_SCALE, labels=labels, quantiser=quant)
     tq = float(stats.t.ppf(0.975, dof))
     value, ci, ident, basev, half_j = {}, {}, {}, {}, {}
     for j, n in enumerate(names):

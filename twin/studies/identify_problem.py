@@ -53,6 +53,7 @@ BELT_PARAMS = ("belt_stiffness", "belt_damping")
 FD_REL = 1e-6             # finite-difference step of a parameter, relative to its typical size
 FD_THETA = 1e-6           # rad, of the windows' initial angles
 FD_OMEGA = 1e-5           # rad/s, of their initial speeds
+FD_MOTOR = 1e-6           # rad and rad/s, of their motor's initial angles and speeds (a belt)
 SOFT_L1_SCALE = 3.0       # noise levels at which the soft-L1 loss starts to discount a residual
 MAX_DT_PHYSICS = 0.005    # s: the twin's RK4 step (its default, 1e-6 rad open-loop fidelity)
 BELT_STEP = 0.3           # behind a belt the step is at most this over its fastest rate (~1e-8 rad)
@@ -108,7 +109,8 @@ class Replay:
             raise ScenarioError("plant", f"the candidate plant is invalid ({e})",
                                 self.log.source) from None
 
-    def start(self, plant: Plant, win: Window, theta0: float, omega0: float) -> tuple:
+    def start(self, plant: Plant, win: Window, theta0: float, omega0: float,
+              motor0: tuple | None = None) -> tuple:
         """A window's start state: (θ₀, θ̇₀); behind a belt also the motor's (φ_m, φ̇_m): the
         log's motor_angle and motor_velocity if it has them, else the belt wound
         quasi-statically to the torque held over the period before the window (φ_m =
@@ -116,6 +118,8 @@ class Replay:
         if plant.belt is None:
             return theta0, omega0
         log, t0 = self.log, win.g0 * self.grid.dt
+        if motor0 is not None:       # fitted with the motor channel
+            return theta0, omega0, motor0, float(np.interp(t0, log.t, log.motor_velocity))
         if log.motor_angle is not None and log.motor_velocity is not None:
             return (theta0, omega0, float(np.interp(t0, log.t, log.motor_angle)),
                     float(np.interp(t0, log.t, log.motor_velocity)))
@@ -123,17 +127,21 @@ class Replay:
         tau = self.tau[win.g0 - 1] if win.g0 > 0 else 0.0
         return theta0, omega0, v.ratio * theta0 + tau / v.k, v.ratio * omega0
 
-    def theta(self, values, theta0, omega0) -> np.ndarray:
-        """The twin's θ (rad) at every log row, each window from (theta0[w], omega0[w])."""
+    def theta(self, values, theta0, omega0, motor0=None, motor: bool = False):
+        """The twin's θ (rad) at every log row, each window from (theta0[w], omega0[w]) (and
+        the motor from (motor0[0][w], motor0[1][w]) if given); with ``motor`` (a compliant
+        plant) (θ, φ_m): the motor angle at every row too."""
         plant = self.plant(values)
         sc = self.sc if plant.belt is None else _identify_scenario(self.base, self.grid,
                                                                     self.periods, plant)
-        loop = ClosedLoop(Twin(sc, plant))
-        step, tau = loop.step, self.tau
-        grid, out = self.grid, np.empty(self.log.n)
-        dt, on_grid = grid.dt, grid.on_grid
+        twin = Twin(sc, plant)
+        loop = ClosedLoop(twin)
+        step, tau, n_sub = loop.step, self.tau, sc.sim.n_sub
+        out = np.empty(self.log.n)
+        out_m = np.empty(self.log.n) if motor else None
         for w, win in enumerate(self.windows):
-            obs = loop.reset(self.start(plant, win, theta0[w], omega0[w]))
+            m0 = None if motor0 is None else motor0[w]
+            obs = loop.reset(self.start(plant, win, theta0[w], omega0[w], m0))
             TH, W = [obs.theta], [obs.theta_dot]
             push_th, push_w = TH.append, W.append
             try:
@@ -145,69 +153,114 @@ class Replay:
                 pad = win.g1 - win.g0 + 1 - len(TH)
                 TH += [TH[-1]] * pad
                 W += [0.0] * pad
-            TH, W = np.asarray(TH), np.asarray(W)
-            k = grid.k[win.rows] - win.g0
-            s = grid.s[win.rows]
-            if on_grid:
-                out[win.rows] = TH[k]
-                continue
-            k1 = np.minimum(k + 1, len(TH) - 1)
-            # cubic Hermite between grid states (θ, θ̇·dt at both ends)
-            h00 = (1 + 2 * s) * (1 - s) ** 2
-            h10 = s * (1 - s) ** 2
-            h01 = s * s * (3 - 2 * s)
-            h11 = s * s * (s - 1)
-            out[win.rows] = h00 * TH[k] + h10 * dt * W[k] + h01 * TH[k1] + h11 * dt * W[k1]
-        return out
+            out[win.rows] = self._at_rows(win, np.asarray(TH), np.asarray(W))
+            if motor:
+                h = twin.history()
+                PH = _padded(h["motor_angle"][::n_sub], len(TH))
+                WM = _padded(h["motor_velocity"][::n_sub], len(TH), hold=False)
+                out_m[win.rows] = self._at_rows(win, PH, WM)
+        return (out, out_m) if motor else out
+
+    def _at_rows(self, win: Window, TH: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """A window's grid states (angle, speed) at its log rows."""
+        grid = self.grid
+        k = grid.k[win.rows] - win.g0
+        if grid.on_grid:
+            return TH[k]
+        s, dt = grid.s[win.rows], grid.dt
+        k1 = np.minimum(k + 1, len(TH) - 1)
+        # cubic Hermite between grid states (θ, θ̇·dt at both ends)
+        h00 = (1 + 2 * s) * (1 - s) ** 2
+        h10 = s * (1 - s) ** 2
+        h01 = s * s * (3 - 2 * s)
+        h11 = s * s * (s - 1)
+        return h00 * TH[k] + h10 * dt * W[k] + h01 * TH[k1] + h11 * dt * W[k1]
+
+
+def _padded(a: np.ndarray, n: int, hold: bool = True) -> np.ndarray:
+    """The first n values of a, a run that stopped early held at its last (or 0)."""
+    if len(a) >= n:
+        return a[:n]
+    return np.r_[a, np.full(n - len(a), a[-1] if hold else 0.0)]
 
 
 class Problem:
     """The least-squares problem of one log: unknowns x = (parameters, each window's θ₀, each
-    moving window's θ̇₀), residuals (twin θ − measured θ)/σ at every row."""
+    moving window's θ̇₀), residuals (twin θ − measured θ)/σ at every row; with
+    ``sigma_motor`` (a compliant plant, a log with the motor columns) then also
+    (twin φ_m − logged φ_m)/σ_m at every row: the drive's motor encoder as a second channel."""
 
     def __init__(self, log: Log, names: tuple[str, ...], base: Scenario, window_s: float,
-                 sigma: float, grid: Grid | None = None):
-        self.log, self.sigma = log, sigma
+                 sigma: float, grid: Grid | None = None, sigma_motor: float | None = None):
+        self.log, self.sigma, self.sigma_motor = log, sigma, sigma_motor
+        self.motor = sigma_motor is not None
         self.grid = grid if grid is not None else control_grid(log)
         self.windows = make_windows(log, self.grid, window_s, sigma)
         self.rp = Replay(log, self.grid, self.windows, base, names)
         self.specs = [FITTABLE[n] for n in names]
         self.P, self.nW, self.moving = len(names), len(self.windows), self.rp.moving
-        self.n_free = self.P + self.nW + len(self.moving)
-        extra = self.nW + len(self.moving)
+        # with the motor channel each window's motor start (φ_m0, ω_m0) is fitted too, after
+        # the rest (the logged start's noise would otherwise persist through the window)
+        extra = self.nW + len(self.moving) + (self.nW if self.motor else 0)
+        self.n_free = self.P + extra
         self.lo = np.array([f.lo for f in self.specs] + [-np.inf] * extra)
         self.hi = np.array([f.hi for f in self.specs] + [np.inf] * extra)
         self.row_window = np.empty(log.n, dtype=int)
         for w, win in enumerate(self.windows):
             self.row_window[win.rows] = w
+        if self.motor:            # the motor channel's rows follow θ's, window by window alike
+            self.row_window = np.r_[self.row_window, self.row_window]
         self._cache: dict = {}   # least_squares asks for r, then J, at the same x
         self._jac_at = None      # (x's bytes, J) of the last Jacobian
 
     def x0(self, params) -> np.ndarray:
         w = self.windows
-        x = np.array(list(params) + [v.theta0 for v in w] + [w[i].omega0 for i in self.moving])
-        return np.clip(x, self.lo, self.hi)
+        x = list(params) + [v.theta0 for v in w] + [w[i].omega0 for i in self.moving]
+        if self.motor:
+            t0 = [v.g0 * self.grid.dt for v in w]
+            log = self.log
+            x += list(np.interp(t0, log.t, log.motor_angle))
+        return np.clip(np.array(x), self.lo, self.hi)
 
     def blocks(self) -> list[tuple[slice, list[int]]]:
         """Per window: its rows and the columns of its start values in x (the covariance's
         independent blocks, twin.studies.identify_cov.sandwich)."""
         mov = {k: j for j, k in enumerate(self.moving)}
-        P, nW = self.P, self.nW
-        return [(w.rows, [P + k] + ([P + nW + mov[k]] if k in mov else []))
+        P, nW, n = self.P, self.nW, self.log.n
+        def rows(w):
+            if not self.motor:
+                return w.rows
+            r = np.arange(w.rows.start, w.rows.stop)
+            return np.r_[r, n + r]
+        m0 = P + nW + len(self.moving)
+        def motor(k):
+            return [m0 + k] if self.motor else []
+        return [(rows(w), [P + k] + ([P + nW + mov[k]] if k in mov else []) + motor(k))
                 for k, w in enumerate(self.windows)]
 
     def _unpack(self, x):
         P, nW = self.P, self.nW
         om0 = np.zeros(nW)
-        om0[self.moving] = x[P + nW:]
-        return x[:P], x[P:P + nW], om0
+        m0 = P + nW + len(self.moving)
+        om0[self.moving] = x[P + nW:m0]
+        if not self.motor:
+            return x[:P], x[P:P + nW], om0
+        return x[:P], x[P:P + nW], om0, x[m0:]
 
     def theta(self, x) -> np.ndarray:
         """The twin's θ (rad) at every row for the unknowns x."""
         return self.rp.theta(*self._unpack(x))
 
+    def motor_angle(self, x) -> np.ndarray:
+        """The twin's φ_m (rad) at every row for the unknowns x (a compliant plant)."""
+        return self.rp.theta(*self._unpack(x), motor=True)[1]
+
     def _r(self, x) -> np.ndarray:
-        return (self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma
+        if not self.motor:
+            return (self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma
+        th, ph = self.rp.theta(*self._unpack(x), motor=True)
+        return np.r_[(th - self.log.theta) / self.sigma,
+                     (ph - self.log.motor_angle) / self.sigma_motor]
 
     def resid(self, x) -> np.ndarray:
         key = x.tobytes()
@@ -228,7 +281,7 @@ class Problem:
 
     def _jac(self, x) -> np.ndarray:
         r = self.resid(x)
-        n, P, nW, moving = self.log.n, self.P, self.nW, self.moving
+        n, P, nW, moving = len(r), self.P, self.nW, self.moving
         J = np.zeros((n, len(x)))
         for j, f in enumerate(self.specs):
             h = FD_REL * f.typical
@@ -240,9 +293,15 @@ class Problem:
         xp = x.copy()
         xp[P:P + nW] += FD_THETA
         J[np.arange(n), P + self.row_window] = (self._r(xp) - r) / FD_THETA
+        if self.motor:       # each window's motor start acts on its own rows of both channels
+            m0 = P + nW + len(moving)
+            for g in range(1):
+                xp = x.copy()
+                xp[m0 + g * nW:m0 + (g + 1) * nW] += FD_MOTOR
+                J[np.arange(n), m0 + g * nW + self.row_window] = (self._r(xp) - r) / FD_MOTOR
         if moving:
             xp = x.copy()
-            xp[P + nW:] += FD_OMEGA
+            xp[P + nW:P + nW + len(moving)] += FD_OMEGA
             d = (self._r(xp) - r) / FD_OMEGA
             col = np.full(nW, -1)
             col[moving] = P + nW + np.arange(len(moving))

@@ -152,7 +152,7 @@ def main(args) -> int:
 
     from twin import checks
     from twin.errors import ScenarioError
-    from twin.studies.identify import WINDOW_S, identify, parse_fit
+    from twin.studies.identify import identify, parse_fit
     from twin.studies.identify_log import read_log
     from twin.outputs.report import EXIT_INTERRUPTED, EXIT_OK, cannot_write
     from twin.core.scenario import Scenario, load_scenario
@@ -160,8 +160,8 @@ def main(args) -> int:
     log = read_log(args.log)
     names = parse_fit(args.fit, log.source)
     base = load_scenario(args.base) if args.base else Scenario("identify")
-    window = WINDOW_S if args.window is None else args.window
-    if not (window > 0 and window < float("inf")):
+    window = args.window           # None: identify's default (shorter behind a belt)
+    if window is not None and not (window > 0 and window < float("inf")):
         raise ScenarioError("--window", f"must be a positive number of seconds, got {window!r}",
                             log.source)
     out = checks.out_dir(args.out, Path("runs") / "identify" / Path(args.log).stem, OUTPUTS,
