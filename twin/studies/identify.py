@@ -32,7 +32,7 @@ from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, rest
 from twin.studies.identify_log import Grid, Log
 from twin.studies.identify_problem import (BELT_PARAMS, FITTABLE, SOFT_L1_SCALE,  # noqa: F401
                                            Fittable,
-                                           Problem, coarse_log, _carry_starts)
+                                           Problem, coarse_log, carry_starts)
 from twin.studies.identify_windows import Window, make_windows, noise_level  # noqa: F401
 
 DEFAULT_FIT = tuple(n for n in FITTABLE if n not in BELT_PARAMS)   # + the belt's on a belt base
@@ -159,7 +159,7 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     # samples (glitches, a missed torque change) do not pull the fit.
     x0 = prob.x0(params)
     if clog is not None and clog.n > cp.n_free:
-        _carry_starts(cp, pre.x, prob, x0)
+        carry_starts(cp, pre.x, prob, x0)
     first = prob.solve(x0, "linear", 1e-7, 60)
     res = prob.solve(first.x, "soft_l1", 1e-9, 40)
     nfev += first.nfev + res.nfev

@@ -333,7 +333,7 @@ def coarse_log(log: Log, grid: Grid) -> Log | None:
                sub(log.motor_angle), sub(log.motor_velocity))
 
 
-def _carry_starts(src: Problem, xs: np.ndarray, dst: Problem, x0: np.ndarray) -> None:
+def carry_starts(src: Problem, xs: np.ndarray, dst: Problem, x0: np.ndarray) -> None:
     """Copy the fitted start values of src's windows into x0 for dst's windows that start at
     the same time in the same state (at rest or moving)."""
     P = dst.P
