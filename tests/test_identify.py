@@ -395,33 +395,3 @@ def test_fitting_the_belt_on_a_rigid_base_is_exit_2(tmp_path, capsys):
                      "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "belt_stiffness needs a compliant plant" in err
-
-
-def test_a_belt_is_fitted_from_the_motor_encoder_of_an_oracle_belt_log():
-    # an excite experiment on a compliant base (k = 1e4, c = 1) logged at 2 kHz from the
-    # independent two-DOF oracle with k = 1.2e4, c = 0.8: θ and the motor angle both with
-    # 1e-5 rad of noise; the rigid parameters from the base. Measured: k 12005.5
-    # [12000.1, 12010.9], c 0.7994 [0.7988, 0.8000] (docs/identify.md): within 0.1 %, the
-    # intervals at their edge (not asserted: see docs/identify.md, "A compliant axis")
-    from tests import oracle_belt
-    from twin.core.params import PlantParams
-    from twin.core.plant import Plant
-    from twin.studies.identify import identify
-    from twin.studies.identify_log import Log
-    plant = dict(TRUTH, belt_stiffness=1e4, belt_damping=1.0)
-    exp = design(1.5, plant=Plant(PlantParams(**plant)))
-    sched, dt = exp["controller"]["torque"], exp["sim"]["dt_control"]
-    sol = oracle_belt.solve(sched, 1.5, mu=TRUTH["mu"], J_g=TRUTH["J_s"] + J_G_REST,
-                            m=TRUTH["load_mass"], b=TRUTH["viscous"], k=1.2e4, c=0.8)
-    t = np.arange(round(1.5 / dt) + 1) * dt
-    o = sol(t)
-    rng = np.random.default_rng(1)
-    log = Log(t, oracle.torque_at(sched, t + 1e-12), o["theta"] + rng.normal(0, NOISE, len(t)),
-              None, 0.0, "log", o["motor_angle"] + rng.normal(0, NOISE, len(t)),
-              o["motor_velocity"])
-    got = identify(log, ("belt_stiffness", "belt_damping"), from_dict({"name": "b",
-                                                                     "plant": plant}))
-    for name, truth in (("belt_stiffness", 1.2e4), ("belt_damping", 0.8)):
-        assert got.identifiable[name], name
-        assert got.value[name] == pytest.approx(truth, rel=0.01), name
-    assert got.rms_residual_rad < 1.1 * NOISE

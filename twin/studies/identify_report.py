@@ -68,6 +68,7 @@ def report_md(ident: Identification) -> str:
             "model structure: a model error (unmodelled friction, a torque offset) biases the "
             "values whatever the interval",
             *([f"- **note**: {misfit_note(ident)}"] if misfit_note(ident) else []),
+            *([f"- **note**: {belt_note(ident)}"] if belt_note(ident) else []),
             "", "![fit](fit.png)", ""]
     return "\n".join(out)
 
@@ -126,7 +127,21 @@ def summary_lines(ident: Identification) -> list[str]:
     note = misfit_note(ident)
     if note:
         lines.append(f"  note: {note}")
+    if belt_note(ident):
+        lines.append(f"  note: {belt_note(ident)}")
     return lines
+
+
+BELT = ("belt_stiffness", "belt_damping")
+
+
+def belt_note(ident: Identification) -> str:
+    """The belt fit's standing warning (docs/identify.md, "A compliant axis"), else ""."""
+    if not any(n in BELT for n in ident.names):
+        return ""
+    return ("the belt fit is experimental: on oracle logs it has landed 3-13 % off the truth "
+            "with the residual at the noise level, depending on the experiment and the start "
+            "(docs/identify.md, \"A compliant axis\"); check belt_stiffness with a-axis frf")
 
 
 MISFIT_RATIO = 2.0   # rms residual / noise level above which the fit is said not to explain the log
