@@ -80,3 +80,17 @@ def dask_scheduler():
                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}
                                   ) as cluster:
         yield cluster.scheduler_address
+
+
+# -- order: the files whose tests take seconds each first ----------------------------------------
+# pytest-xdist's worksteal splits the collected order between the two processes and lets an
+# idle one take from the end of the other's queue: with the long tests first, what is left at
+# the end is short, and neither process waits on a 20 s test started last. The order of the
+# tests within a file, and which tests run, do not change.
+SLOW_FIRST = ("test_packaging.py", "test_identify.py", "test_serve.py", "test_opcua.py",
+              "test_sweep.py", "test_tune.py", "test_opcua_interop.py", "test_sweep_failures.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))
