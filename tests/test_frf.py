@@ -87,10 +87,15 @@ def test_command_writes_the_three_files(tmp_path):
 
 @pytest.mark.parametrize("args,what", [(["--speed", "0"], "--speed"),
                                        (["--periods", "1"], "--periods"),
-                                       (["--fmax", "600"], "--fmax")])
+                                       (["--fmax", "600"], "--fmax"),
+                                       (["--period", "0.0015"], "--period"),
+                                       (["--period", "0.015"], "--period")])
 def test_bad_input_is_one_line_exit_2(tmp_path, capsys, args, what):
+    # 0.0015 s is not a whole number of the 1 ms physics steps, 0.015 s not of the PD's
+    # 10 ms control periods (its open loop is measured too)
     sc = tmp_path / "rigid.toml"
-    sc.write_text('name = "rigid"\n[sim]\ndt_physics = 0.001\n')
+    sc.write_text('name = "rigid"\n[sim]\ndt_physics = 0.001\ndt_control = 0.01\n'
+                  '[controller]\nkind = "pd"\nkp = 100.0\nkd = 10.0\n')
     rc = main(["frf", str(sc), "--out", str(tmp_path / "o")] + args)
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and what in err[0]

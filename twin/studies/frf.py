@@ -274,6 +274,7 @@ def main(args) -> int:
     if args.fmax is not None and not (math.isfinite(args.fmax) and args.fmax > F_MIN_HZ):
         raise ScenarioError("--fmax", f"must be a frequency above {F_MIN_HZ:g} Hz, got "
                             f"{args.fmax!r}", src)
+    _check_period(raw, args, src)
     out = Path(args.out)
     check_writable(out / "frf.json", "--out", src)
     ex = Experiment(args.speed, args.amplitude, args.period, args.periods, args.fmax)
@@ -311,3 +312,19 @@ def measure_open_loop(raw: dict, ex: Experiment, source: str) -> dict | None:
     if from_dict(copy.deepcopy(raw), source).controller.kind == "open_loop":
         return None
     return measure_loop(raw, ex, source)
+
+
+def _check_period(raw: dict, args, src: str) -> None:
+    """--period a whole number of the scenario's physics steps, and of its control periods
+    when its controller's open loop is measured too (bad input before anything runs)."""
+    from twin.core.scenario import from_dict
+    from twin.errors import ScenarioError
+    sim = from_dict(copy.deepcopy(raw), src).sim
+    steps = [("sim.dt_physics", sim.dt_physics)]
+    if not args.plant_only and raw.get("controller", {}).get("kind", "open_loop") != "open_loop":
+        steps.append(("sim.dt_control", sim.dt_control))
+    for name, dt in steps:
+        n = args.period / dt
+        if round(n) < 1 or abs(n - round(n)) > 1e-9 * n:
+            raise ScenarioError("--period", f"{args.period:g} s is not a whole number of "
+                                f"{name} = {dt:g} s", src)
