@@ -37,6 +37,7 @@ from twin.studies.identify_windows import Window, make_windows, noise_level  # n
 
 DEFAULT_FIT = tuple(n for n in FITTABLE if n not in BELT_PARAMS)   # + the belt's on a belt base
 WINDOW_S = 1.0            # s, default window length
+COARSE_TOL = 1e-3         # the coarse start's xtol and ftol (its fit is only a starting point)
 BELT_WINDOW_PERIODS = 20  # behind a belt the default window: this many periods of its resonance
 IDENTIFIABLE_REL = 0.2    # a 95 % half-width above this fraction of max(|value|, typical): not identifiable
 
@@ -146,13 +147,16 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     P, specs, nfev, njev = len(names), prob.specs, 0, 0
     params = start
     # A fast log is first fitted on a coarse copy of itself (m times cheaper per replay) to
-    # get near the optimum, where the full-rate fit then needs only a few iterations.
+    # get near the optimum, where the full-rate fit then needs only a few iterations. The
+    # coarse fit is itself off by the averaging of its torques (a few per cent): converged to
+    # COARSE_TOL, not further (1e-6 took 14 Jacobians where 1e-3 takes 8, the full-rate fit
+    # after it the same 4 either way, the result the same to 1e-9).
     # (not behind a belt: a coarse period's mean torque would average its excitation away)
     clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
     if clog is not None:
         cp = Problem(clog, names, base, window_s, sigma)
         if clog.n > cp.n_free:
-            pre = cp.solve(cp.x0(start), "linear", 1e-6, 60)
+            pre = cp.solve(cp.x0(start), "linear", COARSE_TOL, 60)
             params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)
     # Gauss-Newton first (from far away nearly every residual would look like an outlier to
     # the robust loss, which then crawls), then the robust loss from there, so that a few bad
