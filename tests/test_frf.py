@@ -305,7 +305,8 @@ def test_command_with_a_controller_writes_the_open_loop(tmp_path):
     plant = list(csv.reader((out / "frf.csv").open()))
     assert plant[0] == ["frequency_hz", "gain_db", "phase_deg", "coherence"]
     assert len(plant) == 1 + 100
-    out2 = tmp_path / "plant"
-    assert main(args[:3] + [str(out2)] + args[4:] + ["--plant-only"]) == 0
-    assert "open_loop" not in json.loads((out2 / "frf.json").read_text())
-    assert not (out2 / "open_loop.csv").exists()
+    # the plant alone into the same folder: the set is replaced whole (no open_loop.csv of
+    # the run before left beside the new files)
+    assert main(args + ["--plant-only"]) == 0
+    assert "open_loop" not in json.loads((out / "frf.json").read_text())
+    assert sorted(p.name for p in out.iterdir()) == ["frf.csv", "frf.json", "frf.png"]

@@ -221,32 +221,34 @@ def bode_figure(m: dict, title: str, ol: dict | None = None, ol_info: dict | Non
     return fig
 
 
-def write(m: dict, out, name: str, ol: dict | None = None) -> dict:
-    """frf.csv, frf.json and frf.png in ``out`` (each written whole or not at all); with the
-    controller's open loop ``ol`` (frf_loop.measure_loop) also open_loop.csv, frf.json's
-    ``open_loop`` and its panels in frf.png."""
-    from pathlib import Path
+OUTPUTS = ("frf.csv", "frf.json", "frf.png", "open_loop.csv")
 
-    from twin.outputs.figures import save
-    from twin.outputs.files import write_atomic, write_json
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+
+def write(m: dict, out, name: str, ol: dict | None = None) -> dict:
+    """frf.csv, frf.json and frf.png in ``out``; with the controller's open loop ``ol``
+    (frf_loop.measure_loop) also open_loop.csv, frf.json's ``open_loop`` and its panels in
+    frf.png. One set (twin.outputs.output_set): replaced whole, so a plant-only run leaves no
+    open_loop.csv of an earlier one."""
+    from twin.outputs.figures import png
+    from twin.outputs.files import json_text
+    from twin.outputs.output_set import OutputSet
     rows = ["frequency_hz,gain_db,phase_deg,coherence"]
     for f, g, c in zip(m["f"], m["G"], m["coherence"]):
         rows.append(f"{float(f)!r},{20 * math.log10(abs(g))!r},{math.degrees(np.angle(g))!r},"
                     f"{float(c)!r}")
-    files = {"frf.csv": write_atomic(out / "frf.csv", "\n".join(rows) + "\n")}
     summary = {k: v for k, v in m.items() if k not in ("f", "G", "coherence", "formula")}
-    info = None
-    if ol is not None:
-        from twin.studies import frf_loop
-        info = summary["open_loop"] = frf_loop.summary(ol)
-        files["open_loop.csv"] = write_atomic(out / "open_loop.csv", frf_loop.csv_text(ol))
-    files["frf.json"] = write_json(out / "frf.json", summary)
     title = (f"{name}: motor torque -> motor velocity, mode {m['mode']} at "
              f"{m['speed_rad_s']:+.3g} rad/s")
-    files["frf.png"] = save(bode_figure(m, title, ol, info), out / "frf.png")
-    return files
+    with OutputSet(out, OUTPUTS) as outputs:
+        outputs.write("frf.csv", "\n".join(rows) + "\n")
+        info = None
+        if ol is not None:
+            from twin.studies import frf_loop
+            info = summary["open_loop"] = frf_loop.summary(ol)
+            outputs.write("open_loop.csv", frf_loop.csv_text(ol))
+        outputs.write("frf.json", json_text(summary))
+        outputs.write("frf.png", png(bode_figure(m, title, ol, info)))
+        return outputs.commit()
 
 
 def main(args) -> int:
