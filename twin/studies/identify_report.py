@@ -67,8 +67,7 @@ def report_md(ident: Identification) -> str:
             "quantisation model on a quantised log: docs/identify.md); they assume the twin's "
             "model structure: a model error (unmodelled friction, a torque offset) biases the "
             "values whatever the interval",
-            *([f"- **note**: {misfit_note(ident)}"] if misfit_note(ident) else []),
-            *([f"- **note**: {belt_note(ident)}"] if belt_note(ident) else []),
+            *[f"- **note**: {n}" for n in notes(ident)],
             "", "![fit](fit.png)", ""]
     return "\n".join(out)
 
@@ -124,12 +123,13 @@ def summary_lines(ident: Identification) -> list[str]:
     lines.append(f"  rms residual {ident.rms_residual_rad:.3g} rad (noise "
                  f"{ident.noise_rad:.3g} rad), {ident.n_samples} samples, "
                  f"{len(ident.windows)} windows, {ident.wall_s:.2f} s")
-    note = misfit_note(ident)
-    if note:
-        lines.append(f"  note: {note}")
-    if belt_note(ident):
-        lines.append(f"  note: {belt_note(ident)}")
+    lines += [f"  note: {n}" for n in notes(ident)]
     return lines
+
+
+def notes(ident: Identification) -> list[str]:
+    """The warnings the report and the command line add: the misfit, the belt fit's."""
+    return [n for n in (misfit_note(ident), belt_note(ident)) if n]
 
 
 BELT = ("belt_stiffness", "belt_damping")
