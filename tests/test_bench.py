@@ -176,3 +176,14 @@ def test_peak_memory_part_measures_its_figures():
     # a Python process with numpy, MuJoCo and the twin: tens of MB, not kB or GB
     assert 20 < figures["memory_short_mb"] < 2000 and 20 < figures["memory_long_mb"] < 2000
     assert figures["memory_ratio"] == figures["memory_long_mb"] / figures["memory_short_mb"]
+
+
+def test_peak_memory_is_the_childs_own_not_the_benchs():
+    """ru_maxrss survives exec on Linux: a bench that had just run the sweep reported its own
+    ~480 MB for every run. With 800 MB held here the child still measures tens of MB."""
+    import numpy as np
+    from twin.studies import bench_scale
+    held = np.ones(100_000_000)          # 800 MB, touched
+    mb = bench_scale.peak_rss_mb(0.5)
+    assert held[-1] == 1.0
+    assert 20 < mb < 400

@@ -158,8 +158,14 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
+# The child's own peak: VmHWM of /proc/self/status (Linux) is its address space's high-water
+# mark. ru_maxrss is not: Linux carries it across exec from the forked copy of the parent, so
+# a child of a bench that has just run the sweep reported the bench's ~480 MB, not its own.
 _PEAK = ("import resource, sys; from twin.cli import main; code = main(sys.argv[1:]); "
-         "print('PEAK_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); "
+         "hwm = [int(ln.split()[1]) for ln in open('/proc/self/status') "
+         "if ln.startswith('VmHWM:')] if sys.platform.startswith('linux') else []; "
+         "print('PEAK_KB', hwm[0] if hwm else "
+         "resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); "
          "sys.exit(code)")
 
 
