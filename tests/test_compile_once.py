@@ -96,3 +96,31 @@ def test_runs_on_a_reparameterised_plant_equal_runs_on_a_fresh_compile(kind):
         for name in a.signals:
             assert np.array_equal(a.signals[name], b.signals[name]), name
         assert a.derived == b.derived
+
+
+def test_gear_side_inertias_need_no_compile(monkeypatch):
+    """A sweep or a fit moving J_s (or J_g0, J_c, J_f) reuses one compiled structure: the
+    stepped model keeps the gear-side parts as written and the joint's armature carries the
+    change. Its joint-space inertia is still M = J_g + A/C0, J_g the sum of the parts' axis
+    inertias (Table 4: 0.07908 + J_s + 0.525368 + 0.189 kg m², every part centred on the axis)."""
+    import twin.core.compiled as compiled
+    Plant(PlantParams(J_s=6.1))            # the structure met once, then its compiled base
+    Plant(PlantParams(J_s=6.2))
+    compiles = []
+    real = compiled.compile_fresh
+    monkeypatch.setattr(compiled, "compile_fresh",
+                        lambda *a, **k: compiles.append(a) or real(*a, **k))
+    plants = {J_s: Plant(PlantParams(J_s=J_s, J_c=J_c, mu=0.1))
+              for J_s, J_c in ((2.0, 0.525368), (6.6, 0.525368), (9.5, 0.525368), (4.0, 0.8))}
+    assert compiles == []
+    for J_s, p in plants.items():
+        J_c = 0.8 if J_s == 4.0 else 0.525368
+        d = mujoco.MjData(p.model)
+        d.qpos[p.qadr] = 0.3
+        mujoco.mj_forward(p.model, d)
+        qM = np.zeros((1, 1))
+        mujoco.mj_fullM(p.model, d, qM)
+        J_g = 0.07908 + J_s + J_c + 0.189
+        assert p.derived.J_g == pytest.approx(J_g, rel=1e-14)
+        assert qM[0, 0] == pytest.approx(J_g + p.gear.A / p.derived.C0, rel=1e-14)
+        assert qM[0, 0] == pytest.approx(p.M, rel=1e-15)

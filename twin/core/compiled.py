@@ -177,6 +177,12 @@ def compile_fresh(path: str, e: Edits, fused_only: bool = False, belt_args=None)
         belt.add_to_spec(spec, *belt_args)
     try:
         full = None if fused_only else spec.compile()
+        # The stepped model keeps the gear-side inertias as written: the plant writes the
+        # difference onto the joint as armature (Plant._configure), so that one compiled
+        # structure serves every J_g0, J_s, J_c, J_f.
+        t = template(path)
+        for body, _ in e.gear_side:
+            spec.body(body).inertia = np.array(t.inertia0[body])
         spec.compiler.fusestatic = True
         return full, spec.compile()
     except ValueError as err:  # mujoco reports compile errors as ValueError
@@ -184,20 +190,21 @@ def compile_fresh(path: str, e: Edits, fused_only: bool = False, belt_args=None)
 
 
 def _structure(e: Edits) -> tuple:
-    """What of the edits changes what fusestatic builds (they need a compile): the gear-side
-    inertias, and the block's place while it is massless (then it is fused into the gear;
-    a block with mass stays a body of its own, its fields set like any other's)."""
-    return e.gear_side, (None if e.block_mass > 0 else e.block_pos)
+    """What of the edits changes what fusestatic builds (they need a compile): the block's
+    place while it is massless (then it is fused into the gear; a block with mass stays a
+    body of its own, its fields set like any other's). The gear-side inertias do not: the
+    stepped model has them as written, the plant's armature the difference."""
+    return (None if e.block_mass > 0 else e.block_pos,)
 
 
 @functools.lru_cache(maxsize=16)
 def _fused_base(path: str, structure: tuple) -> mujoco.MjModel:
     """The stepped model compiled once per structure (never modified)."""
-    gear_side, fused_block_at = structure
+    fused_block_at, = structure
     t = template(path)
     block = (1.0, tuple(t.block_inertia0), tuple(t.block_pos0)) if fused_block_at is None \
         else (0.0, (0.0, 0.0, 0.0), fused_block_at)
-    return compile_fresh(path, Edits(gear_side, *block, 0.0, 0.0, False), fused_only=True)[1]
+    return compile_fresh(path, Edits((), *block, 0.0, 0.0, False), fused_only=True)[1]
 
 
 @functools.lru_cache(maxsize=8)
@@ -205,7 +212,7 @@ def _scratch(path: str, fused: bool, block_apart: bool):
     """An MjData for mj_setConst on models of one shape (an MjData costs as much as a model's
     copy), with the lock that keeps two threads from sharing it at once."""
     t = template(path)
-    base = _fused_base(path, ((), None if block_apart else tuple(t.block_pos0))) if fused \
+    base = _fused_base(path, (None if block_apart else tuple(t.block_pos0),)) if fused \
         else t.full
     return mujoco.MjData(base), threading.Lock()
 

@@ -1,9 +1,11 @@
 """The MuJoCo plant: the MJCF compiled with a scenario's parameters, and the mesh modes.
 
 MuJoCo integrates the one DOF ``a_axis`` with a constant joint-space inertia
-M = J_g (+ the block's, with ``load_inertia``) + armature, armature = A/C0' (the worm side
-reflected through the lossless mesh, C0' = C0 of the chosen mesh). Eq. 1 in mode C asks for the
-generalized force
+M = J_g (+ the block's, with ``load_inertia``) + A/C0' (the worm side reflected through the
+lossless mesh, C0' = C0 of the chosen mesh): the compiled model's own inertia about the axis
+(its gear-side parts as written) plus the joint's armature, which is the rest (A/C0' and the
+change of the gear-side inertias, so that one compiled structure serves them all). Eq. 1 in
+mode C asks for the generalized force
 
     M θ̈ = k_b τ_b + k_l τ_lt,   k_b = M/(A + C J_g),   k_l = M C/(A + C J_g),
 
@@ -22,6 +24,7 @@ import math
 from pathlib import Path
 
 import mujoco
+import numpy as np
 
 from twin.core import belt
 from twin.errors import ModelError, PlantError
@@ -37,10 +40,11 @@ from twin.core.compiled import (  # noqa: F401
 class Plant:
     """The compiled model for one set of parameters, with cached indices and mode gains.
 
-    The MJCF is compiled once per path and per set of gear-side inertias (the parts MuJoCo
+    The MJCF is compiled once per path (and per place of a massless block, which MuJoCo
     fuses into the A-axis body); every other parameter is set on a copy of that compiled
-    model (:func:`reparameterised`), which gives the very model a fresh compile does (tested
-    field by field and run by run). ``fresh=True`` compiles this plant's own MJCF instead.
+    model (:func:`reparameterised`), the gear-side inertias as the joint's armature, which
+    gives the very model a fresh compile does (tested field by field and run by run).
+    ``fresh=True`` compiles this plant's own MJCF instead.
     """
 
     def __init__(self, params: PlantParams | None = None, path: str | Path = MODEL_XML,
@@ -126,7 +130,10 @@ class Plant:
         """Armature, what the stepping may skip, and the per-mode gains (PlantError if not
         finite)."""
         m = self.model
-        m.dof_armature[self.dof] = self.gear.A / self.derived.C0
+        # the worm side reflected, and what the compiled structure lacks of J_g (its gear-side
+        # parts as written: nothing for them, ~1e-13 of the fusion's rounding)
+        m.dof_armature[self.dof] = self.gear.A / self.derived.C0 + \
+            (self.gear.J_g - self._hinge_inertia())
         # Skip what contributes nothing here: no geom collides, the runner reads qpos/qvel
         # itself, and gravity on the A-axis parts is zero (their COMs lie on the axis, a model
         # test checks it; the block's weight goes through the mesh via the `load` actuator).
@@ -143,6 +150,18 @@ class Plant:
                              f"usable: {e}") from None
 
     # -- construction helpers ----------------------------------------------------------------
+    def _hinge_inertia(self) -> float:
+        """The stepped model's own inertia about the A-axis (kg m², no armature): J_g for the
+        gear-side inertias as written, which the compiled structure keeps (compiled.py)."""
+        m, d = self.model, self.data
+        m.dof_armature[self.dof] = 0.0
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_crb(m, d)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        return float(full[self.dof, self.dof])
+
     def _culprits(self) -> str:
         """The parameters this plant sets (those to blame when the model breaks)."""
         names = sorted(k for k, v in self.params.overrides().items() if isinstance(v, float))
