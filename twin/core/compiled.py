@@ -1,7 +1,8 @@
 """The A-axis MJCF compiled once per structure: the values the model gives, and a plant's
-values set on a copy of the model compiled for its structure (the gear-side inertias, the
-block's place while it is massless), the very model a fresh compile of the edited MJCF gives
-(tests/test_compile_once.py); J_w and J_g read from the model as written, cached."""
+values set on a copy of the model compiled for its structure (the place of the block while it
+is massless; the gear-side inertias stay as written in it, the plant's armature carries their
+change), the very model a fresh compile of the edited MJCF gives (tests/test_compile_once.py);
+J_w and J_g read from the model as written, cached."""
 
 from __future__ import annotations
 import copy
@@ -254,8 +255,8 @@ _SEEN: set = set()            # structures met once (a second plant of one is co
 
 def stepped_model(path: str, e: Edits) -> mujoco.MjModel:
     """The stepped model: re-parameterised from its structure's compiled model once the
-    structure is met again; the first plant of one (a search moving a gear-side inertia meets
-    a new one each time) compiled with its edits: no dearer, and it spares the copy."""
+    structure is met again; the first plant of one compiled with its edits: no dearer, and
+    it spares the copy."""
     key = (path, _structure(e))
     if key not in _SEEN:
         if len(_SEEN) > 4096:
