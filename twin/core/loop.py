@@ -113,6 +113,7 @@ class ClosedLoop:
         self._SIG: list = []           # per period: the controller's signals
         self.failed = None
         self.command = 0.0
+        self._decide, self._period, self._instant = self._parts()
         self.obs = self._observe()
         try:
             self.controller.reset()
@@ -144,11 +145,7 @@ class ClosedLoop:
             raise RuntimeError(f"the run is over ({self.status}): call reset()")
         if self._k >= self._window and tw.windowed:
             self.flush()      # a full window nobody took (a run driven by hand): drop it
-        if self._decide(command):
-            st = tw.step(self._tau, tau_cut)
-            self._k += 1
-            self.obs = self._observe(st)
-        return self.obs
+        return self._period(command, tau_cut)
 
     def advance(self, n: int, command: float | None = None, tau_cut: float | None = None
                 ) -> Observation:
@@ -182,66 +179,93 @@ class ClosedLoop:
         return self.encoder.quantize(self.twin.state[0])
 
     # -- one period's parts --------------------------------------------------------------------
-    def _decide(self, command) -> bool:
-        """The torque of the period starting now (``self._tau``); False if the run ended."""
-        obs = self.obs
-        m = obs[1]                     # the measurement
-        if command is None:
-            ctrl = self.controller
-            sp = self.setpoint
-            if sp is not None:
-                m = self._M(m.theta, m.theta_dot, sp, 0.0, 0.0, m.motor_velocity)
-            try:   # zero-cost unless it raises (CPython 3.11)
-                u = ctrl(obs[0], m)
-                tau = u if type(u) is float else as_torque(u)
-                if self._internals is not None:
-                    row = self._internals()
-                    if len(row) != len(self.signal_names):
-                        raise ValueError(f"internals() returned {len(row)} values for the "
-                                         f"{len(self.signal_names)} signals "
-                                         f"{', '.join(self.signal_names)}")
-                    self._SIG.append(row)
-            except (Exception, SystemExit) as e:
-                self.failed = ControllerFailed(ctrl, obs.t, _why(e))
+    def _parts(self):
+        """The period, built at reset with everything it reads bound once (closure cells read
+        as fast as locals; this runs every control period): ``decide(command) -> bool``, the
+        torque of the period starting now (``self._tau``; False if the run ended),
+        ``period(command, tau_cut) -> Observation``: decide, hold it on the twin, observe, and
+        ``instant(θ, θ̇, k) -> Observation`` at control instant k."""
+        tw = self.twin
+        hold, enc, ctrl, internals = tw.holder(), self.encoder, self.controller, self._internals
+        names, nan_row, M = self.signal_names, self._nan_row, self._M
+        push_thm, push_cmd, push_sig = self._THM.append, self._TCMD.append, self._SIG.append
+        lim, nsub, dtc, reference = self.torque_limit, tw.n_sub, tw.dt_control, tw.reference
+        plant = tw.plant
+        qvel, motor = plant.data.qvel, None if plant.belt is None else plant.belt.dof
+        observe = self._observe
+
+        def decide(command) -> bool:
+            obs = self.obs
+            m = obs[1]                     # the measurement
+            if command is None:
+                sp = self.setpoint
+                if sp is not None:
+                    m = M(m.theta, m.theta_dot, sp, 0.0, 0.0, m.motor_velocity)
+                try:   # zero-cost unless it raises (CPython 3.11)
+                    u = ctrl(obs[0], m)
+                    tau = u if type(u) is float else as_torque(u)
+                    if internals is not None:
+                        row = internals()
+                        if len(row) != len(names):
+                            raise ValueError(f"internals() returned {len(row)} values for the "
+                                             f"{len(names)} signals {', '.join(names)}")
+                        push_sig(row)
+                except (Exception, SystemExit) as e:
+                    self.failed = ControllerFailed(ctrl, obs.t, _why(e))
+                    return False
+            else:
+                tau = float(command)
+                if internals is not None:
+                    push_sig(nan_row)
+            self.command = tau
+            push_cmd(tau)
+            if not isfinite(tau):
+                tw.end("diverged", f"controller returned {tau} at t = {obs.t:.4f} s")
                 return False
-        else:
-            tau = float(command)
-            if self._internals is not None:
-                self._SIG.append(self._nan_row)
-        self.command = tau
-        self._TCMD.append(tau)
-        if not isfinite(tau):
-            self.twin.end("diverged", f"controller returned {tau} at t = {obs.t:.4f} s")
-            return False
-        self._THM.append(m[0])
-        lim = self.torque_limit        # saturation (as _saturate)
-        self._tau = lim if tau > lim else (-lim if tau < -lim else tau)
-        return True
+            push_thm(m[0])
+            self._tau = lim if tau > lim else (-lim if tau < -lim else tau)   # saturation
+            return True
+
+        def instant(th: float, w: float, k: int) -> Observation:
+            """The observation at control instant k of the state (θ, θ̇) now: the encoder
+            samples once per instant."""
+            thm, wm = enc(th, w)
+            xd, xdd, xddd = reference(k)
+            # tuple.__new__: the named tuples' own __new__ is a Python function
+            return _new(Observation, (k * dtc, _new(M, (
+                thm, wm, xd, xdd, xddd, None if motor is None else qvel.item(motor))),
+                th, w, plant.mode))
+
+        def period(command=None, tau_cut=None) -> Observation:
+            if decide(command):
+                th, w = hold(self._tau, tau_cut)
+                self._k += 1
+                i = tw.steps_done
+                self.obs = instant(th, w, i // nsub) if tw.status == "ok" and not i % nsub \
+                    else self._observe()        # diverged, or ended inside the period
+            return self.obs
+
+        return decide, period, instant
 
     def _saturate(self, tau: float) -> float:
         lim = self.torque_limit
         return lim if tau > lim else (-lim if tau < -lim else tau)
 
-    def _observe(self, st=None) -> Observation:
-        """The observation at the control instant now (the encoder samples once per instant);
-        at the end of a run whose duration ends inside a period, at the end time."""
+    def _observe(self) -> Observation:
+        """The observation now: at a control instant ``instant``'s; at the end of a run whose
+        duration ends inside a period, at the end time; after the run diverged, the last
+        measurement with the true state."""
         tw = self.twin
-        st = tw.observe() if st is None else st       # the plant's state now
-        t, theta, theta_dot, mode, motor_velocity = st
+        t, theta, theta_dot, mode, motor_velocity = tw.observe()   # the plant's state now
         if tw.status != "ok" and self.obs is not None:
             return self.obs._replace(t=t, theta=theta, theta_dot=theta_dot)
-        thm, wm = self.encoder(theta, theta_dot)
         i, nsub = tw.steps_done, tw.n_sub
-        if i % nsub == 0:          # a control instant
-            k = i // nsub
-            t = k * tw.dt_control
-            xd, xdd, xddd = tw.reference(k)
-        else:                      # the run ended inside a period: at the end time
-            xd, xdd, xddd = (float(a[0]) for a in tw.task.setpoint(np.array([t])))
-        # tuple.__new__: the named tuples' own __new__ is a Python function, this runs every
-        # period
-        return _new(Observation, (t, _new(self._M, (thm, wm, xd, xdd, xddd, motor_velocity)),
-                                  theta, theta_dot, mode))
+        if i % nsub == 0:
+            return self._instant(theta, theta_dot, i // nsub)
+        thm, wm = self.encoder(theta, theta_dot)
+        xd, xdd, xddd = (float(a[0]) for a in tw.task.setpoint(np.array([t])))
+        return Observation(t, self._M(thm, wm, xd, xdd, xddd, motor_velocity), theta,
+                           theta_dot, mode)
 
     # -- the batch run -------------------------------------------------------------------------
     def run(self, progress=None, observer=None, sink=None) -> Result:
@@ -268,9 +292,10 @@ class ClosedLoop:
         every = max((K or 1) // 20, 1)
         window = tw.window_periods if tw.windowed else 0
         parts = []                      # a bounded run's full windows, when nobody takes them
-        step, SIG = self.step, None
+        SIG = None
         t_wall = time.perf_counter()
         self.reset()
+        step = self._period        # the guards of step() are this loop's own condition
         stopped = False
         k = 0
         next_progress = 0 if progress is not None else -1   # the period to report after

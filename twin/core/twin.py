@@ -162,6 +162,7 @@ class Twin:
         self._th, self._w = d.qpos.item(plant.qadr), d.qvel.item(plant.dof)
         self._cth = cos(self._th)
         self._steps = self._stepper() if plant.belt is None else self._belt_stepper()
+        self._hold = self._holder()
         self._ready = True
         self.done = N <= 0
         return self.observe()
@@ -181,30 +182,52 @@ class Twin:
         tau = float(tau_m)
         if not math.isfinite(tau):
             raise ValueError(f"the motor torque must be finite, got {tau}")
-        if self._i >= self._N:   # an unbounded run's window is full and nobody took it: drop it
-            self.flush()
-        i = self._i
-        n = self.n_sub if n is None else int(n)
-        n = min(n, self._end - i)
-        self._TAU.append(tau)
-        self._HOLD.append(i)
-        if tau_cut is not None:
-            self._hold_cut(i, n, float(tau_cut))
-        i, th, w, cth = self._steps(tau, i, n, self._has_cut, self._th, self._w, self._cth)
-        self._i, self._th, self._w, self._cth = i, th, w, cth
-        if self._warned.tobytes() != self._calm or not (abs(w) < OMEGA_MAX and
-                                                        abs(th) < THETA_MAX):
-            # MuJoCo discards a bad input or resets a bad state (and warns): what follows
-            # would not be the plant's
-            t = self.time
-            self.status = "diverged"
-            self.message = self._mujoco_complaint(t) if self._warned.tobytes() != self._calm \
-                else (f"state left the bounds at t = {t:.4f} s "
-                      f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
-            self.done = True
-        elif not self.unbounded:
-            self.done = self._i0 + i >= self.n_steps
+        self._hold(tau, tau_cut, n)
         return self.observe()
+
+    def holder(self):
+        """``step`` without its checks, for a caller that has made them (the closed loop):
+        ``hold(tau, tau_cut=None, n=None) -> (θ, θ̇)`` holds ``tau``, a finite float (Nm), as
+        ``step`` does, on a run that is not done. Valid until the next ``reset``."""
+        return self._hold
+
+    def _holder(self):
+        """The hold of ``step`` with what it reads bound once (built at reset)."""
+        steps, TAU, HOLD = self._steps, self._TAU, self._HOLD
+        warned, calm = self._warned, self._calm
+        n_sub, unbounded, n_steps = self.n_sub, self.unbounded, self.n_steps
+
+        def hold(tau, tau_cut=None, n=None):
+            if self._i >= self._N:   # an unbounded run's window is full, nobody took it: drop it
+                self.flush()
+            i = self._i
+            n = n_sub if n is None else int(n)
+            left = self._end - i
+            if n > left:
+                n = left
+            TAU.append(tau)
+            HOLD.append(i)
+            if tau_cut is not None:
+                self._hold_cut(i, n, float(tau_cut))
+            i, th, w, cth = steps(tau, i, n, self._has_cut, self._th, self._w, self._cth)
+            self._i, self._th, self._w, self._cth = i, th, w, cth
+            if warned.tobytes() != calm or not (abs(w) < OMEGA_MAX and abs(th) < THETA_MAX):
+                self._diverged(th, w)
+            elif not unbounded:
+                self.done = self._i0 + i >= n_steps
+            return th, w
+
+        return hold
+
+    def _diverged(self, th: float, w: float) -> None:
+        """End the run as diverged: MuJoCo warned (it discards a bad input or resets a bad
+        state: what follows would not be the plant's), or the state left the bounds."""
+        t = self.time
+        self.status = "diverged"
+        self.message = self._mujoco_complaint(t) if self._warned.tobytes() != self._calm \
+            else (f"state left the bounds at t = {t:.4f} s "
+                  f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
+        self.done = True
 
     def _stepper(self):
         """The per-step loop, with everything it reads bound once (closure cells read as
