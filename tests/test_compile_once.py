@@ -124,3 +124,45 @@ def test_gear_side_inertias_need_no_compile(monkeypatch):
         assert p.derived.J_g == pytest.approx(J_g, rel=1e-14)
         assert qM[0, 0] == pytest.approx(J_g + p.gear.A / p.derived.C0, rel=1e-14)
         assert qM[0, 0] == pytest.approx(p.M, rel=1e-15)
+
+
+def _assert_same_run(a, b) -> None:
+    assert (a.status, a.message) == (b.status, b.message)
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert np.array_equal(x, y), f.name
+    for name in a.signals:
+        assert np.array_equal(a.signals[name], b.signals[name]), name
+    assert a.derived == b.derived
+
+
+def test_a_plant_on_a_spent_plants_model_is_a_new_plant():
+    """A sweep's runs hand their plant on (prepare(reuse=...)): after a whole run (mode
+    changes, event sub-steps, the end stop), the next plant on that model and data is field
+    for field the model a new plant gets, and its run is the same run bit for bit; across
+    structures (a block with mass, a massless block moved) nothing is handed over."""
+    # structures: the massless block in place (s), moved (m), a block with mass apart (a)
+    seq = [(PLANTS[1], "s"), (PLANTS[2], "s"), (PLANTS[4], "s"), (PLANTS[6], "s"),
+           (PLANTS[3], "a"), ({"load_inertia": True, "load_mass": 30.0}, "a"), (PLANTS[5], "m"),
+           ({"torque_limit": 10.0, "load_arm": 0.61}, "m"), ({"J_s": 3.0}, "s")]
+    spare, last, handed = None, None, []
+    for overrides, structure in seq:
+        raw = _raw(overrides, "tsmc_sat")
+        raw["plant"]["joint_limit"] = True
+        if overrides is PLANTS[2]:
+            raw["sim"]["dt_physics"] = 0.0025      # a run that leaves its step size behind
+        sc = from_dict(raw)
+        before = spare.model if spare is not None else None
+        prep = prepare(sc, reuse=spare)
+        handed.append(before is not None and prep.plant.model is before)
+        assert handed[-1] == (structure == last)
+        if handed[-1]:
+            assert spare.model is None and spare.data is None       # spent
+        Plant(sc.plant)
+        new = Plant(sc.plant)                 # a new plant of the structure, off its compile
+        assert_same_model(prep.plant.model, new.model)
+        assert new.M == prep.plant.M and new.mode_gains == prep.plant.mode_gains
+        _assert_same_run(run(prep), run(prepare(sc)))
+        spare, last = prep.plant, structure
+    assert sum(handed) == 5

@@ -250,6 +250,27 @@ def reparameterised(path: str, e: Edits, fused: bool) -> mujoco.MjModel:
     return m
 
 
+# what a plant's life writes into its stepped model beside the edits: the mode gains, the
+# armature, the step size, what the stepping skips (Plant._configure, set_mode, Twin.reset)
+_LIFE = ("dof_armature", "dof_damping", "actuator_gear", "actuator_biasprm")
+
+
+def reparameterise_in_place(m: mujoco.MjModel, path: str, e: Edits) -> None:
+    """Set the edits ``e`` on ``m``, a stepped model of their structure that a plant has
+    used: what its life wrote restored from the structure's compiled model, then the edits
+    set as on a copy: the model :func:`reparameterised` gives, without the copy."""
+    base = _fused_base(path, _structure(e))
+    for name in _LIFE:
+        getattr(m, name)[:] = getattr(base, name)
+    m.opt.timestep, m.opt.disableflags = base.opt.timestep, base.opt.disableflags
+    _set_edits(m, e, True, path)
+
+
+def same_structure(a: Edits, b: Edits) -> bool:
+    """Whether plants of edits a and b step models of one structure (see _structure)."""
+    return _structure(a) == _structure(b)
+
+
 _SEEN: set = set()            # structures met once (a second plant of one is compiled for it)
 
 

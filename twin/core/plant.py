@@ -34,7 +34,8 @@ from twin.core.wormgear import BACK, FWD, STUCK, WormGear, mesh_coefficients
 from twin.core.compiled import (  # noqa: F401
     MODEL_XML, JOINT, MOTOR, LOAD, CUTTING, check_finite,
     compile_fresh, edits_of, object_id, model_inertias, inertias_of, reparameterised,
-    resolved_values, stepped_model, template, model_defaults, MODEL_DIR)
+    reparameterise_in_place, resolved_values, same_structure, stepped_model, template,
+    model_defaults, MODEL_DIR)
 
 
 class Plant:
@@ -44,11 +45,15 @@ class Plant:
     fuses into the A-axis body); every other parameter is set on a copy of that compiled
     model (:func:`reparameterised`), the gear-side inertias as the joint's armature, which
     gives the very model a fresh compile does (tested field by field and run by run).
-    ``fresh=True`` compiles this plant's own MJCF instead.
+    ``fresh=True`` compiles this plant's own MJCF instead. ``reuse``: a plant nobody uses any
+    more (its run is over, its Result dropped), whose compiled model and MjData this plant
+    takes over when they are of its structure (no copy of the model, no new MjData: most of
+    what building a plant costs; the same model field for field, tested); ``reuse`` is then
+    spent (its ``model`` None).
     """
 
     def __init__(self, params: PlantParams | None = None, path: str | Path = MODEL_XML,
-                 fresh: bool = False):
+                 fresh: bool = False, reuse: Plant | None = None):
         self.params = params or PlantParams()
         self.path = str(path)
         base = model_defaults(self.path)
@@ -59,12 +64,16 @@ class Plant:
             fresh = True
             belt_args = (sum(p[n] for n in belt.MOTOR_PARTS), p["i_b"] * p["i_wg"],
                          self.params.belt_stiffness, self.params.belt_damping)
+        taken = None if fresh or reuse is None else reuse.hand_over(self.path, edits)
         if fresh:
             self._full, self.model = compile_fresh(self.path, edits, belt_args=belt_args)
+        elif taken is not None:
+            self._full, (self.model, self.data) = None, taken
         else:
             self._full, self.model = None, stepped_model(self.path, edits)
         self._edits = edits
-        self.data = mujoco.MjData(self.model)
+        if taken is None:
+            self.data = mujoco.MjData(self.model)
         self._index()
         try:
             J_w, J_g = (inertias_of(self.full_model, p["i_b"], edits.keep) if fresh else
@@ -148,6 +157,19 @@ class Plant:
         except ValueError as e:
             raise PlantError(self._culprits(), f"the mesh's transmission gains are not "
                              f"usable: {e}") from None
+
+    def hand_over(self, path: str, edits) -> tuple | None:
+        """(model, data) of this plant re-parameterised for a new plant of ``path`` and
+        ``edits`` if it steps a model of their structure (not behind a belt), the data reset;
+        None otherwise. This plant is spent after a hand-over."""
+        if self.model is None or self.belt is not None or path != self.path or \
+                not same_structure(edits, self._edits):
+            return None
+        m, d = self.model, self.data
+        reparameterise_in_place(m, path, edits)
+        mujoco.mj_resetData(m, d)
+        self.model = self.data = None
+        return m, d
 
     # -- construction helpers ----------------------------------------------------------------
     def _hinge_inertia(self) -> float:

@@ -39,11 +39,13 @@ class Prepared:
     controller_params: dict
 
 
-def prepare(scenario, controller=None) -> Prepared:
-    """Build the plant and controller and check what needs them; ScenarioError on bad input."""
+def prepare(scenario, controller=None, reuse: Plant | None = None) -> Prepared:
+    """Build the plant and controller and check what needs them; ScenarioError on bad input.
+    ``reuse``: a finished run's plant that nobody uses any more, whose compiled model and
+    data the new plant takes over when it can (see Plant)."""
     sc = as_scenario(scenario)
     src = sc.source
-    plant = build_plant(sc)
+    plant = build_plant(sc, reuse)
     params = {}
     if controller is None:
         import controllers

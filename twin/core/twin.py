@@ -57,10 +57,11 @@ class PlantState(NamedTuple):
     motor_velocity: float | None = None   # rad/s, motor shaft (a compliant plant); None: rigid
 
 
-def build_plant(sc: Scenario) -> Plant:
-    """The scenario's compiled plant; ScenarioError (bad input) if its values break the model."""
+def build_plant(sc: Scenario, reuse: Plant | None = None) -> Plant:
+    """The scenario's compiled plant (on ``reuse``'s model and data when it can, see Plant);
+    ScenarioError (bad input) if its values break the model."""
     try:
-        return Plant(sc.plant)
+        return Plant(sc.plant, reuse=reuse)
     except PlantError as e:
         raise ScenarioError(e.key, e.why, sc.source) from None
     except ValueError as e:

@@ -29,15 +29,20 @@ class ClusterFailure(TwinError, RuntimeError):
     often than Dask retries): the runs it took are not results, a resume reruns them."""
 
 
-def run_one(raw: dict) -> dict:
+def run_one(raw: dict, spare: list | None = None) -> dict:
     """Validate, prepare, run and measure one scenario (on a worker); never raises: whatever
-    goes wrong with this run's values is this run's status and message."""
+    goes wrong with this run's values is this run's status and message. ``spare``: a list of
+    at most one finished run's plant, whose model and data this run's plant takes over when it
+    can (twin.core.plant.Plant), and where this run leaves its own for the next."""
     from twin.core import metrics
     from twin.core.runner import prepare, run
     from twin.core.scenario import from_dict
     try:
-        result = run(prepare(from_dict(raw)))
+        prep = prepare(from_dict(raw), reuse=spare.pop() if spare else None)
+        result = run(prep)
         met = metrics.compute(result)
+        if spare is not None:
+            spare.append(prep.plant)
         if met.get("status") != "ok":
             met["error"] = met.get("message") or result.message or "diverged"
         return met
@@ -50,7 +55,8 @@ def run_one(raw: dict) -> dict:
 def run_batch(raws: list) -> tuple[list[dict], float]:
     """``run_one`` of each scenario in turn (on a worker), and the wall time (s) they took."""
     t = time.perf_counter()
-    mets = [run_one(raw) for raw in raws]
+    spare: list = []
+    mets = [run_one(raw, spare) for raw in raws]
     return mets, time.perf_counter() - t
 
 
