@@ -244,6 +244,7 @@ class CompiledFSMC(FSMC):
         cs1, cs2 = basis.scaled_centres
         self._fast = fast
         self._P = np.zeros(fast.CENTRES + len(cs1) + len(cs2))
+        self._signals = self._P[fast.L_S:fast.L_U + 1]   # a view: the law writes them there
         super().__init__(*args, **{**kwargs, "basis": basis})
         n = self.basis.size
         # θ_f, θ_g and ξ/scale as the rows of one array (the second argument of the law)
@@ -281,3 +282,7 @@ class CompiledFSMC(FSMC):
     def __call__(self, t: float, m: Measurement) -> float:
         theta, theta_dot, x_d, xd_dot, xd_ddot = m[:5]      # the motor velocity: unused
         return self._fast.law(theta, theta_dot, x_d, xd_dot, xd_ddot, self._P, self._WX)
+
+    def internals(self) -> tuple[float, ...]:
+        """(s, f̂, ĝ, θ_p1, θ_p2, u) of the last call (as FSMC's; read every period)."""
+        return tuple(self._signals.tolist())
