@@ -27,8 +27,8 @@ from scipy import stats
 from twin.core.plant import Plant, model_defaults
 from twin.core.scenario import Scenario
 from twin.errors import ScenarioError
-from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, rest_runs,
-                                       sandwich)
+from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, reading_weights,
+                                       rest_runs, sandwich)
 from twin.studies.identify_log import Grid, Log
 from twin.studies.identify_problem import (BELT_PARAMS, FITTABLE, SOFT_L1_SCALE,  # noqa: F401
                                            Fittable,
@@ -133,7 +133,11 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     # behind a belt with the motor encoder logged, its angle is a second residual channel
     sigma_m = (noise_level(log.motor_angle) if base.plant.belt_stiffness is not None
                and log.motor_angle is not None and log.motor_velocity is not None else None)
-    prob = Problem(log, names, base, window_s, sigma, sigma_motor=sigma_m)
+    # a quantised log's run of one reading counts as one observation (its rows share one
+    # error); not with the motor channel (whose covariance has no quantiser model)
+    def weights(lg):
+        return None if sigma_m is not None else reading_weights(lg.theta, sigma)
+    prob = Problem(log, names, base, window_s, sigma, sigma_motor=sigma_m, weights=weights(log))
     grid, windows = prob.grid, prob.windows
     if log.n <= prob.n_free:
         raise ScenarioError("rows", f"{log.n} samples for {prob.n_free} unknowns ({len(names)} "
@@ -154,7 +158,7 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     # (not behind a belt: a coarse period's mean torque would average its excitation away)
     clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
     if clog is not None:
-        cp = Problem(clog, names, base, window_s, sigma)
+        cp = Problem(clog, names, base, window_s, sigma, weights=weights(clog))
         if clog.n > cp.n_free:
             pre = cp.solve(cp.x0(start), "linear", COARSE_TOL, 60)
             params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)
@@ -177,8 +181,12 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     naive = covariance(J) * s2           # white noise: the Jacobian alone
     fit = prob.theta(x)
     step = encoder_step(meas)
+    # the noise before the quantiser: the residual variance less its Q²/12 (weighted as the
+    # fit weights the rows: a run of one reading counts once, not by its length)
+    w_sum = log.n if prob.row_scale is None else float(np.sum(prob.row_scale ** 2))
+    v_row = float(r[:log.n] @ r[:log.n]) * sigma ** 2 / max(w_sum - len(x), 1.0)
     quant = None if step is None or prob.motor else Quantiser(
-        step, math.sqrt(max(s2 * sigma ** 2 - step ** 2 / 12, 0.0)), fit, sigma)
+        step, math.sqrt(max(v_row - step ** 2 / 12, 0.0)), fit, sigma, prob.row_scale)
     labels = rest_runs(fit)
     if prob.motor:     # the motor channel's rows: each its own (its noise is white)
         labels = np.r_[labels, labels[-1] + 1 + np.arange(log.n)]

@@ -138,6 +138,8 @@ class Quantiser:
     sigma_n: float
     theta: np.ndarray
     scale: float
+    row_scale: np.ndarray | None = None   # per row, the factor the fit's residual carries
+                                          # (:func:`reading_weights`, square-rooted)
 
     def coefficients(self) -> np.ndarray:
         k = np.arange(1, QUANT_HARMONICS + 1)
@@ -160,9 +162,50 @@ class Quantiser:
         """Var of Σ_i a_i e_i under this error model (a: n × P): the white noise and the
         quantisation's own variance on the diagonal (σ_n² + Q²/12), the quantisation's
         correlations between all pairs of rows."""
+        if self.row_scale is not None:     # the error of a weighted residual is weighted
+            a = a * self.row_scale[:, None]
         c_q0 = float(self.coefficients().sum())
         white = (self.sigma_n ** 2 + self.step ** 2 / 12) / self.scale ** 2 - c_q0
         return self.total(a) + white * (a.T @ a)
+
+    def shared(self) -> float:
+        """The correlation of the errors of two rows at the same angle (a run at rest):
+        C(0)/(σ_n² + Q²/12); 1 without noise, → 0 as the noise dithers the quantiser."""
+        return float(self.coefficients().sum() * self.scale ** 2
+                     / (self.sigma_n ** 2 + self.step ** 2 / 12))
+
+
+def reading_weights(theta: np.ndarray, sigma: float) -> np.ndarray | None:
+    """Per row, the weight of its squared residual in the fit: a run of L consecutive rows
+    with one and the same reading of a quantised log counts as L/(1 + (L − 1)ρ) rows (weight
+    1/(1 + (L − 1)ρ) each: the effective number of L draws correlated by ρ), ρ the
+    correlation of their errors (:meth:`Quantiser.shared`, with the noise σ_n² = σ² − Q²/12
+    from the log's noise level σ). None (all 1) when θ is not quantised or the noise
+    dithers the quantiser (ρ → 0: with 1e-5 rad of noise on the 1e-4° step, 0 to the
+    last bit).
+
+    Why: without noise the rows of a run at rest share one error, a single draw of the
+    quantiser (uniform over a step), which unit weights count L times. A hold of a few
+    hundred rows then outweighs a thousand moving rows whose errors are nearly independent:
+    the estimate rests on a few numbers whose errors, and their correlations, depend on the
+    holds' angles modulo a step, which the fit does not determine (it moves each stop angle a
+    fraction of a step towards its reading, and the covariance evaluated there came out
+    0.6× the true spread of μ at 1 kHz). Weighted this way, a generalised least squares for
+    that error (a run with one error is one observation), the estimate rests on the moving
+    rows: on the 6 s excite log each parameter's spread over the encoder's zero is 2.3–4.6×
+    smaller (μ's 2.6× at 200 Hz, 4.6× at 1 kHz), and the fitted angles are within a few
+    hundredths of a step of the truth.
+    """
+    step = encoder_step(theta)
+    if step is None:
+        return None
+    rho = Quantiser(step, math.sqrt(max(sigma ** 2 - step ** 2 / 12, 0.0)),
+                    np.zeros(0), 1.0).shared()
+    new = np.r_[True, theta[1:] != theta[:-1]]
+    lab = np.cumsum(new)
+    L = np.bincount(lab)[lab].astype(float)
+    w = 1.0 / (1.0 + (L - 1.0) * rho)
+    return None if np.all(w == 1.0) else w
 
 
 def encoder_step(theta: np.ndarray) -> float | None:

@@ -188,11 +188,15 @@ class Problem:
     """The least-squares problem of one log: unknowns x = (parameters, each window's θ₀, each
     moving window's θ̇₀), residuals (twin θ − measured θ)/σ at every row; with
     ``sigma_motor`` (a compliant plant, a log with the motor columns) then also
-    (twin φ_m − logged φ_m)/σ_m at every row: the drive's motor encoder as a second channel."""
+    (twin φ_m − logged φ_m)/σ_m at every row: the drive's motor encoder as a second channel.
+    ``weights``: per row of θ, the weight of its squared residual (None: 1; a quantised log's
+    runs of one reading, twin.studies.identify_cov.reading_weights)."""
 
     def __init__(self, log: Log, names: tuple[str, ...], base: Scenario, window_s: float,
-                 sigma: float, grid: Grid | None = None, sigma_motor: float | None = None):
+                 sigma: float, grid: Grid | None = None, sigma_motor: float | None = None,
+                 weights: np.ndarray | None = None):
         self.log, self.sigma, self.sigma_motor = log, sigma, sigma_motor
+        self.row_scale = None if weights is None else np.sqrt(weights)   # θ residuals' factors
         self.motor = sigma_motor is not None
         self.grid = grid if grid is not None else control_grid(log)
         self.windows = make_windows(log, self.grid, window_s, sigma)
@@ -257,10 +261,13 @@ class Problem:
 
     def _r(self, x) -> np.ndarray:
         if not self.motor:
-            return (self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma
+            return self._weighted((self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma)
         th, ph = self.rp.theta(*self._unpack(x), motor=True)
-        return np.r_[(th - self.log.theta) / self.sigma,
+        return np.r_[self._weighted((th - self.log.theta) / self.sigma),
                      (ph - self.log.motor_angle) / self.sigma_motor]
+
+    def _weighted(self, r: np.ndarray) -> np.ndarray:
+        return r if self.row_scale is None else r * self.row_scale
 
     def resid(self, x) -> np.ndarray:
         key = x.tobytes()
