@@ -168,6 +168,38 @@ class Quantiser:
         white = (self.sigma_n ** 2 + self.step ** 2 / 12) / self.scale ** 2 - c_q0
         return self.total(a) + white * (a.T @ a)
 
+    def expected_hac(self, a: np.ndarray, rows, labels: np.ndarray | None,
+                     S: float) -> np.ndarray:
+        """What :func:`long_run_variance` of the scores a_i e_i over ``rows`` (one window,
+        bandwidth S, runs of equal ``labels`` summed) would be on average if the errors were
+        this model's: Σ_|l|<S k(l/S) Σ_t E[g_t g_{t−l}ᵀ], each run's rows at one angle. The
+        kernel estimate is not the variance for these errors: the scores look nearly white
+        to Andrews' rule (S of 1–5 rows), while rows 4 to 40 apart, near one another in
+        angle (approaching and leaving a stop), have errors that partly cancel; measured on
+        the 6 s excite log at 1 kHz, weighted, the lags beyond S take 15–40 % off a window's
+        variance, and over the windows the HAC read up to 3× the model (median over encoder
+        zeros, its largest direction) where the model is exact. Compared with this
+        expectation, the HAC's excess is what the model does not explain."""
+        a = a[rows]
+        if self.row_scale is not None:
+            a = a * self.row_scale[rows][:, None]
+        theta = self.theta[rows]
+        c = self.coefficients()
+        k = np.arange(1, len(c) + 1)
+        white = (self.sigma_n ** 2 + self.step ** 2 / 12) / self.scale ** 2 - float(c.sum())
+        A, starts = _run_sums(a, labels)
+        th = theta[starts]
+        out = float(c.sum()) * (A.T @ A) + white * (a.T @ a)
+        for lag in range(1, min(len(A), math.ceil(S))):
+            w = float(parzen(np.array(lag / S)))
+            if w <= 0:
+                break
+            d = th[lag:] - th[:-lag]
+            C = np.cos(2 * math.pi / self.step * np.outer(d, k)) @ c
+            G = (A[lag:] * C[:, None]).T @ A[:-lag]
+            out += w * (G + G.T)
+        return out
+
     def shared(self) -> float:
         """The correlation of the errors of two rows at the same angle (a run at rest):
         C(0)/(σ_n² + Q²/12); 1 without noise, → 0 as the noise dithers the quantiser."""
@@ -251,9 +283,12 @@ def sandwich(J: np.ndarray, r: np.ndarray, P: int, blocks, f_scale: float | None
     ``quantiser``: the encoder's error model (:class:`Quantiser`); its covariance of the
     scores is exact for white noise and quantisation, whose correlations the HAC cannot see
     (rows far apart in time, in other windows, and a run at rest whose error the fit's start
-    value absorbs: its residual is smaller than its error). The meat is then the larger of the
-    two in every direction: the model's plus the positive part of (HAC − model), so that a
-    correlation the model does not have (a misfit) still widens the intervals."""
+    value absorbs: its residual is smaller than its error). The meat is then the model's plus
+    the positive part of (HAC − what the HAC would read under the model,
+    :meth:`Quantiser.expected_hac`), so that a correlation the model does not have (a misfit)
+    still widens the intervals, while the kernel estimate's own bias on quantisation errors
+    does not (with white noise, a dithered quantiser, that expectation is the model itself:
+    the larger of the two in every direction)."""
     psi_w, h = soft_l1_weights(r, f_scale)
     Jt = np.zeros((len(r), P))
     for rows, cols in blocks:
@@ -266,15 +301,19 @@ def sandwich(J: np.ndarray, r: np.ndarray, P: int, blocks, f_scale: float | None
     Bf = Binv[np.ix_(finite, finite)]
     a = Jt[:, finite] * psi_w[:, None]          # each row's weight on its error
     meat = np.zeros((finite.sum(), finite.sum()))
+    expect = np.zeros_like(meat)       # the HAC's own reading of the model's errors
     for rows, _ in blocks:
-        meat += long_run_variance(a[rows] * r[rows, None],
-                                  labels=None if labels is None else labels[rows])
+        lab = None if labels is None else labels[rows]
+        g = a[rows] * r[rows, None]
+        S = bandwidth(_run_sums(g, lab)[0])
+        meat += long_run_variance(g, S, lab)
+        if quantiser is not None:
+            expect += quantiser.expected_hac(a, rows, lab, S)
     if dof_correction:
         n, p = len(r), J.shape[1]
         meat *= n / max(n - p, 1)
-    if quantiser is not None:   # the larger of the two in every direction
-        model = quantiser.meat(a)
-        meat = model + _positive_part(meat - model)
+    if quantiser is not None:   # the model, widened by what the HAC sees beyond it
+        meat = quantiser.meat(a) + _positive_part(meat - expect)
     cov = Bf @ meat @ Bf
     idx = np.flatnonzero(finite)
     out[np.ix_(idx, idx)] = cov
