@@ -375,6 +375,83 @@ def test_the_quantisation_model_matches_rounding_over_the_encoders_zero():
     assert np.allclose(dith, (Qs ** 2 + Qs ** 2 / 12) * a.T @ a, rtol=1e-9)
 
 
+def test_a_run_of_one_reading_counts_as_one_observation():
+    # the fit's weights on a quantised θ: rows of a run of L equal readings share one error
+    # (no noise), so each weighs 1/L; with 1e-5 rad of noise the quantiser is dithered and
+    # all weigh 1; in between by the correlation ρ of two errors at one angle, here checked
+    # against rounding with noise over encoder zeros
+    import itertools
+    from twin.studies.identify_cov import Quantiser, reading_weights
+    rng = np.random.default_rng(2)
+    true = np.r_[np.full(30, 0.01), 0.01 + np.cumsum(rng.uniform(0, 3 * Q, 200)),
+                 np.full(20, 0.02)]
+    meas = np.round(true / Q) * Q
+    w = reading_weights(meas, 0.0)
+    runs = [len(list(g)) for _, g in itertools.groupby(meas.tolist())]
+    assert w == pytest.approx(np.repeat([1.0 / L for L in runs], runs), rel=1e-9)
+    assert runs[0] >= 30 and runs[-1] >= 20 and max(runs[1:-1]) < 20
+    noisy = np.round((true + rng.normal(0.0, NOISE, len(true))) / Q) * Q
+    assert reading_weights(noisy, NOISE) is None
+    assert reading_weights(true, 0.0) is None               # not quantised
+    sn = 0.15 * Q                                             # partly dithered
+    u = rng.uniform(0, Q, 200_000)
+    e1, e2 = (np.round((u + rng.normal(0, sn, len(u))) / Q) * Q - u for _ in range(2))
+    rho = np.mean(e1 * e2) / np.mean(e1 * e1)
+    assert Quantiser(Q, sn, np.zeros(0), 1.0).shared() == pytest.approx(rho, abs=0.01)
+    w = reading_weights(meas, math.sqrt(sn ** 2 + Q ** 2 / 12))
+    assert w[0] == pytest.approx(1 / (1 + (runs[0] - 1) * rho), rel=0.03)
+
+
+def test_the_kernel_estimate_of_quantisation_errors_is_what_rounding_gives_on_average():
+    # what the HAC reads on average over the encoder's zero (its bandwidth and runs fixed),
+    # by direct rounding, against the model's closed form (Quantiser.expected_hac), also
+    # with the fit's row factors; and it is not the variance (the HAC guard compares with it)
+    from twin.studies.identify_cov import Quantiser, long_run_variance, rest_runs
+    rng = np.random.default_rng(3)
+    Qs = 1e-3
+    theta = np.r_[np.full(30, 0.01234), 0.01234 + np.cumsum(rng.uniform(0, 3e-4, 200)),
+                  np.full(20, 0.2), 0.2 + np.cumsum(rng.uniform(0, 1e-4, 60))]
+    a = rng.normal(size=(len(theta), 2))
+    scale = rng.uniform(0.2, 1.0, len(theta))
+    labels = rest_runs(theta)
+    u = (np.arange(4000) + 0.5) / 4000 * Qs
+    e = np.round((theta[None, :] + u[:, None]) / Qs) * Qs - u[:, None] - theta[None, :]
+    for S, sc in ((1.0, None), (4.5, None), (6.0, scale)):
+        aa = a if sc is None else a * sc[:, None]
+        mc = sum(long_run_variance(aa * ei[:, None], S, labels) for ei in e) / len(u)
+        model = Quantiser(Qs, 0.0, theta, 1.0, sc).expected_hac(a, slice(None), labels, S)
+        assert np.allclose(model, mc, rtol=0.03, atol=0.03 * np.abs(mc).max()), (S, model, mc)
+    var = Quantiser(Qs, 0.0, theta, 1.0).meat(a)
+    hac = Quantiser(Qs, 0.0, theta, 1.0).expected_hac(a, slice(None), labels, 4.5)
+    assert not np.allclose(var, hac, rtol=0.1)
+
+
+def test_a_1_khz_quantised_log_has_a_mu_interval_that_holds_the_truth(tmp_path, experiment):
+    # 3.5 s of the excite experiment at 1 kHz, quantisation alone, μ and J_s fitted (the
+    # rest from --base): with the encoder's zero at 0.97 of a step the fit that counted every
+    # row of a hold had μ 1.2e-5 high, 1.3 half-widths outside its interval (zeros from 0.93
+    # to 1 of a step: 1.1–1.3), its intervals taken at stop angles the fit had pulled a
+    # fraction of a step towards their readings; counting a run of one reading once, μ is
+    # within 1e-6 and well inside (docs/identify.md, "At 1 kHz")
+    truth = {"mu": 0.12, "J_s": 7.5, "load_mass": 23.0, "viscous": 2.0}
+    dt = 0.001
+    sched = schedule_on(experiment, dt)
+    t = np.arange(round(3.5 / dt) + 1) * dt
+    th, _ = oracle_theta(sched, t, truth)
+    u = 0.97 * Q
+    log = write_log(tmp_path / "log.csv", t, oracle.torque_at(sched, t + 1e-12),
+                    np.round((th + u) / Q) * Q - u)
+    base = tmp_path / "base.toml"
+    base.write_text('name = "b"\n[plant]\nload_mass = 23.0\nviscous = 2.0\n')
+    got, _ = run_identify(tmp_path, log, "--fit", "mu,J_s", "--base", str(base))
+    for name in ("mu", "J_s"):
+        p = got["params"][name]
+        lo, hi = p["ci95"]
+        assert lo <= truth[name] <= hi, (name, lo, truth[name], hi)
+        assert abs(p["value"] - truth[name]) <= 0.5 * (hi - lo) / 2, name
+    assert abs(got["params"]["mu"]["value"] - truth["mu"]) < 3e-6 * truth["mu"]
+
+
 def test_a_pure_quantisation_log_has_intervals_that_hold_the_truth(tmp_path, experiment):
     # no noise at all: the encoder's error is constant while the axis rests and a sawtooth of
     # its angle otherwise; the Jacobian-alone intervals miss (2 of 4 here), these hold

@@ -202,9 +202,15 @@ class Quantiser:
 
     def shared(self) -> float:
         """The correlation of the errors of two rows at the same angle (a run at rest):
-        C(0)/(σ_n² + Q²/12); 1 without noise, → 0 as the noise dithers the quantiser."""
-        return float(self.coefficients().sum() * self.scale ** 2
-                     / (self.sigma_n ** 2 + self.step ** 2 / 12))
+        C(0)/(σ_n² + Q²/12); 1 without noise, → 0 as the noise dithers the quantiser. (The
+        series to 4096 terms and its tail Σ_k>K 1/k² ≈ 1/(K + ½), damped as its first term:
+        exact to 1e-11 without noise, where the 64 terms of the meat give 0.99.)"""
+        K = 4096
+        k = np.arange(1, K + 1)
+        damp = np.exp(-4 * math.pi ** 2 * k ** 2 * (self.sigma_n / self.step) ** 2)
+        c0 = float(np.sum(damp / k ** 2) + damp[-1] / (K + 0.5))
+        return min(1.0, c0 * self.step ** 2 / (2 * math.pi ** 2)
+                   / (self.sigma_n ** 2 + self.step ** 2 / 12))
 
 
 def reading_weights(theta: np.ndarray, sigma: float) -> np.ndarray | None:
