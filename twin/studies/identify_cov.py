@@ -203,7 +203,7 @@ class Quantiser:
     def shared(self) -> float:
         """The correlation of the errors of two rows at the same angle (a run at rest):
         C(0)/(σ_n² + Q²/12); 1 without noise, → 0 as the noise dithers the quantiser. (The
-        series to 4096 terms and its tail Σ_k>K 1/k² ≈ 1/(K + ½), damped as its first term:
+        series to K = 4096 terms and its tail Σ_k>K 1/k² ≈ 1/(K + ½), damped as its K-th term:
         exact to 1e-11 without noise, where the 64 terms of the meat give 0.99.)"""
         K = 4096
         k = np.arange(1, K + 1)
