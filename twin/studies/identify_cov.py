@@ -228,11 +228,11 @@ def reading_weights(theta: np.ndarray, sigma: float) -> np.ndarray | None:
     the estimate rests on a few numbers whose errors, and their correlations, depend on the
     holds' angles modulo a step, which the fit does not determine (it moves each stop angle a
     fraction of a step towards its reading, and the covariance evaluated there came out
-    0.6× the true spread of μ at 1 kHz). Weighted this way, a generalised least squares for
-    that error (a run with one error is one observation), the estimate rests on the moving
-    rows: on the 6 s excite log each parameter's spread over the encoder's zero is 2.3–4.6×
-    smaller (μ's 2.6× at 200 Hz, 4.6× at 1 kHz), and the fitted angles are within a few
-    hundredths of a step of the truth.
+    0.6× the true spread of μ at 1 kHz). Weighted this way, a diagonal generalised least
+    squares for that error (a run with one error is one observation), the estimate rests on
+    the moving rows: on the 6 s excite log each parameter's spread over the encoder's zero
+    is 2.3–4.6× smaller (μ's 2.6× at 200 Hz, 4.6× at 1 kHz), and the fitted angles are
+    within a few hundredths of a step of the truth.
     """
     step = encoder_step(theta)
     if step is None:
