@@ -27,8 +27,8 @@ from scipy import stats
 from twin.core.plant import Plant, model_defaults
 from twin.core.scenario import Scenario
 from twin.errors import ScenarioError
-from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, reading_weights,
-                                       rest_runs, sandwich)
+from twin.studies.identify_cov import (Quantiser, covariance, encoder_step, rest_runs,
+                                       sandwich)
 from twin.studies.identify_log import Grid, Log
 from twin.studies.identify_problem import (BELT_PARAMS, FITTABLE, SOFT_L1_SCALE,  # noqa: F401
                                            Fittable,
@@ -133,11 +133,7 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     # behind a belt with the motor encoder logged, its angle is a second residual channel
     sigma_m = (noise_level(log.motor_angle) if base.plant.belt_stiffness is not None
                and log.motor_angle is not None and log.motor_velocity is not None else None)
-    # a quantised log's run of one reading counts as one observation (its rows share one
-    # error); not with the motor channel (whose covariance has no quantiser model)
-    def weights(lg):
-        return None if sigma_m is not None else reading_weights(lg.theta, sigma)
-    prob = Problem(log, names, base, window_s, sigma, sigma_motor=sigma_m, weights=weights(log))
+    prob = Problem(log, names, base, window_s, sigma, sigma_motor=sigma_m)
     grid, windows = prob.grid, prob.windows
     if log.n <= prob.n_free:
         raise ScenarioError("rows", f"{log.n} samples for {prob.n_free} unknowns ({len(names)} "
@@ -158,7 +154,7 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     # (not behind a belt: a coarse period's mean torque would average its excitation away)
     clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
     if clog is not None:
-        cp = Problem(clog, names, base, window_s, sigma, weights=weights(clog))
+        cp = Problem(clog, names, base, window_s, sigma)
         if clog.n > cp.n_free:
             pre = cp.solve(cp.x0(start), "linear", COARSE_TOL, 60)
             params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)

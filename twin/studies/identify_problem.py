@@ -21,6 +21,7 @@ from twin.core.scenario import Scenario, SensorConfig, SimConfig
 from twin.core.twin import Twin
 from twin.core.wormgear import EnergyCreatingMeshWarning
 from twin.errors import ScenarioError
+from twin.studies.identify_cov import reading_weights
 from twin.studies.identify_log import Grid, Log, control_grid
 from twin.studies.identify_windows import Window, make_windows
 
@@ -189,15 +190,16 @@ class Problem:
     moving window's θ̇₀), residuals (twin θ − measured θ)/σ at every row; with
     ``sigma_motor`` (a compliant plant, a log with the motor columns) then also
     (twin φ_m − logged φ_m)/σ_m at every row: the drive's motor encoder as a second channel.
-    ``weights``: per row of θ, the weight of its squared residual (None: 1; a quantised log's
-    runs of one reading, twin.studies.identify_cov.reading_weights)."""
+    On a quantised log (without the motor channel, whose covariance has no quantisation model)
+    each θ residual carries the square root of its row's weight: a run of one reading counts
+    as one observation (its rows share one error; twin.studies.identify_cov.reading_weights)."""
 
     def __init__(self, log: Log, names: tuple[str, ...], base: Scenario, window_s: float,
-                 sigma: float, grid: Grid | None = None, sigma_motor: float | None = None,
-                 weights: np.ndarray | None = None):
+                 sigma: float, grid: Grid | None = None, sigma_motor: float | None = None):
         self.log, self.sigma, self.sigma_motor = log, sigma, sigma_motor
-        self.row_scale = None if weights is None else np.sqrt(weights)   # θ residuals' factors
         self.motor = sigma_motor is not None
+        w = None if self.motor else reading_weights(log.theta, sigma)
+        self.row_scale = None if w is None else np.sqrt(w)      # the θ residuals' factors
         self.grid = grid if grid is not None else control_grid(log)
         self.windows = make_windows(log, self.grid, window_s, sigma)
         self.rp = Replay(log, self.grid, self.windows, base, names)
