@@ -177,8 +177,12 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     naive = covariance(J) * s2           # white noise: the Jacobian alone
     fit = prob.theta(x)
     step = encoder_step(meas)
+    # the noise before the quantiser: the residual variance less its Q²/12 (weighted as the
+    # fit weights the rows: a run of one reading counts once, not by its length)
+    w_sum = log.n if prob.row_scale is None else float(np.sum(prob.row_scale ** 2))
+    v_row = float(r[:log.n] @ r[:log.n]) * sigma ** 2 / max(w_sum - len(x), 1.0)
     quant = None if step is None or prob.motor else Quantiser(
-        step, math.sqrt(max(s2 * sigma ** 2 - step ** 2 / 12, 0.0)), fit, sigma)
+        step, math.sqrt(max(v_row - step ** 2 / 12, 0.0)), fit, sigma, prob.row_scale)
     labels = rest_runs(fit)
     if prob.motor:     # the motor channel's rows: each its own (its noise is white)
         labels = np.r_[labels, labels[-1] + 1 + np.arange(log.n)]

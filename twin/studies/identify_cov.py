@@ -138,6 +138,8 @@ class Quantiser:
     sigma_n: float
     theta: np.ndarray
     scale: float
+    row_scale: np.ndarray | None = None   # per row, the factor the fit's residual carries
+                                          # (:func:`reading_weights`, square-rooted)
 
     def coefficients(self) -> np.ndarray:
         k = np.arange(1, QUANT_HARMONICS + 1)
@@ -160,9 +162,88 @@ class Quantiser:
         """Var of Σ_i a_i e_i under this error model (a: n × P): the white noise and the
         quantisation's own variance on the diagonal (σ_n² + Q²/12), the quantisation's
         correlations between all pairs of rows."""
+        if self.row_scale is not None:     # the error of a weighted residual is weighted
+            a = a * self.row_scale[:, None]
         c_q0 = float(self.coefficients().sum())
         white = (self.sigma_n ** 2 + self.step ** 2 / 12) / self.scale ** 2 - c_q0
         return self.total(a) + white * (a.T @ a)
+
+    def expected_hac(self, a: np.ndarray, rows, labels: np.ndarray | None,
+                     S: float) -> np.ndarray:
+        """What :func:`long_run_variance` of the scores a_i e_i over ``rows`` (one window,
+        bandwidth S, runs of equal ``labels`` summed) would be on average if the errors were
+        this model's: Σ_|l|<S k(l/S) Σ_t E[g_t g_{t−l}ᵀ], each run's rows at one angle. The
+        kernel estimate is not the variance for these errors: the scores look nearly white
+        to Andrews' rule (S of 1–5 rows), while rows 4 to 40 apart, near one another in
+        angle (approaching and leaving a stop), have errors that partly cancel; measured on
+        the 6 s excite log at 1 kHz, weighted, the lags beyond S take 15–40 % off a window's
+        variance, and over the windows the HAC read up to 3× the model (median over encoder
+        zeros, its largest direction) where the model is exact. Compared with this
+        expectation, the HAC's excess is what the model does not explain."""
+        a = a[rows]
+        if self.row_scale is not None:
+            a = a * self.row_scale[rows][:, None]
+        theta = self.theta[rows]
+        c = self.coefficients()
+        k = np.arange(1, len(c) + 1)
+        white = (self.sigma_n ** 2 + self.step ** 2 / 12) / self.scale ** 2 - float(c.sum())
+        A, starts = _run_sums(a, labels)
+        th = theta[starts]
+        out = float(c.sum()) * (A.T @ A) + white * (a.T @ a)
+        for lag in range(1, min(len(A), math.ceil(S))):
+            w = float(parzen(np.array(lag / S)))
+            if w <= 0:
+                break
+            d = th[lag:] - th[:-lag]
+            C = np.cos(2 * math.pi / self.step * np.outer(d, k)) @ c
+            G = (A[lag:] * C[:, None]).T @ A[:-lag]
+            out += w * (G + G.T)
+        return out
+
+    def shared(self) -> float:
+        """The correlation of the errors of two rows at the same angle (a run at rest):
+        C(0)/(σ_n² + Q²/12); 1 without noise, → 0 as the noise dithers the quantiser. (The
+        series to K = 4096 terms and its tail Σ_k>K 1/k² ≈ 1/(K + ½), damped as its K-th term:
+        exact to 1e-11 without noise, where the 64 terms of the meat give 0.99.)"""
+        K = 4096
+        k = np.arange(1, K + 1)
+        damp = np.exp(-4 * math.pi ** 2 * k ** 2 * (self.sigma_n / self.step) ** 2)
+        c0 = float(np.sum(damp / k ** 2) + damp[-1] / (K + 0.5))
+        return min(1.0, c0 * self.step ** 2 / (2 * math.pi ** 2)
+                   / (self.sigma_n ** 2 + self.step ** 2 / 12))
+
+
+def reading_weights(theta: np.ndarray, sigma: float) -> np.ndarray | None:
+    """Per row, the weight of its squared residual in the fit: a run of L consecutive rows
+    with one and the same reading of a quantised log counts as L/(1 + (L − 1)ρ) rows (weight
+    1/(1 + (L − 1)ρ) each: the effective number of L draws correlated by ρ), ρ the
+    correlation of their errors (:meth:`Quantiser.shared`, with the noise σ_n² = σ² − Q²/12
+    from the log's noise level σ). None (all 1) when θ is not quantised or the noise
+    dithers the quantiser (ρ → 0: with 1e-5 rad of noise on the 1e-4° step, 0 to the
+    last bit).
+
+    Why: without noise the rows of a run at rest share one error, a single draw of the
+    quantiser (uniform over a step), which unit weights count L times. A hold of a few
+    hundred rows then outweighs a thousand moving rows whose errors are nearly independent:
+    the estimate rests on a few numbers whose errors, and their correlations, depend on the
+    holds' angles modulo a step, which the fit does not determine (it moves each stop angle a
+    fraction of a step towards its reading, and the covariance evaluated there came out
+    0.6× the true spread of μ at 1 kHz). Weighted this way, a diagonal generalised least
+    squares for that error (a run with one error is one observation), the estimate rests on
+    the moving rows: on the 6 s excite log each parameter's spread over the encoder's zero
+    is 2.3–4.6× smaller (μ's 2.6× at 200 Hz, 4.6× at 1 kHz), and the fitted angles are
+    within a few hundredths of a step of the truth.
+    """
+    step = encoder_step(theta)
+    if step is None:
+        return None
+    rho = Quantiser(step, math.sqrt(max(sigma ** 2 - step ** 2 / 12, 0.0)),
+                    np.zeros(0), 1.0).shared()
+    new = np.r_[True, theta[1:] != theta[:-1]]
+    lab = np.cumsum(new)
+    L = np.bincount(lab)[lab].astype(float)
+    w = 1.0 / (1.0 + (L - 1.0) * rho)
+    return None if np.all(w == 1.0) else w
 
 
 def encoder_step(theta: np.ndarray) -> float | None:
@@ -208,9 +289,12 @@ def sandwich(J: np.ndarray, r: np.ndarray, P: int, blocks, f_scale: float | None
     ``quantiser``: the encoder's error model (:class:`Quantiser`); its covariance of the
     scores is exact for white noise and quantisation, whose correlations the HAC cannot see
     (rows far apart in time, in other windows, and a run at rest whose error the fit's start
-    value absorbs: its residual is smaller than its error). The meat is then the larger of the
-    two in every direction: the model's plus the positive part of (HAC − model), so that a
-    correlation the model does not have (a misfit) still widens the intervals."""
+    value absorbs: its residual is smaller than its error). The meat is then the model's plus
+    the positive part of (HAC − what the HAC would read under the model,
+    :meth:`Quantiser.expected_hac`), so that a correlation the model does not have (a misfit)
+    still widens the intervals, while the kernel estimate's own bias on quantisation errors
+    does not (with white noise, a dithered quantiser, that expectation is the model itself:
+    the larger of the two in every direction)."""
     psi_w, h = soft_l1_weights(r, f_scale)
     Jt = np.zeros((len(r), P))
     for rows, cols in blocks:
@@ -223,15 +307,19 @@ def sandwich(J: np.ndarray, r: np.ndarray, P: int, blocks, f_scale: float | None
     Bf = Binv[np.ix_(finite, finite)]
     a = Jt[:, finite] * psi_w[:, None]          # each row's weight on its error
     meat = np.zeros((finite.sum(), finite.sum()))
+    expect = np.zeros_like(meat)       # the HAC's own reading of the model's errors
     for rows, _ in blocks:
-        meat += long_run_variance(a[rows] * r[rows, None],
-                                  labels=None if labels is None else labels[rows])
+        lab = None if labels is None else labels[rows]
+        g = a[rows] * r[rows, None]
+        S = bandwidth(_run_sums(g, lab)[0])
+        meat += long_run_variance(g, S, lab)
+        if quantiser is not None:
+            expect += quantiser.expected_hac(a, rows, lab, S)
     if dof_correction:
         n, p = len(r), J.shape[1]
         meat *= n / max(n - p, 1)
-    if quantiser is not None:   # the larger of the two in every direction
-        model = quantiser.meat(a)
-        meat = model + _positive_part(meat - model)
+    if quantiser is not None:   # the model, widened by what the HAC sees beyond it
+        meat = quantiser.meat(a) + _positive_part(meat - expect)
     cov = Bf @ meat @ Bf
     idx = np.flatnonzero(finite)
     out[np.ix_(idx, idx)] = cov
