@@ -142,6 +142,10 @@ def _add_bench_identify_excite(sub) -> None:
     i.add_argument("--out", help="output directory (default runs/identify/<log name>/)")
     i.add_argument("--window", type=float, metavar="S",
                    help="multiple-shooting window length in s (default 1)")
+    i.add_argument("--workers", type=int,
+                   help="processes replaying the Jacobian's columns at once, this one "
+                        "included (default: one per core, at most one per core used; 1: "
+                        "serial; a short log is always fitted serially)")
     e = sub.add_parser("excite", help="write an identification experiment (open-loop torque)")
     e.add_argument("--duration", type=float, default=20.0, help="s (default 20)")
     e.add_argument("--out", required=True, metavar="FILE.toml", help="scenario file to write")

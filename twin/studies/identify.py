@@ -33,6 +33,7 @@ from twin.studies.identify_log import Grid, Log
 from twin.studies.identify_problem import (BELT_PARAMS, FITTABLE, SOFT_L1_SCALE,  # noqa: F401
                                            Fittable,
                                            Problem, coarse_log, carry_starts)
+from twin.studies.identify_pool import replay_pool
 from twin.studies.identify_windows import Window, make_windows, noise_level  # noqa: F401
 
 DEFAULT_FIT = tuple(n for n in FITTABLE if n not in BELT_PARAMS)   # + the belt's on a belt base
@@ -117,9 +118,13 @@ def default_window(base: Scenario) -> float:
 
 
 def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
-             window_s: float | None = None) -> Identification:
+             window_s: float | None = None, workers: int | None = None) -> Identification:
     """Fit ``names`` (see :data:`FITTABLE`) to the log, the rest of the plant from ``base``;
-    windows of ``window_s`` (None: :func:`default_window`)."""
+    windows of ``window_s`` (None: :func:`default_window`). The Jacobians' replays run on
+    ``workers`` processes (None: one per core; 1: all here) when the log is long enough for
+    that to pay (:func:`twin.studies.identify_pool.replay_pool`): the result is the same bit
+    for bit. A script calling this needs the ``if __name__ == "__main__":`` guard of
+    multiprocessing's spawn start method."""
     t_wall = time.perf_counter()
     names = tuple(names)
     base = base if base is not None else Scenario("identify")
@@ -145,33 +150,37 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
         v = getattr(base.plant, n)
         start.append(float(v if v is not None else defaults.get(n, 0.0)))
     P, specs, nfev, njev = len(names), prob.specs, 0, 0
-    params = start
-    # A fast log is first fitted on a coarse copy of itself (m times cheaper per replay) to
-    # get near the optimum, where the full-rate fit then needs only a few iterations. The
-    # coarse fit is itself off by the averaging of its torques (a few per cent): converged to
-    # COARSE_TOL, not further (1e-6 took 14 Jacobians where 1e-3 takes 8, the full-rate fit
-    # after it the same 4 either way, the result the same to 1e-9).
-    # (not behind a belt: a coarse period's mean torque would average its excitation away)
-    clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
-    if clog is not None:
-        cp = Problem(clog, names, base, window_s, sigma)
-        if clog.n > cp.n_free:
-            pre = cp.solve(cp.x0(start), "linear", COARSE_TOL, 60)
-            params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)
-    # Gauss-Newton first (from far away nearly every residual would look like an outlier to
-    # the robust loss, which then crawls), then the robust loss from there, so that a few bad
-    # samples (glitches, a missed torque change) do not pull the fit.
-    x0 = prob.x0(params)
-    if clog is not None and clog.n > cp.n_free:
-        carry_starts(cp, pre.x, prob, x0)
-    first = prob.solve(x0, "linear", 1e-7, 60)
-    res = prob.solve(first.x, "soft_l1", 1e-9, 40)
-    nfev += first.nfev + res.nfev
-    njev += (first.njev or 0) + (res.njev or 0)
-    resid, jac, meas = prob.resid, prob.jac, log.theta
-    x = res.x
-    r = resid(x)
-    J = jac(x)
+    with replay_pool(workers, prob) as pool:
+        prob.pool = pool
+        params = start
+        # A fast log is first fitted on a coarse copy of itself (m times cheaper per replay) to
+        # get near the optimum, where the full-rate fit then needs only a few iterations. The
+        # coarse fit is itself off by the averaging of its torques (a few per cent): converged to
+        # COARSE_TOL, not further (1e-6 took 14 Jacobians where 1e-3 takes 8, the full-rate fit
+        # after it the same 4 either way, the result the same to 1e-9).
+        # (not behind a belt: a coarse period's mean torque would average its excitation away)
+        clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
+        if clog is not None:
+            cp = Problem(clog, names, base, window_s, sigma)
+            cp.pool = pool
+            if clog.n > cp.n_free:
+                pre = cp.solve(cp.x0(start), "linear", COARSE_TOL, 60)
+                params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)
+        # Gauss-Newton first (from far away nearly every residual would look like an outlier to
+        # the robust loss, which then crawls), then the robust loss from there, so that a few bad
+        # samples (glitches, a missed torque change) do not pull the fit.
+        x0 = prob.x0(params)
+        if clog is not None and clog.n > cp.n_free:
+            carry_starts(cp, pre.x, prob, x0)
+        first = prob.solve(x0, "linear", 1e-7, 60)
+        res = prob.solve(first.x, "soft_l1", 1e-9, 40)
+        nfev += first.nfev + res.nfev
+        njev += (first.njev or 0) + (res.njev or 0)
+        resid, jac, meas = prob.resid, prob.jac, log.theta
+        x = res.x
+        r = resid(x)
+        J = jac(x)
+        prob.pool = None
     dof = max(len(r) - len(x), 1)
     s2 = float(r @ r) / dof              # residual variance (in units of the noise estimate²)
     naive = covariance(J) * s2           # white noise: the Jacobian alone

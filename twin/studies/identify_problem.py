@@ -89,6 +89,9 @@ class Replay:
         self.moving = [i for i, w in enumerate(windows) if not w.rest]
         self._last_plant = None
 
+    def __getstate__(self):     # pickled for a helper process: without the plant cache
+        return dict(self.__dict__, _last_plant=None)
+
     def plant(self, values) -> Plant:
         """The candidate's plant; the last one again for the same values (the replays of a
         Jacobian's start-value columns share the residual's parameters)."""
@@ -212,6 +215,8 @@ class Problem:
             self.row_window = np.r_[self.row_window, self.row_window]
         self._cache: dict = {}   # least_squares asks for r, then J, at the same x
         self._jac_at = None      # (x's bytes, J) of the last Jacobian
+        self.pool = None         # a ReplayPool (twin.studies.identify_pool): the Jacobian's
+                                 # replays shared with its processes
 
     def x0(self, params) -> np.ndarray:
         w = self.windows
@@ -282,33 +287,54 @@ class Problem:
     def _jac(self, x) -> np.ndarray:
         r = self.resid(x)
         n, P, nW, moving = len(r), self.P, self.nW, self.moving
+        m0 = P + nW + len(moving)
         J = np.zeros((n, len(x)))
+        steps, xs = [], []       # the candidates, each replayed once (replays): in order
         for j, f in enumerate(self.specs):
             h = FD_REL * f.typical
             if x[j] + h > self.hi[j]:
                 h = -h
             xp = x.copy()
             xp[j] += h
-            J[:, j] = (self._r(xp) - r) / h
+            steps.append(h)
+            xs.append(xp)
         xp = x.copy()
         xp[P:P + nW] += FD_THETA
-        J[np.arange(n), P + self.row_window] = (self._r(xp) - r) / FD_THETA
+        xs.append(xp)
         if self.motor:       # each window's motor start acts on its own rows of both channels
-            m0 = P + nW + len(moving)
-            for g in range(1):
-                xp = x.copy()
-                xp[m0 + g * nW:m0 + (g + 1) * nW] += FD_MOTOR
-                J[np.arange(n), m0 + g * nW + self.row_window] = (self._r(xp) - r) / FD_MOTOR
+            xp = x.copy()
+            xp[m0:m0 + nW] += FD_MOTOR
+            xs.append(xp)
         if moving:
             xp = x.copy()
-            xp[P + nW:P + nW + len(moving)] += FD_OMEGA
-            d = (self._r(xp) - r) / FD_OMEGA
+            xp[P + nW:m0] += FD_OMEGA
+            xs.append(xp)
+        rs = iter(self.replays(xs))
+        for j, h in enumerate(steps):
+            J[:, j] = (next(rs) - r) / h
+        J[np.arange(n), P + self.row_window] = (next(rs) - r) / FD_THETA
+        if self.motor:
+            J[np.arange(n), m0 + self.row_window] = (next(rs) - r) / FD_MOTOR
+        if moving:
+            d = (next(rs) - r) / FD_OMEGA
             col = np.full(nW, -1)
             col[moving] = P + nW + np.arange(len(moving))
             c = col[self.row_window]
             m = c >= 0
             J[np.flatnonzero(m), c[m]] = d[m]
         return J
+
+    def replays(self, xs) -> list[np.ndarray]:
+        """The residuals at each of the candidates xs (not cached): shared with the helper
+        processes of ``self.pool`` if one is set (twin.studies.identify_pool), else one
+        after another here; the same floats either way."""
+        if self.pool is not None:
+            return self.pool.map(self, xs, self._r)
+        return [self._r(xp) for xp in xs]
+
+    def __getstate__(self):
+        # what a helper process gets: the problem without its caches and pool
+        return dict(self.__dict__, _cache={}, _jac_at=None, pool=None)
 
     def solve(self, x0, loss: str, tol: float, max_nfev: int):
         return optimize.least_squares(self.resid, x0, jac=self.jac, bounds=(self.lo, self.hi),

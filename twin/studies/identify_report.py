@@ -144,6 +144,7 @@ def belt_note(ident: Identification) -> str:
             "(docs/identify.md, \"A compliant axis\"); check belt_stiffness with a-axis frf")
 
 
+EXIT_STOPPED = 1     # a replay helper process died (as a sweep's cluster failing: formats.md)
 MISFIT_RATIO = 2.0   # rms residual / noise level above which the fit is said not to explain the log
 
 
@@ -169,7 +170,8 @@ def main(args) -> int:
     from twin.errors import ScenarioError
     from twin.studies.identify import identify, parse_fit
     from twin.studies.identify_log import read_log
-    from twin.outputs.report import EXIT_INTERRUPTED, EXIT_OK, cannot_write
+    from twin.studies.identify_pool import PoolFailure
+    from twin.outputs.report import EXIT_INTERRUPTED, EXIT_OK, cannot_write, one_line
     from twin.core.scenario import Scenario, load_scenario
 
     log = read_log(args.log)
@@ -179,12 +181,17 @@ def main(args) -> int:
     if window is not None and not (window > 0 and window < float("inf")):
         raise ScenarioError("--window", f"must be a positive number of seconds, got {window!r}",
                             log.source)
+    workers = checks.workers(args.workers, "--workers", log.source)
     out = checks.out_dir(args.out, Path("runs") / "identify" / Path(args.log).stem, OUTPUTS,
                          "--out", log.source)
     try:
-        ident = identify(log, names, base, window)
+        ident = identify(log, names, base, window, workers)
     except ScenarioError:
         raise
+    except PoolFailure as e:
+        print(f"error: {log.source}: fit: {one_line(e)}; nothing written (the set in {out}/ "
+              "is as it was)", file=sys.stderr)
+        return EXIT_STOPPED
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
         # what the optimizer cannot digest (residuals that overflow, an SVD that does not
         # converge) is the log's: one line, nothing written
