@@ -147,6 +147,8 @@ def test_a_bad_worker_count_is_exit_2_naming_the_option(tmp_path, capsys, value)
     assert code == 2 and not (tmp_path / "o").exists()
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--workers" in err
+    if value != "two":          # the shared check of sweep's and tune's --workers
+        assert "--workers: must be an integer >= 1 and <= " in err
 
 
 def test_a_script_without_the_main_guard_is_told_so(tmp_path):
@@ -164,3 +166,14 @@ def test_a_script_without_the_main_guard_is_told_so(tmp_path):
     last = p.stderr.strip().splitlines()[-1]
     assert "PoolFailure: a replay helper process could not start (exit status 1)" in last
     assert 'if __name__ == "__main__":' in last and "--workers 1" in last
+
+
+
+def test_a_daemonic_process_fits_serially(log, monkeypatch):
+    # a multiprocessing pool's or Dask's worker may not have children: there it stays serial
+    import types
+    monkeypatch.setattr(identify_pool, "POOL_MIN_PERIODS", 0)
+    monkeypatch.setattr(multiprocessing, "current_process",
+                        lambda: types.SimpleNamespace(daemon=True))
+    with replay_pool(2, problem(log)) as pool:
+        assert pool is None

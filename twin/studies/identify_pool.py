@@ -40,10 +40,11 @@ from twin.errors import TwinError
 from twin.stop import POLL_S
 
 START_METHOD = "spawn"
-# Replay periods (control periods, one per row of the grid, summed over the windows, times the
-# replays of one Jacobian) below which a fit stays serial: there a helper's start-up (~0.7 s of
-# CPU) is not repaid. Measured (docs/identify.md, "Cost"): ...
-POOL_MIN_PERIODS = 20_000
+# Replay periods (control periods of the grid, summed over the windows, times the replays of
+# one Jacobian) below which a fit stays serial: there the helpers' start-up (~0.7 s of CPU each,
+# competing with this process for the cores) is not repaid (docs/identify.md, "Parallel
+# Jacobian": measured). 6 replays of a 5 s log at 1 kHz; every test log is below it.
+POOL_MIN_PERIODS = 30_000
 JOIN_S = 2.0    # s a terminated helper may take to go before it is killed
 
 
@@ -249,13 +250,15 @@ def periods_per_jacobian(prob) -> int:
 
 @contextlib.contextmanager
 def replay_pool(workers: int | None, prob):
-    """A ReplayPool of ``workers`` processes in all (None: one per core), at most one per core
-    and per replay of a Jacobian, for a fit whose Jacobians replay at least
-    :data:`POOL_MIN_PERIODS` periods; else None (the serial fit). Closed when the block ends,
-    however it ends."""
+    """A ReplayPool of ``workers`` helpers (None: one per core), at most one per core and per
+    replay of a Jacobian, for a fit whose Jacobians replay at least :data:`POOL_MIN_PERIODS`
+    periods, in a process that may start processes; else None (the serial fit). Closed when
+    the block ends, however it ends."""
     n = default_workers() if workers is None else workers
     n = min(n, default_workers(), replays_per_jacobian(prob))
-    if n < 2 or periods_per_jacobian(prob) < POOL_MIN_PERIODS:
+    # a daemonic process (a multiprocessing pool's or Dask's worker) may not start processes
+    if n < 2 or periods_per_jacobian(prob) < POOL_MIN_PERIODS or \
+            multiprocessing.current_process().daemon:
         yield None
         return
     with ReplayPool(n) as pool:
