@@ -3,9 +3,10 @@
 A forward-difference Jacobian of :class:`twin.studies.identify_problem.Problem` is one replay
 of the log per parameter plus one for all windows' θ₀ (and one for all moving windows' θ̇₀,
 one for the motor starts): independent of one another. :class:`ReplayPool` runs them on
-``workers - 1`` helper processes and this one, each replay computed by the same code on the
-same candidate, so the Jacobian is bit for bit the serial one (the caller assembles it in
-the same order from the same floats).
+helper processes, this one handing them out as each helper is free (and replaying itself only
+while none is ready yet), each replay computed by the same code on the same candidate, so the
+Jacobian is bit for bit the serial one (the caller assembles it in the same order from the
+same floats).
 
 * Start method ``spawn``: a helper is a fresh interpreter, whatever threads this process holds
   (a Dask client, a Rerun or OPC UA thread, OpenBLAS' pool); ``fork`` could copy a lock held by
@@ -58,8 +59,8 @@ def default_workers() -> int:
 
 
 def _serve(conn, errstate: dict) -> None:
-    """A helper: import the replay, say it is ready, then replay candidates until told to
-    stop or this process's end of the pipe closes."""
+    """A helper: import the replay, say it is ready, then replay candidates until it is
+    terminated or the fit's end of the pipe closes."""
     import twin.studies.identify_problem  # noqa: F401  (before "ready": unpickling needs it)
     np.seterr(**errstate)
     problems = {}
@@ -67,8 +68,6 @@ def _serve(conn, errstate: dict) -> None:
         conn.send(("ready",))
         while True:
             msg = conn.recv()
-            if msg[0] == "stop":
-                return
             if msg[0] == "problem":
                 problems[msg[1]] = pickle.loads(msg[2])
                 continue
