@@ -216,7 +216,11 @@ class Problem:
     def x0(self, params) -> np.ndarray:
         w = self.windows
         x = list(params) + [v.theta0 for v in w] + [w[i].omega0 for i in self.moving]
-        if self.motor:
+        if self.motor:       # θ₀, θ̇₀ from the motor encoder (twin.studies.identify_belt)
+            from twin.studies.identify_belt import motor_starts
+            th0, om0 = motor_starts(self, params)
+            P, nW = len(params), self.nW
+            x[P:P + nW], x[P + nW:P + nW + len(self.moving)] = list(th0), list(om0)
             t0 = [v.g0 * self.grid.dt for v in w]
             log = self.log
             x += list(np.interp(t0, log.t, log.motor_angle))
