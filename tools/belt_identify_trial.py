@@ -2,6 +2,8 @@
 compliant base, logged from tests/oracle_belt.py, fitted by twin.studies.identify.
 
     PYTHONPATH=. python tools/belt_identify_trial.py --dur 1.5
+    PYTHONPATH=. python tools/belt_identify_trial.py --dur 1.5 --kstart 1.1e4   # fit from 1.1e4
+    PYTHONPATH=. python tools/belt_identify_trial.py --dur 1.5 --seed 2         # other noise
 """
 import sys, time, math, dataclasses
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
@@ -48,18 +50,23 @@ ap.add_argument("--window", type=float, default=None)
 ap.add_argument("--t0", type=float, default=0.0)
 ap.add_argument("--t1", type=float, default=None)
 ap.add_argument("--rigidbase", default="truth")
+ap.add_argument("--kstart", type=float, default=None, help="the fit's start k (default: --kb)")
+ap.add_argument("--seed", type=int, default=1, help="noise draw (θ: this seed; motor: 11 for 1, else seed + 100)")
 a = ap.parse_args()
-log, base, o, exp = make(a.dur, k_base=a.kb, c_base=a.cb)
-rng = np.random.default_rng(11)
+log, base, o, exp = make(a.dur, k_base=a.kb, c_base=a.cb, seed=a.seed)
+rng = np.random.default_rng(11 if a.seed == 1 else a.seed + 100)
 ph = o["motor_angle"] + rng.normal(0, a.mnoise, log.n)
 sel = (log.t >= a.t0 - 1e-12) & (log.t <= (a.t1 if a.t1 else 1e9) + 1e-12)
 log = Log(log.t[sel] - log.t[sel][0], log.tau_m[sel], log.theta[sel], None, 0.0, "log",
           None if a.nomotor else ph[sel], None if a.nomotor else log.motor_velocity[sel])
 if a.rigidbase == "model":
     base = from_dict({"name": "b", "plant": {"belt_stiffness": a.kb, "belt_damping": a.cb}})
+if a.kstart is not None:
+    base = from_dict({"name": "b", "plant": {**base.plant.overrides(), "belt_stiffness": a.kstart}})
 names = tuple(a.names.split(","))
 t0 = time.perf_counter()
 r = identify(log, names, base, a.window)
-print(f"n={log.n} windows={len(r.windows)} wall={time.perf_counter()-t0:.1f}s nfev={r.nfev} njev={r.njev} rms={r.rms_residual_rad:.3g} noise={r.noise_rad:.3g} {r.status}")
+rm = "-" if r.rms_motor_rad is None else f"{r.rms_motor_rad:.3g}"
+print(f"n={log.n} windows={len(r.windows)} wall={time.perf_counter()-t0:.1f}s nfev={r.nfev} njev={r.njev} rms={r.rms_residual_rad:.3g} rms_motor={rm} noise={r.noise_rad:.3g} {r.status}")
 for n in names:
     print(f"  {n}: {r.value[n]:.6g} [{r.ci95[n][0]:.6g}, {r.ci95[n][1]:.6g}] ident={r.identifiable[n]}")

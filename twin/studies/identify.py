@@ -65,6 +65,7 @@ class Identification:
     nfev: int
     njev: int
     status: str
+    rms_motor_rad: float | None = None   # behind a belt with the motor channel: its rms residual
 
     def plant_table(self) -> dict:
         """The calibrated [plant]: the base's overrides with the identifiable values."""
@@ -88,7 +89,9 @@ class Identification:
                 "uniform_log": bool(self.grid.uniform),
                 "encoder_step_rad": None if self.encoder_step is None else float(self.encoder_step),
                 "wall_time_s": float(self.wall_s),
-                "nfev": int(self.nfev), "njev": int(self.njev), "status": self.status}
+                "nfev": int(self.nfev), "njev": int(self.njev), "status": self.status,
+                "rms_motor_residual_rad": (None if self.rms_motor_rad is None
+                                           else float(self.rms_motor_rad))}
 
 
 def parse_fit(text: str | None, source: str | None = None) -> tuple[str, ...]:
@@ -184,6 +187,13 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
         labels = np.r_[labels, labels[-1] + 1 + np.arange(log.n)]
     cov = sandwich(J, r, P, prob.blocks(), SOFT_L1_SCALE, labels=labels, quantiser=quant)
     tq = float(stats.t.ppf(0.975, dof))
+    belt_ok, rms_m = True, None
+    if prob.motor and any(n in BELT_PARAMS for n in names):
+        # behind a belt: not identifiable when the fit left the motor channel above its noise
+        # (not converged) or the log barely moves the belt (twin.studies.identify_belt)
+        from twin.studies.identify_belt import MIN_SIGNAL, MOTOR_RMS_MAX, belt_check
+        rms_m, signal = belt_check(prob, x, fit)
+        belt_ok = rms_m <= MOTOR_RMS_MAX * sigma_m and signal >= MIN_SIGNAL
     value, ci, ident, basev, half_j = {}, {}, {}, {}, {}
     for j, n in enumerate(names):
         v = float(x[j])
@@ -191,12 +201,13 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
         half = tq * math.sqrt(cov[j, j]) if ok else math.inf
         half_j[n] = tq * math.sqrt(naive[j, j]) if ok else math.inf
         value[n], ci[n] = v, (v - half, v + half)
-        ident[n] = half < IDENTIFIABLE_REL * max(abs(v), specs[j].typical)
+        ident[n] = (half < IDENTIFIABLE_REL * max(abs(v), specs[j].typical)
+                    and (belt_ok or n not in BELT_PARAMS))
         basev[n] = start[j]
     return Identification(
         names=names, value=value, ci95=ci, half_jacobian=half_j, identifiable=ident, base=basev,
         rms_residual_rad=float(np.sqrt(np.mean((fit - meas) ** 2))), n_samples=log.n,
         noise_rad=sigma, windows=windows, grid=grid, log=log, theta_fit=fit,
         base_plant=base.plant.overrides(), encoder_step=step, wall_s=time.perf_counter() - t_wall,
-        nfev=int(nfev), njev=int(njev), status=res.message)
+        nfev=int(nfev), njev=int(njev), status=res.message, rms_motor_rad=rms_m)
 

@@ -31,3 +31,24 @@ def motor_starts(prob, params) -> tuple[np.ndarray, np.ndarray]:
     theta0 = (np.interp(t0, log.t, log.motor_angle) - delta) / v.ratio
     omega0 = np.interp(t0[prob.moving], log.t, log.motor_velocity) / v.ratio
     return theta0, omega0
+
+
+MOTOR_RMS_MAX = 1.5    # a belt fit whose motor residual is above this × σ_m has not converged
+MIN_SIGNAL = 100.0     # the fitted twist's variation inside the windows, Σ(δ − δ̄_w)²/σ_m², at
+                       # least this × the number of windows (noise fitted as ringing gives ~3)
+
+
+def belt_check(prob, x, theta_fit: np.ndarray) -> tuple[float, float]:
+    """(rms of the motor channel's residual (rad), the belt's signal: the fitted twist's
+    variation about each window's mean, in σ_m² per window) at the fitted unknowns x."""
+    P = prob.P
+    phm = prob.motor_angle(x)
+    ratio = prob.rp.plant(x[:P]).belt.values.ratio
+    delta = phm - ratio * theta_fit
+    s = 0.0
+    for w in prob.windows:
+        d = delta[w.rows]
+        if len(d):
+            s += float(np.sum((d - d.mean()) ** 2))
+    rms = float(np.sqrt(np.mean((phm - prob.log.motor_angle) ** 2)))
+    return rms, s / prob.sigma_motor ** 2 / max(len(prob.windows), 1)
