@@ -189,11 +189,13 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     tq = float(stats.t.ppf(0.975, dof))
     belt_ok, rms_m = True, None
     if prob.motor and any(n in BELT_PARAMS for n in names):
-        # behind a belt: not identifiable when the fit left the motor channel above its noise
-        # (not converged) or the log barely moves the belt (twin.studies.identify_belt)
+        # behind a belt: not identifiable when the fit stopped on its evaluation budget or
+        # left the motor channel above its noise (not converged), or the log barely moves the
+        # belt (twin.studies.identify_belt)
         from twin.studies.identify_belt import MIN_SIGNAL, MOTOR_RMS_MAX, belt_check
         rms_m, signal = belt_check(prob, x, fit)
-        belt_ok = rms_m <= MOTOR_RMS_MAX * sigma_m and signal >= MIN_SIGNAL
+        belt_ok = (res.status != 0 and rms_m <= MOTOR_RMS_MAX * sigma_m
+                   and signal >= MIN_SIGNAL)
     value, ci, ident, basev, half_j = {}, {}, {}, {}, {}
     for j, n in enumerate(names):
         v = float(x[j])
