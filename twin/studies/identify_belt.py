@@ -34,7 +34,7 @@ def motor_starts(prob, params) -> tuple[np.ndarray, np.ndarray]:
 
 
 MOTOR_RMS_MAX = 1.1    # a belt fit whose motor residual is above this × σ_m has not converged
-                       # (0.94…1.0 measured at converged fits; 1.17 on one that stopped 0.3 % off)
+                       # (0.94…1.00 measured at converged fits; 1.17 on one that stopped 0.3 % off)
 MIN_SIGNAL = 100.0     # the fitted twist's variation inside the windows, Σ(δ − δ̄_w)²/σ_m², at
                        # least this × the number of windows (noise fitted as ringing gives ~3)
 

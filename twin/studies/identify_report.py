@@ -139,9 +139,10 @@ def belt_note(ident: Identification) -> str:
     """The belt fit's standing warning (docs/identify.md, "A compliant axis"), else ""."""
     if not any(n in BELT for n in ident.names):
         return ""
-    return ("the belt fit is experimental: on oracle logs it has landed 3-13 % off the truth "
-            "with the residual at the noise level, depending on the experiment and the start "
-            "(docs/identify.md, \"A compliant axis\"); check belt_stiffness with a-axis frf")
+    return ("the belt fit is experimental: on oracle logs of one experiment it lands within "
+            "0.04 % when started within -17…+8 % of the truth, but an interval has missed the "
+            "truth by a little and a far start is only flagged (docs/identify.md, \"A compliant "
+            "axis\"); check belt_stiffness with a-axis frf")
 
 
 MISFIT_RATIO = 2.0   # rms residual / noise level above which the fit is said not to explain the log
