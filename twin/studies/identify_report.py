@@ -123,6 +123,8 @@ def summary_lines(ident: Identification) -> list[str]:
     lines.append(f"  rms residual {ident.rms_residual_rad:.3g} rad (noise "
                  f"{ident.noise_rad:.3g} rad), {ident.n_samples} samples, "
                  f"{len(ident.windows)} windows, {ident.wall_s:.2f} s")
+    if ident.rms_motor_rad is not None:     # behind a belt: θ's residual says little of k
+        lines.append(f"  motor angle rms residual {ident.rms_motor_rad:.3g} rad")
     lines += [f"  note: {n}" for n in notes(ident)]
     return lines
 
