@@ -123,6 +123,8 @@ def summary_lines(ident: Identification) -> list[str]:
     lines.append(f"  rms residual {ident.rms_residual_rad:.3g} rad (noise "
                  f"{ident.noise_rad:.3g} rad), {ident.n_samples} samples, "
                  f"{len(ident.windows)} windows, {ident.wall_s:.2f} s")
+    if ident.rms_motor_rad is not None:     # behind a belt: θ's residual says little of k
+        lines.append(f"  motor angle rms residual {ident.rms_motor_rad:.3g} rad")
     lines += [f"  note: {n}" for n in notes(ident)]
     return lines
 
@@ -139,9 +141,10 @@ def belt_note(ident: Identification) -> str:
     """The belt fit's standing warning (docs/identify.md, "A compliant axis"), else ""."""
     if not any(n in BELT for n in ident.names):
         return ""
-    return ("the belt fit is experimental: on oracle logs it has landed 3-13 % off the truth "
-            "with the residual at the noise level, depending on the experiment and the start "
-            "(docs/identify.md, \"A compliant axis\"); check belt_stiffness with a-axis frf")
+    return ("the belt fit is experimental: on oracle logs of one experiment it lands within "
+            "0.04 % when started within -17…+8 % of the truth, but an interval has missed the "
+            "truth by a little and a far start is only flagged (docs/identify.md, \"A compliant "
+            "axis\"); check belt_stiffness with a-axis frf")
 
 
 EXIT_STOPPED = 1     # a replay helper process died (as a sweep's cluster failing: formats.md)
