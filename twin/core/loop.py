@@ -24,9 +24,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from twin.core.result import MOTOR_COLUMNS, Result
+from twin.core.result import MOTOR_COLUMNS, Result, per_row
 from twin.core.sensors import Encoder
-from twin.core.twin import Twin, per_row
+from twin.core.twin import Twin
 from twin.errors import ScenarioError
 
 CONTROLLER_FAILED = "controller_failed"   # Result.status when the controller broke

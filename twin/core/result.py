@@ -60,3 +60,13 @@ class Result:
     @property
     def duration(self) -> float:
         return float(self.t[-1]) if len(self.t) else 0.0
+
+
+def per_row(values: list, starts: list, rows: int, before: float) -> np.ndarray:
+    """A value per row from values held from each start row on (``before`` if none)."""
+    if not values:
+        return np.full(rows, before)
+    counts = np.diff(np.append(np.asarray(starts, dtype=np.int64), rows))
+    counts[-1] = max(counts[-1], 0)
+    out = np.repeat(np.asarray(values, dtype=float), counts)
+    return out[:rows]

@@ -21,9 +21,10 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from twin.core import belt_step
+from twin.core import belt_step, mujoco_warnings
 from twin.core.events import step_with_events
 from twin.core.plant import Plant
+from twin.core.result import per_row
 from twin.core.scenario import Scenario, as_scenario
 from twin.core.task import Task
 from twin.core.wormgear import STUCK
@@ -34,17 +35,6 @@ THETA_MAX = 1e3     # rad: beyond this (or non-finite) the run has diverged
 OMEGA_MAX = 1e3     # rad/s
 
 _new = tuple.__new__
-_MUJOCO_SAID: list[str] = []   # MuJoCo's last warnings (its handler; see _hear_mujoco)
-
-
-def _hear_mujoco() -> None:
-    """Route MuJoCo's warnings here instead of its default handler, which writes
-    MUJOCO_LOG.TXT into the current directory, unless the host program set its own."""
-    if mujoco.get_mju_user_warning() is None:
-        def heard(message: str) -> None:
-            _MUJOCO_SAID.append(message)
-            del _MUJOCO_SAID[:-4]
-        mujoco.set_mju_user_warning(heard)
 
 
 class PlantState(NamedTuple):
@@ -78,7 +68,7 @@ class Twin:
     """
 
     def __init__(self, scenario, plant=None):
-        _hear_mujoco()
+        mujoco_warnings.hear()
         sc = as_scenario(scenario)
         self.scenario = sc
         self.plant = plant if plant is not None else build_plant(sc)
@@ -225,7 +215,7 @@ class Twin:
         state: what follows would not be the plant's), or the state left the bounds."""
         t = self.time
         self.status = "diverged"
-        self.message = self._mujoco_complaint(t) if self._warned.tobytes() != self._calm \
+        self.message = mujoco_warnings.complaint(self._warned, t) if self._warned.tobytes() != self._calm \
             else (f"state left the bounds at t = {t:.4f} s "
                   f"(θ = {th:.4g} rad, θ̇ = {w:.4g} rad/s)")
         self.done = True
@@ -390,11 +380,6 @@ class Twin:
                 "mode": np.array(self._MODE[a:b], dtype=np.int8)}
 
     # -- internals -----------------------------------------------------------------------------
-    def _mujoco_complaint(self, t: float) -> str:
-        names = [mujoco.mjtWarning(j).name for j in np.flatnonzero(self._warned)]
-        said = f": {_MUJOCO_SAID[-1]}" if _MUJOCO_SAID else ""
-        return f"MuJoCo warned ({', '.join(names)}) in the step ending at t = {t:.4f} s{said}"
-
     def _hold_cut(self, i: int, n: int, c: float) -> None:
         """The cutting torque c (Nm) on the n physics steps from row i (the last hold of the
         window also on its final row, for history)."""
@@ -454,12 +439,3 @@ class Twin:
         past the last hold repeat its torque (0 before any)."""
         return per_row(self._TAU, self._HOLD, rows, 0.0)
 
-
-def per_row(values: list, starts: list, rows: int, before: float) -> np.ndarray:
-    """A value per row from values held from each start row on (``before`` if none)."""
-    if not values:
-        return np.full(rows, before)
-    counts = np.diff(np.append(np.asarray(starts, dtype=np.int64), rows))
-    counts[-1] = max(counts[-1], 0)
-    out = np.repeat(np.asarray(values, dtype=float), counts)
-    return out[:rows]

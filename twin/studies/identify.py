@@ -120,6 +120,52 @@ def default_window(base: Scenario) -> float:
     return min(WINDOW_S, BELT_WINDOW_PERIODS * 2 * math.pi / fastest_rate(Plant(base.plant)))
 
 
+def _stages(prob: Problem, log: Log, base: Scenario, window_s: float, sigma: float,
+            start: list, pool):
+    """The fit's stages from the start values: (the last stage's result, residuals, Jacobians)."""
+    names, grid, P = prob.rp.names, prob.grid, prob.P
+    params, nfev, njev = start, 0, 0
+    # A fast log is first fitted on a coarse copy of itself (m times cheaper per replay) to
+    # get near the optimum, where the full-rate fit then needs only a few iterations. The
+    # coarse fit is itself off by the averaging of its torques (a few per cent): converged to
+    # COARSE_TOL, not further (1e-6 took 14 Jacobians where 1e-3 takes 8, the full-rate fit
+    # after it the same 4 either way, the result the same to 1e-9).
+    # (not behind a belt: a coarse period's mean torque would average its excitation away)
+    clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
+    if clog is not None:
+        cp = Problem(clog, names, base, window_s, sigma)
+        cp.pool = pool
+        if clog.n > cp.n_free:
+            pre = cp.solve(cp.x0(start), "linear", COARSE_TOL, 60)
+            params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)
+    # Gauss-Newton first (from far away nearly every residual would look like an outlier to
+    # the robust loss, which then crawls), then the robust loss from there, so that a few bad
+    # samples (glitches, a missed torque change) do not pull the fit.
+    x0 = prob.x0(params)
+    if clog is not None and clog.n > cp.n_free:
+        carry_starts(cp, pre.x, prob, x0)
+    first = prob.solve(x0, "linear", 1e-7, 60)
+    res = prob.solve(first.x, "soft_l1", 1e-9, 40)
+    nfev += first.nfev + res.nfev
+    njev += (first.njev or 0) + (res.njev or 0)
+    return res, nfev, njev
+
+
+def _sandwich(prob: Problem, log: Log, r, J, x, fit, step, sigma: float) -> np.ndarray:
+    """The parameters' covariance at the optimum (twin.studies.identify_cov.sandwich), with
+    the encoder's quantisation model on a quantised log (not with the motor channel)."""
+    # the noise before the quantiser: the residual variance less its Q²/12 (weighted as the
+    # fit weights the rows: a run of one reading counts once, not by its length)
+    w_sum = log.n if prob.row_scale is None else float(np.sum(prob.row_scale ** 2))
+    v_row = float(r[:log.n] @ r[:log.n]) * sigma ** 2 / max(w_sum - len(x), 1.0)
+    quant = None if step is None or prob.motor else Quantiser(
+        step, math.sqrt(max(v_row - step ** 2 / 12, 0.0)), fit, sigma, prob.row_scale)
+    labels = rest_runs(fit)
+    if prob.motor:     # the motor channel's rows: each its own (its noise is white)
+        labels = np.r_[labels, labels[-1] + 1 + np.arange(log.n)]
+    return sandwich(J, r, prob.P, prob.blocks(), SOFT_L1_SCALE, labels=labels, quantiser=quant)
+
+
 def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
              window_s: float | None = None, workers: int | None = None) -> Identification:
     """Fit ``names`` (see :data:`FITTABLE`) to the log, the rest of the plant from ``base``;
@@ -152,53 +198,20 @@ def identify(log: Log, names=DEFAULT_FIT, base: Scenario | None = None,
     for n in names:
         v = getattr(base.plant, n)
         start.append(float(v if v is not None else defaults.get(n, 0.0)))
-    P, specs, nfev, njev = len(names), prob.specs, 0, 0
+    P, specs = len(names), prob.specs
     with replay_pool(workers, prob) as pool:
         prob.pool = pool
-        params = start
-        # A fast log is first fitted on a coarse copy of itself (m times cheaper per replay) to
-        # get near the optimum, where the full-rate fit then needs only a few iterations. The
-        # coarse fit is itself off by the averaging of its torques (a few per cent): converged to
-        # COARSE_TOL, not further (1e-6 took 14 Jacobians where 1e-3 takes 8, the full-rate fit
-        # after it the same 4 either way, the result the same to 1e-9).
-        # (not behind a belt: a coarse period's mean torque would average its excitation away)
-        clog = coarse_log(log, grid) if base.plant.belt_stiffness is None else None
-        if clog is not None:
-            cp = Problem(clog, names, base, window_s, sigma)
-            cp.pool = pool
-            if clog.n > cp.n_free:
-                pre = cp.solve(cp.x0(start), "linear", COARSE_TOL, 60)
-                params, nfev, njev = list(pre.x[:P]), nfev + pre.nfev, njev + (pre.njev or 0)
-        # Gauss-Newton first (from far away nearly every residual would look like an outlier to
-        # the robust loss, which then crawls), then the robust loss from there, so that a few bad
-        # samples (glitches, a missed torque change) do not pull the fit.
-        x0 = prob.x0(params)
-        if clog is not None and clog.n > cp.n_free:
-            carry_starts(cp, pre.x, prob, x0)
-        first = prob.solve(x0, "linear", 1e-7, 60)
-        res = prob.solve(first.x, "soft_l1", 1e-9, 40)
-        nfev += first.nfev + res.nfev
-        njev += (first.njev or 0) + (res.njev or 0)
-        resid, jac, meas = prob.resid, prob.jac, log.theta
+        res, nfev, njev = _stages(prob, log, base, window_s, sigma, start, pool)
         x = res.x
-        r = resid(x)
-        J = jac(x)
+        r = prob.resid(x)
+        J = prob.jac(x)
         prob.pool = None
+    meas = log.theta
     dof = max(len(r) - len(x), 1)
-    s2 = float(r @ r) / dof              # residual variance (in units of the noise estimate²)
-    naive = covariance(J) * s2           # white noise: the Jacobian alone
+    naive = covariance(J) * float(r @ r) / dof     # white noise: the Jacobian alone
     fit = prob.theta(x)
     step = encoder_step(meas)
-    # the noise before the quantiser: the residual variance less its Q²/12 (weighted as the
-    # fit weights the rows: a run of one reading counts once, not by its length)
-    w_sum = log.n if prob.row_scale is None else float(np.sum(prob.row_scale ** 2))
-    v_row = float(r[:log.n] @ r[:log.n]) * sigma ** 2 / max(w_sum - len(x), 1.0)
-    quant = None if step is None or prob.motor else Quantiser(
-        step, math.sqrt(max(v_row - step ** 2 / 12, 0.0)), fit, sigma, prob.row_scale)
-    labels = rest_runs(fit)
-    if prob.motor:     # the motor channel's rows: each its own (its noise is white)
-        labels = np.r_[labels, labels[-1] + 1 + np.arange(log.n)]
-    cov = sandwich(J, r, P, prob.blocks(), SOFT_L1_SCALE, labels=labels, quantiser=quant)
+    cov = _sandwich(prob, log, r, J, x, fit, step, sigma)
     tq = float(stats.t.ppf(0.975, dof))
     belt_ok, rms_m = True, None
     if prob.motor and any(n in BELT_PARAMS for n in names):
