@@ -68,7 +68,10 @@ def test_the_parallel_fit_is_the_serial_fit_bit_for_bit(log, helpers_only):
     serial = identify(log, window_s=0.4, workers=1)
     assert not helpers_only
     par = identify(log, window_s=0.4, workers=2)
-    assert len(helpers_only) == par.njev - 1    # every Jacobian but the optimum's (kept)
+    # every Jacobian but the optimum's (kept: P + 2 replays), and the residuals, each in
+    # two halves of its windows
+    assert len([c for c in helpers_only if c > 2]) == par.njev - 1
+    assert helpers_only.count(2) >= par.nfev - par.njev
     for n in DEFAULT_FIT:
         assert np.array_equal(par.value[n], serial.value[n]), n
         assert np.array_equal(par.ci95[n], serial.ci95[n]), n

@@ -131,19 +131,24 @@ class Replay:
         tau = self.tau[win.g0 - 1] if win.g0 > 0 else 0.0
         return theta0, omega0, v.ratio * theta0 + tau / v.k, v.ratio * omega0
 
-    def theta(self, values, theta0, omega0, motor0=None, motor: bool = False):
+    def theta(self, values, theta0, omega0, motor0=None, motor: bool = False, only=None):
         """The twin's θ (rad) at every log row, each window from (theta0[w], omega0[w]) (and
         the motor from (motor0[0][w], motor0[1][w]) if given); with ``motor`` (a compliant
-        plant) (θ, φ_m): the motor angle at every row too."""
+        plant) (θ, φ_m): the motor angle at every row too. ``only``: the windows to replay
+        (a set; the other rows are left unset): each window starts from its own state, so a
+        window replayed alone gives the same floats."""
         plant = self.plant(values)
         sc = self.sc if plant.belt is None else _identify_scenario(self.base, self.grid,
                                                                     self.periods, plant)
         twin = Twin(sc, plant)
         loop = ClosedLoop(twin)
         step, tau, n_sub = loop.step, self.tau, sc.sim.n_sub
-        out = np.empty(self.log.n)
-        out_m = np.empty(self.log.n) if motor else None
+        blank = np.empty if only is None else np.zeros    # rows not replayed: 0, not garbage
+        out = blank(self.log.n)
+        out_m = blank(self.log.n) if motor else None
         for w, win in enumerate(self.windows):
+            if only is not None and w not in only:
+                continue
             m0 = None if motor0 is None else motor0[w]
             obs = loop.reset(self.start(plant, win, theta0[w], omega0[w], m0))
             TH, W = [obs.theta], [obs.theta_dot]
@@ -221,6 +226,7 @@ class Problem:
             self.row_window = np.r_[self.row_window, self.row_window]
         self._cache: dict = {}   # least_squares asks for r, then J, at the same x
         self._jac_at = None      # (x's bytes, J) of the last Jacobian
+        self._halves = None      # the windows cut in two for the pool (_shared)
         self.pool = None         # a ReplayPool (twin.studies.identify_pool): the Jacobian's
                                  # replays shared with its processes
 
@@ -270,10 +276,11 @@ class Problem:
         """The twin's φ_m (rad) at every row for the unknowns x (a compliant plant)."""
         return self.rp.theta(*self._unpack(x), motor=True)[1]
 
-    def _r(self, x) -> np.ndarray:
+    def _r(self, x, only=None) -> np.ndarray:
         if not self.motor:
-            return self._weighted((self.rp.theta(*self._unpack(x)) - self.log.theta) / self.sigma)
-        th, ph = self.rp.theta(*self._unpack(x), motor=True)
+            return self._weighted((self.rp.theta(*self._unpack(x), only=only) - self.log.theta)
+                                  / self.sigma)
+        th, ph = self.rp.theta(*self._unpack(x), motor=True, only=only)
         return np.r_[self._weighted((th - self.log.theta) / self.sigma),
                      (ph - self.log.motor_angle) / self.sigma_motor]
 
@@ -284,8 +291,24 @@ class Problem:
         key = x.tobytes()
         if key not in self._cache:
             self._cache.clear()
-            self._cache[key] = self._r(x)
+            self._cache[key] = self._r(x) if self.pool is None else self._shared(x)
         return self._cache[key]
+
+    def _shared(self, x) -> np.ndarray:
+        """The residual at x with its windows cut into halves of about equal length, replayed
+        at once by the pool's processes: the same floats as ``_r(x)``."""
+        if self._halves is None:
+            n = np.array([w.g1 - w.g0 for w in self.windows])
+            cut = int(np.searchsorted(np.cumsum(n), n.sum() / 2))
+            first = frozenset(range(cut + 1))
+            self._halves = (first, frozenset(range(len(n))) - first,
+                            np.isin(self.row_window, list(first), invert=True))
+        a, b, rows_b = self._halves
+        if not b:
+            return self._r(x)
+        ra, rb = self.replays([(x, a), (x, b)])
+        ra[rows_b] = rb[rows_b]
+        return ra
 
     def jac(self, x) -> np.ndarray:
         """Forward differences; the windows' start values act on their own rows only, so all
@@ -342,8 +365,12 @@ class Problem:
         processes of ``self.pool`` if one is set (twin.studies.identify_pool), else one
         after another here; the same floats either way."""
         if self.pool is not None:
-            return self.pool.map(self, xs, self._r)
-        return [self._r(xp) for xp in xs]
+            return self.pool.map(self, xs, self._task)
+        return [self._task(t) for t in xs]
+
+    def _task(self, t) -> np.ndarray:
+        """A replay: a candidate x (every window), or (x, the windows to replay)."""
+        return self._r(*t) if isinstance(t, tuple) else self._r(t)
 
     def __getstate__(self):
         # what a helper process gets: the problem without its caches and pool
