@@ -87,7 +87,8 @@ def dask_scheduler():
 # idle one take from the end of the other's queue: with the long tests first, what is left at
 # the end is short, and neither process waits on a 20 s test started last. The order of the
 # tests within a file, and which tests run, do not change.
-SLOW_FIRST = ("test_packaging.py", "test_identify.py", "test_serve.py", "test_opcua.py",
+SLOW_FIRST = ("test_packaging.py", "test_identify.py", "test_identify_belt.py",
+              "test_identify_pool.py", "test_serve.py", "test_opcua.py",
               "test_sweep.py", "test_tune.py", "test_opcua_interop.py", "test_sweep_failures.py")
 
 
