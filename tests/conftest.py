@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
 
 import pytest
 
@@ -95,3 +96,12 @@ SLOW_FIRST = ("test_packaging.py", "test_identify.py", "test_identify_belt.py",
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))
+
+
+def pytest_configure(config):
+    """A shell starts a background job (``cmd &``, nohup) with SIGINT ignored, and Python
+    then installs no KeyboardInterrupt handler: the Ctrl-C tests, and the viewers they stop
+    with SIGINT (children inherit an ignored signal), need the handler a terminal's process
+    has. Each xdist worker runs this too."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
