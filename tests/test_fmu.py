@@ -233,9 +233,9 @@ def test_the_fmu_runs_on_its_packaged_twin_in_a_fresh_python(built, tmp_path):
             f"r = fmpy.simulate_fmu({str(fmu)!r}, stop_time=0.5, output_interval=0.01, input=inp,"
             " output=['theta'])\n"
             "print(repr(float(r['theta'][-1])), sys.modules['twin'].__file__, flush=True)\n"
-            # KNOWN DEFECT (open, docs/fmu.md): in the full suite the host's interpreter now
-            # and then aborts in its final teardown, after the run ("corrupted double-linked
-            # list"); the run and its result are checked, the teardown skipped
+            # pythonfmu 0.7.0's library frees freed memory at process exit (docs/fmu.md,
+            # shown with valgrind), which glibc aborts on now and then: the run and its
+            # result are checked, the process's exit handlers skipped
             "import os; os._exit(0)\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
@@ -335,7 +335,8 @@ def test_a_c_master_runs_the_fmu_with_libpython_preloaded(built, tmp_path):
     ref = fmpy.simulate_fmu(str(fmu), stop_time=0.5, output_interval=0.01,
                             input=steps([(0.0, 30.0)], "tau_m", 0.5), output=["theta"])
     assert [float(th) for _, th in rows] == ref["theta"][1:].tolist()
-    # (the process then aborts in its exit handlers, r.returncode -6: see docs/fmu.md)
+    # (the process then aborts in its exit handlers, r.returncode -6: pythonfmu's fault at
+    # exit, docs/fmu.md)
 
 
 def test_a_cutting_torque_from_outside_on_an_unbounded_twin():
