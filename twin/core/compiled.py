@@ -290,7 +290,7 @@ def stepped_model(path: str, e: Edits) -> mujoco.MjModel:
 def inertias_of(full: mujoco.MjModel, i_b: float, keep: bool) -> tuple[float, float]:
     """(J_w, J_g) in kg m², read from the model as written."""
     return inertia.worm_side_inertia(full, i_b), \
-        (_joint_inertia(full) if keep else inertia.gear_side_inertia(full))
+        (joint_inertia(full) if keep else inertia.gear_side_inertia(full))
 
 
 @functools.lru_cache(maxsize=4)
@@ -318,7 +318,7 @@ def _gear_side(path: str, e: Edits) -> float:
                       and not m.dof_armature.any()):
             # the block massless (not kept) and no armature: the scratch model is already the
             # copy inertia.gear_side_inertia would make, its mass matrix the same numbers
-            return _joint_inertia(m, d)
+            return joint_inertia(m, d)
         return inertia.gear_side_inertia(m)
 
 
@@ -334,7 +334,7 @@ def model_inertias(path: str, e: Edits, i_b: float) -> tuple[float, float]:
             _gear_side(path, replace(neutral, inertias=e.gear_side)))
 
 
-def _joint_inertia(m: mujoco.MjModel, d: mujoco.MjData | None = None) -> float:
+def joint_inertia(m: mujoco.MjModel, d: mujoco.MjData | None = None) -> float:
     """Joint-space inertia of the A-axis, block included (MuJoCo's mass matrix of the
     model as written, which has no armature), at qpos0; ``d`` an MjData of m to use (reset
     first, as a new one starts)."""

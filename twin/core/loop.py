@@ -192,7 +192,6 @@ class ClosedLoop:
         lim, nsub, dtc, reference = self.torque_limit, tw.n_sub, tw.dt_control, tw.reference
         plant = tw.plant
         qvel, motor = plant.data.qvel, None if plant.belt is None else plant.belt.dof
-        observe = self._observe
 
         def decide(command) -> bool:
             obs = self.obs

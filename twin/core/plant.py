@@ -24,7 +24,6 @@ import math
 from pathlib import Path
 
 import mujoco
-import numpy as np
 
 from twin.core import belt
 from twin.errors import ModelError, PlantError
@@ -33,7 +32,8 @@ from twin.core.wormgear import BACK, FWD, STUCK, WormGear, mesh_coefficients
 # the plant's API also names MODEL_XML, MODEL_DIR and model_defaults (twin.core.compiled's)
 from twin.core.compiled import (  # noqa: F401
     MODEL_XML, JOINT, MOTOR, LOAD, CUTTING, check_finite,
-    compile_fresh, edits_of, object_id, model_inertias, inertias_of, reparameterised,
+    compile_fresh, edits_of, object_id, model_inertias, inertias_of, joint_inertia,
+    reparameterised,
     reparameterise_in_place, resolved_values, same_structure, stepped_model, template,
     model_defaults, MODEL_DIR)
 
@@ -175,14 +175,8 @@ class Plant:
     def _hinge_inertia(self) -> float:
         """The stepped model's own inertia about the A-axis (kg m², no armature): J_g for the
         gear-side inertias as written, which the compiled structure keeps (compiled.py)."""
-        m, d = self.model, self.data
-        m.dof_armature[self.dof] = 0.0
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_crb(m, d)
-        full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, d, full)
-        return float(full[self.dof, self.dof])
+        self.model.dof_armature[self.dof] = 0.0
+        return joint_inertia(self.model, self.data)
 
     def _culprits(self) -> str:
         """The parameters this plant sets (those to blame when the model breaks)."""
