@@ -10,8 +10,8 @@ same floats).
 
 * Start method ``spawn``: a helper is a fresh interpreter, whatever threads this process holds
   (a Dask client, a Rerun or OPC UA thread, OpenBLAS' pool); ``fork`` could copy a lock held by
-  one of them and deadlock (Python 3.12 warns of it). Its cost, importing the twin (~0.7 s,
-  mostly scipy and MuJoCo), is paid on the helper's core while this process goes on alone: a
+  one of them and deadlock (Python 3.12 warns of it). Its cost, importing the twin (~0.4 s,
+  mostly MuJoCo and numpy: not scipy.optimize, which only the fit's process needs), is paid on the helper's core while this process goes on alone: a
   helper gets work only once it has said it is ready.
 * A Problem is pickled once, without its caches, and sent to a helper the first time it
   replays for it; then each task is one candidate x and one residual vector back.
@@ -42,7 +42,7 @@ from twin.stop import POLL_S
 
 START_METHOD = "spawn"
 # Replay periods (control periods of the grid, summed over the windows, times the replays of
-# one Jacobian) below which a fit stays serial: there the helpers' start-up (~0.7 s of CPU each,
+# one Jacobian) below which a fit stays serial: there the helpers' start-up (~0.4 s of CPU each,
 # competing with this process for the cores) is not repaid (docs/identify.md, "Parallel
 # Jacobian": measured). 6 replays of a 5 s log at 1 kHz; every test log is below it.
 POOL_MIN_PERIODS = 30_000

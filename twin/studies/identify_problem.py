@@ -10,7 +10,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
 
 from twin.core import belt_step
 from twin.core.disturbances import NoDisturbance
@@ -377,6 +376,9 @@ class Problem:
         return dict(self.__dict__, _cache={}, _jac_at=None, pool=None)
 
     def solve(self, x0, loss: str, tol: float, max_nfev: int):
+        # imported here: a replay helper (twin.studies.identify_pool) never solves, and
+        # scipy.optimize is ~0.3 s of its start, on a core the fit is waiting for
+        from scipy import optimize
         return optimize.least_squares(self.resid, x0, jac=self.jac, bounds=(self.lo, self.hi),
                                       method="trf", x_scale="jac", loss=loss,
                                       f_scale=SOFT_L1_SCALE, xtol=tol, ftol=tol, gtol=1e-9,
