@@ -37,36 +37,45 @@ def make(duration=3.0, k=1.2e4, c=0.8, k_base=1e4, c_base=1.0, seed=1, noise=NOI
     log = Log(t, tau, th, None, 0.0, "log", o["motor_angle"], o["motor_velocity"])
     base = from_dict({"name": "b", "plant": base_plant})
     return log, base, o, exp
-import argparse
-from twin.studies.identify import identify
-ap = argparse.ArgumentParser()
-ap.add_argument("--dur", type=float, default=1.5)
-ap.add_argument("--names", default="belt_stiffness,belt_damping")
-ap.add_argument("--kb", type=float, default=1e4)
-ap.add_argument("--cb", type=float, default=1.0)
-ap.add_argument("--mnoise", type=float, default=1e-5)
-ap.add_argument("--nomotor", action="store_true")
-ap.add_argument("--window", type=float, default=None)
-ap.add_argument("--t0", type=float, default=0.0)
-ap.add_argument("--t1", type=float, default=None)
-ap.add_argument("--rigidbase", default="truth")
-ap.add_argument("--kstart", type=float, default=None, help="the fit's start k (default: --kb)")
-ap.add_argument("--seed", type=int, default=1, help="noise draw (θ: this seed; motor: 11 for 1, else seed + 100)")
-a = ap.parse_args()
-log, base, o, exp = make(a.dur, k_base=a.kb, c_base=a.cb, seed=a.seed)
-rng = np.random.default_rng(11 if a.seed == 1 else a.seed + 100)
-ph = o["motor_angle"] + rng.normal(0, a.mnoise, log.n)
-sel = (log.t >= a.t0 - 1e-12) & (log.t <= (a.t1 if a.t1 else 1e9) + 1e-12)
-log = Log(log.t[sel] - log.t[sel][0], log.tau_m[sel], log.theta[sel], None, 0.0, "log",
-          None if a.nomotor else ph[sel], None if a.nomotor else log.motor_velocity[sel])
-if a.rigidbase == "model":
-    base = from_dict({"name": "b", "plant": {"belt_stiffness": a.kb, "belt_damping": a.cb}})
-if a.kstart is not None:
-    base = from_dict({"name": "b", "plant": {**base.plant.overrides(), "belt_stiffness": a.kstart}})
-names = tuple(a.names.split(","))
-t0 = time.perf_counter()
-r = identify(log, names, base, a.window)
-rm = "-" if r.rms_motor_rad is None else f"{r.rms_motor_rad:.3g}"
-print(f"n={log.n} windows={len(r.windows)} wall={time.perf_counter()-t0:.1f}s nfev={r.nfev} njev={r.njev} rms={r.rms_residual_rad:.3g} rms_motor={rm} noise={r.noise_rad:.3g} {r.status}")
-for n in names:
-    print(f"  {n}: {r.value[n]:.6g} [{r.ci95[n][0]:.6g}, {r.ci95[n][1]:.6g}] ident={r.identifiable[n]}")
+
+
+def trial_log(seed=1, dur=1.5, k_base=1e4, c_base=1.0, mnoise=NOISE):
+    """The trial's log and base: (Log, base Scenario, the noisy motor angle), the motor's noise
+    drawn from seed 11 for seed 1, else seed + 100."""
+    log, base, o, exp = make(dur, k_base=k_base, c_base=c_base, seed=seed)
+    rng = np.random.default_rng(11 if seed == 1 else seed + 100)
+    return log, base, o["motor_angle"] + rng.normal(0, mnoise, log.n)
+
+
+if __name__ == "__main__":
+    import argparse
+    from twin.studies.identify import identify
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dur", type=float, default=1.5)
+    ap.add_argument("--names", default="belt_stiffness,belt_damping")
+    ap.add_argument("--kb", type=float, default=1e4)
+    ap.add_argument("--cb", type=float, default=1.0)
+    ap.add_argument("--mnoise", type=float, default=1e-5)
+    ap.add_argument("--nomotor", action="store_true")
+    ap.add_argument("--window", type=float, default=None)
+    ap.add_argument("--t0", type=float, default=0.0)
+    ap.add_argument("--t1", type=float, default=None)
+    ap.add_argument("--rigidbase", default="truth")
+    ap.add_argument("--kstart", type=float, default=None, help="the fit's start k (default: --kb)")
+    ap.add_argument("--seed", type=int, default=1, help="noise draw (θ: this seed; motor: 11 for 1, else seed + 100)")
+    a = ap.parse_args()
+    log, base, ph = trial_log(a.seed, a.dur, a.kb, a.cb, a.mnoise)
+    sel = (log.t >= a.t0 - 1e-12) & (log.t <= (a.t1 if a.t1 else 1e9) + 1e-12)
+    log = Log(log.t[sel] - log.t[sel][0], log.tau_m[sel], log.theta[sel], None, 0.0, "log",
+              None if a.nomotor else ph[sel], None if a.nomotor else log.motor_velocity[sel])
+    if a.rigidbase == "model":
+        base = from_dict({"name": "b", "plant": {"belt_stiffness": a.kb, "belt_damping": a.cb}})
+    if a.kstart is not None:
+        base = from_dict({"name": "b", "plant": {**base.plant.overrides(), "belt_stiffness": a.kstart}})
+    names = tuple(a.names.split(","))
+    t0 = time.perf_counter()
+    r = identify(log, names, base, a.window)
+    rm = "-" if r.rms_motor_rad is None else f"{r.rms_motor_rad:.3g}"
+    print(f"n={log.n} windows={len(r.windows)} wall={time.perf_counter()-t0:.1f}s nfev={r.nfev} njev={r.njev} rms={r.rms_residual_rad:.3g} rms_motor={rm} noise={r.noise_rad:.3g} {r.status}")
+    for n in names:
+        print(f"  {n}: {r.value[n]:.8g} [{r.ci95[n][0]:.8g}, {r.ci95[n][1]:.8g}] ident={r.identifiable[n]}")

@@ -238,8 +238,8 @@ def _ignore_sigint():
 
 def replays_per_jacobian(prob) -> int:
     """The replays of one Jacobian of ``prob``: one per parameter, one for the windows' θ₀,
-    one for the moving windows' θ̇₀, one for the motor starts (Problem._jac)."""
-    return prob.P + 1 + (1 if prob.moving else 0) + (1 if prob.motor else 0)
+    one for the moving windows' θ̇₀, two for the motor starts (angles, speeds; Problem._jac)."""
+    return prob.P + 1 + (1 if prob.moving else 0) + (2 if prob.motor else 0)
 
 
 def periods_per_jacobian(prob) -> int:

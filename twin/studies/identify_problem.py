@@ -53,7 +53,8 @@ BELT_PARAMS = ("belt_stiffness", "belt_damping")
 FD_REL = 1e-6             # finite-difference step of a parameter, relative to its typical size
 FD_THETA = 1e-6           # rad, of the windows' initial angles
 FD_OMEGA = 1e-5           # rad/s, of their initial speeds
-FD_MOTOR = 1e-6           # rad and rad/s, of their motor's initial angles and speeds (a belt)
+FD_MOTOR = 1e-6           # rad, of their motor's initial angles (a belt)
+FD_MOTOR_SPEED = 1e-5     # rad/s, of their motor's initial speeds (a belt)
 SOFT_L1_SCALE = 3.0       # noise levels at which the soft-L1 loss starts to discount a residual
 MAX_DT_PHYSICS = 0.005    # s: the twin's RK4 step (its default, 1e-6 rad open-loop fidelity)
 BELT_STEP = 0.3           # behind a belt the step is at most this over its fastest rate (~1e-8 rad)
@@ -121,8 +122,8 @@ class Replay:
         if plant.belt is None:
             return theta0, omega0
         log, t0 = self.log, win.g0 * self.grid.dt
-        if motor0 is not None:       # fitted with the motor channel
-            return theta0, omega0, motor0, float(np.interp(t0, log.t, log.motor_velocity))
+        if motor0 is not None:       # fitted with the motor channel: (φ_m0, φ̇_m0)
+            return theta0, omega0, float(motor0[0]), float(motor0[1])
         if log.motor_angle is not None and log.motor_velocity is not None:
             return (theta0, omega0, float(np.interp(t0, log.t, log.motor_angle)),
                     float(np.interp(t0, log.t, log.motor_velocity)))
@@ -132,7 +133,7 @@ class Replay:
 
     def theta(self, values, theta0, omega0, motor0=None, motor: bool = False, only=None):
         """The twin's θ (rad) at every log row, each window from (theta0[w], omega0[w]) (and
-        the motor from (motor0[0][w], motor0[1][w]) if given); with ``motor`` (a compliant
+        the motor from motor0[w] = (φ_m0, φ̇_m0) if given); with ``motor`` (a compliant
         plant) (θ, φ_m): the motor angle at every row too. ``only``: the windows to replay
         (a set; the other rows are left unset): each window starts from its own state, so a
         window replayed alone gives the same floats."""
@@ -212,9 +213,10 @@ class Problem:
         self.rp = Replay(log, self.grid, self.windows, base, names)
         self.specs = [FITTABLE[n] for n in names]
         self.P, self.nW, self.moving = len(names), len(self.windows), self.rp.moving
-        # with the motor channel each window's motor start (φ_m0, ω_m0) is fitted too, after
-        # the rest (the logged start's noise would otherwise persist through the window)
-        extra = self.nW + len(self.moving) + (self.nW if self.motor else 0)
+        # with the motor channel each window's motor start (φ_m0, then φ̇_m0) is fitted too,
+        # after the rest (the logged start's noise would otherwise persist through the window:
+        # a drive's velocity is its encoder differenced, 0.03 rad/s of noise at 2 kHz)
+        extra = self.nW + len(self.moving) + (2 * self.nW if self.motor else 0)
         self.n_free = self.P + extra
         self.lo = np.array([f.lo for f in self.specs] + [-np.inf] * extra)
         self.hi = np.array([f.hi for f in self.specs] + [np.inf] * extra)
@@ -240,6 +242,7 @@ class Problem:
             t0 = [v.g0 * self.grid.dt for v in w]
             log = self.log
             x += list(np.interp(t0, log.t, log.motor_angle))
+            x += list(np.interp(t0, log.t, log.motor_velocity))
         return np.clip(np.array(x), self.lo, self.hi)
 
     def blocks(self) -> list[tuple[slice, list[int]]]:
@@ -254,7 +257,7 @@ class Problem:
             return np.r_[r, n + r]
         m0 = P + nW + len(self.moving)
         def motor(k):
-            return [m0 + k] if self.motor else []
+            return [m0 + k, m0 + nW + k] if self.motor else []
         return [(rows(w), [P + k] + ([P + nW + mov[k]] if k in mov else []) + motor(k))
                 for k, w in enumerate(self.windows)]
 
@@ -265,7 +268,7 @@ class Problem:
         om0[self.moving] = x[P + nW:m0]
         if not self.motor:
             return x[:P], x[P:P + nW], om0
-        return x[:P], x[P:P + nW], om0, x[m0:]
+        return x[:P], x[P:P + nW], om0, np.stack((x[m0:m0 + nW], x[m0 + nW:m0 + 2 * nW]), 1)
 
     def theta(self, x) -> np.ndarray:
         """The twin's θ (rad) at every row for the unknowns x."""
@@ -340,6 +343,9 @@ class Problem:
             xp = x.copy()
             xp[m0:m0 + nW] += FD_MOTOR
             xs.append(xp)
+            xp = x.copy()
+            xp[m0 + nW:m0 + 2 * nW] += FD_MOTOR_SPEED
+            xs.append(xp)
         if moving:
             xp = x.copy()
             xp[P + nW:m0] += FD_OMEGA
@@ -350,6 +356,7 @@ class Problem:
         J[np.arange(n), P + self.row_window] = (next(rs) - r) / FD_THETA
         if self.motor:
             J[np.arange(n), m0 + self.row_window] = (next(rs) - r) / FD_MOTOR
+            J[np.arange(n), m0 + nW + self.row_window] = (next(rs) - r) / FD_MOTOR_SPEED
         if moving:
             d = (next(rs) - r) / FD_OMEGA
             col = np.full(nW, -1)

@@ -141,10 +141,10 @@ def belt_note(ident: Identification) -> str:
     """The belt fit's standing warning (docs/identify.md, "A compliant axis"), else ""."""
     if not any(n in BELT for n in ident.names):
         return ""
-    return ("the belt fit is experimental: on oracle logs of one experiment it lands within "
-            "0.04 % when started within -17…+8 % of the truth, but an interval has missed the "
-            "truth by a little and a far start is only flagged (docs/identify.md, \"A compliant "
-            "axis\"); check belt_stiffness with a-axis frf")
+    return ("the belt fit is experimental: on oracle logs of one experiment its intervals "
+            "held the truth over noise draws (19-20 of 20) when started within -17…+8 % of the "
+            "truth, but a far start is only flagged (docs/identify.md, \"A compliant axis\"); "
+            "check belt_stiffness with a-axis frf")
 
 
 EXIT_STOPPED = 1     # a replay helper process died (as a sweep's cluster failing: formats.md)
