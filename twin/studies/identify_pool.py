@@ -11,8 +11,9 @@ same floats).
 * Start method ``spawn``: a helper is a fresh interpreter, whatever threads this process holds
   (a Dask client, a Rerun or OPC UA thread, OpenBLAS' pool); ``fork`` could copy a lock held by
   one of them and deadlock (Python 3.12 warns of it). Its cost, importing the twin (~0.4 s,
-  mostly MuJoCo and numpy: not scipy.optimize, which only the fit's process needs), is paid on the helper's core while this process goes on alone: a
-  helper gets work only once it has said it is ready.
+  mostly MuJoCo and numpy: not scipy.optimize, which only the fit's process needs), is paid
+  on the helper's core while this process goes on alone: a helper gets work only once it has
+  said it is ready.
 * A Problem is pickled once, without its caches, and sent to a helper the first time it
   replays for it; then each task is one candidate x and one residual vector back.
 * Helpers start with SIGINT ignored (Ctrl-C reaches the whole process group: only this process
