@@ -34,8 +34,8 @@ def trial():
 
 
 def test_window_starts_from_the_motor_encoder_reach_the_noise_at_the_true_belt(trial):
-    """At the true k and c, fitting only the windows' start values from Problem.x0 ends at the
-    noise's cost. With θ₀ taken from the log's θ (N·σ_θ ≈ 1.8 mrad of start twist) it ended
+    """At the true k and c, fitting only the windows' start values from Problem.x0 reaches the
+    noise's cost within 4 evaluations. With θ₀ taken from the log's θ (N·σ_θ ≈ 1.8 mrad of start twist) it ended
     in local minima of the start values at 1.47× the noise's cost (8459 for 6002 rows), which
     then moved k (docs/identify.md)."""
     base_plant, sched, dt, sol = trial
@@ -48,7 +48,7 @@ def test_window_starts_from_the_motor_encoder_reach_the_noise_at_the_true_belt(t
     truth = from_dict({"name": "b", "plant": dict(RIGID, belt_stiffness=K, belt_damping=C)})
     window = default_window(from_dict({"name": "b", "plant": base_plant}))
     prob = Problem(log, (), truth, window, noise_level(th), sigma_motor=noise_level(ph))
-    res = prob.solve(prob.x0([]), "linear", 1e-8, 30)
+    res = prob.solve(prob.x0([]), "linear", 1e-8, 4)   # there within 4 (0.993 after 3)
     cost = float(res.fun @ res.fun)
     rows = 2 * log.n - prob.n_free
     assert cost < 1.1 * rows, (cost, rows)
