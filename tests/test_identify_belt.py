@@ -35,9 +35,9 @@ def trial():
 
 def test_window_starts_from_the_motor_encoder_reach_the_noise_at_the_true_belt(trial):
     """At the true k and c, fitting only the windows' start values from Problem.x0 reaches the
-    noise's cost within 4 evaluations. With θ₀ taken from the log's θ (N·σ_θ ≈ 1.8 mrad of start twist) it ended
-    in local minima of the start values at 1.47× the noise's cost (8459 for 6002 rows), which
-    then moved k (docs/identify.md)."""
+    noise's cost within 4 evaluations. With θ₀ taken from the log's θ (N·σ_θ ≈ 1.8 mrad of
+    start twist) it ended, converged, in local minima of the start values at 1.47× the
+    noise's cost (8459 for 6002 rows), which then moved k (docs/identify.md)."""
     base_plant, sched, dt, sol = trial
     t = np.arange(round(1.5 / dt) + 1) * dt
     o = sol(t)
@@ -73,7 +73,7 @@ def test_the_motor_start_speeds_are_fitted_so_a_noisy_logged_velocity_does_not_r
               ph, wm)
     truth = from_dict({"name": "b", "plant": dict(RIGID, belt_stiffness=K, belt_damping=C)})
     window = default_window(from_dict({"name": "b", "plant": base_plant}))
-    costs = {}
+    costs, rows = {}, None
     for held in (False, True):
         prob = Problem(log, (), truth, window, noise_level(th), sigma_motor=noise_level(ph))
         x0 = prob.x0([])
@@ -85,6 +85,6 @@ def test_the_motor_start_speeds_are_fitted_so_a_noisy_logged_velocity_does_not_r
             prob.lo[speeds], prob.hi[speeds] = x0[speeds] - 1e-12, x0[speeds] + 1e-12
         res = prob.solve(x0, "linear", 1e-8, 30)
         costs[held] = float(res.fun @ res.fun)
-        rows = 2 * log.n - prob.n_free
+        rows = 2 * log.n - prob.n_free          # the same for both: the speeds still count
     assert costs[False] < 1.05 * rows, (costs, rows)
     assert costs[True] - costs[False] > 20.0, (costs, rows)

@@ -197,7 +197,8 @@ class Problem:
     """The least-squares problem of one log: unknowns x = (parameters, each window's θ₀, each
     moving window's θ̇₀), residuals (twin θ − measured θ)/σ at every row; with
     ``sigma_motor`` (a compliant plant, a log with the motor columns) then also
-    (twin φ_m − logged φ_m)/σ_m at every row: the drive's motor encoder as a second channel.
+    (twin φ_m − logged φ_m)/σ_m at every row: the drive's motor encoder as a second channel,
+    and x ends with each window's motor start angle φ_m0, then each one's speed φ̇_m0.
     On a quantised log (without the motor channel, whose covariance has no quantisation model)
     each θ residual carries the square root of its row's weight: a run of one reading counts
     as one observation (its rows share one error; twin.studies.identify_cov.reading_weights)."""
